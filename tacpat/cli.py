@@ -1,0 +1,38 @@
+"""`tacpat` command line. Each area of the line has its own sub-command module."""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from tacpat.errors import TacpatError
+
+app = typer.Typer(help="tacpat: tactile pattern identification for sorting and packing 3D-printed parts",
+                  no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
+
+
+@app.callback()
+def _root() -> None:
+    """tacpat: tactile pattern identification for sorting and packing 3D-printed parts."""
+
+
+def main() -> None:
+    """Entry point: user errors print one clear message and exit 2, no traceback."""
+    try:
+        app()
+    except TacpatError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+
+
+@app.command("config")
+def show_config(config: str = typer.Option(None, "--config", help="path to line_config.yaml")) -> None:
+    """Validate line_config.yaml and print the effective configuration."""
+    from tacpat.config import load_line_config
+    cfg = load_line_config(config)
+    typer.echo(cfg.model_dump_json(indent=2))
+
+
+# Sub-command modules register themselves here (one line each).
+# from tacpat.cli_library import app as _library_app; app.add_typer(_library_app, name="library")

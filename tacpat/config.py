@@ -1,0 +1,114 @@
+"""`line_config.yaml`: the one place the line is configured, loaded into typed, validated config.
+
+Each section belongs to one part of the line. Unknown keys and wrong types are errors that name
+the key and the file. Relative paths in the file are resolved against the file's folder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from tacpat.errors import TacpatError
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "line_config.yaml"
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class LibraryConfig(_Section):
+    """Pattern library (paper §III-B)."""
+
+    catalog: Path = Path("catalogs/patterns.parquet")
+    grid_rows: int = Field(4, ge=2, le=64)
+    grid_cols: int = Field(4, ge=2, le=64)
+    pattern_size_mm: float = Field(5.0, gt=0)
+    depth_mm: float = Field(1.0, gt=0)
+    n_triangles_min: int = Field(10, ge=1)
+    n_triangles_max: int = Field(20, ge=1)
+    alpha: float = Field(0.1, gt=0)
+    seed: int = 1095
+    size: int = Field(1095, ge=1)
+
+    @model_validator(mode="after")
+    def _n_range(self) -> "LibraryConfig":
+        if self.n_triangles_min > self.n_triangles_max:
+            raise ValueError(f"n_triangles_min ({self.n_triangles_min}) > n_triangles_max "
+                             f"({self.n_triangles_max})")
+        return self
+
+
+class SensorConfig(_Section):
+    """Tactile sensor: the simulated GelSight Mini (default) or a real one."""
+
+    backend: Literal["sim", "gelsight_mini"] = "sim"
+    width_px: int = Field(320, ge=16)
+    height_px: int = Field(240, ge=16)
+    mm_per_px: float = Field(0.0634, gt=0)
+
+
+class PerceptionConfig(_Section):
+    """Segment -> identify by IoU -> register (paper §III-A)."""
+
+    segmenter: Literal["classical", "fastsam"] = "classical"
+
+
+class AugmentConfig(_Section):
+    """Build-job augmentation (carving patterns into parts)."""
+
+    offset_from_top_mm: float = Field(1.0, ge=0)
+    margin_mm: float = Field(0.5, ge=0)
+    lease_db: Path = Path("catalogs/leases.sqlite")
+
+
+class CellConfig(_Section):
+    """Robot cell: robot, gripper, 3D camera (simulated by default)."""
+
+    backend: Literal["sim", "real"] = "sim"
+
+
+class LineConfig(_Section):
+    library: LibraryConfig = LibraryConfig()
+    sensor: SensorConfig = SensorConfig()
+    perception: PerceptionConfig = PerceptionConfig()
+    augment: AugmentConfig = AugmentConfig()
+    cell: CellConfig = CellConfig()
+    source: Path | None = Field(None, exclude=True)
+
+    def resolve(self, path: Path) -> Path:
+        """A path from the config, made absolute against the config file's folder."""
+        path = Path(path)
+        if path.is_absolute() or self.source is None:
+            return path
+        return (self.source.parent / path).resolve()
+
+
+def load_line_config(path: str | Path | None = None) -> LineConfig:
+    """Load and validate ``line_config.yaml`` (the project's own by default)."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    if not path.is_file():
+        raise TacpatError(f"{path}: no such config file; pass --config PATH or create it "
+                          f"(the project's default is {DEFAULT_CONFIG_PATH})")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise TacpatError(f"{path}: not valid YAML: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise TacpatError(f"{path}: the top level must be a mapping of sections, got {type(raw).__name__}")
+    if "source" in raw:
+        raise TacpatError(f"{path}: 'source' is not a config key")
+    try:
+        cfg = LineConfig.model_validate(raw)
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            key = ".".join(str(p) for p in err["loc"]) or "(top level)"
+            msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+            lines.append(f"  {key}: {msg}")
+        raise TacpatError(f"{path}: invalid config:\n" + "\n".join(lines)) from None
+    return cfg.model_copy(update={"source": path.resolve()})
