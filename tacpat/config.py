@@ -43,6 +43,14 @@ class LibraryConfig(_Section):
         return self
 
 
+class SimSensorConfig(_Section):
+    """The simulated GelSight Mini (physics, optics, nuisances)."""
+
+
+class GelSightMiniConfig(_Section):
+    """A real GelSight Mini (device, mounting, calibration)."""
+
+
 class SensorConfig(_Section):
     """Tactile sensor: the simulated GelSight Mini (default) or a real one."""
 
@@ -50,6 +58,8 @@ class SensorConfig(_Section):
     width_px: int = Field(320, ge=16)
     height_px: int = Field(240, ge=16)
     mm_per_px: float = Field(0.0634, gt=0)
+    sim: SimSensorConfig = SimSensorConfig()
+    gelsight_mini: GelSightMiniConfig = GelSightMiniConfig()
 
 
 class PerceptionConfig(_Section):

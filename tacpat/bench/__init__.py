@@ -1,0 +1,7 @@
+"""`make bench`: figures measured on this machine, as ratios against baselines run in the same command.
+
+Each area has a module here with ``run(out_dir: Path) -> dict`` that prints its table and returns
+its figures; :mod:`tacpat.bench.__main__` runs them all and writes ``out/bench/<area>.json``.
+"""
+
+AREAS = []  # module names under tacpat.bench, in run order, e.g. "library"
