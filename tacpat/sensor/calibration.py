@@ -1,0 +1,488 @@
+"""Colour -> surface-gradient calibration of a GelSight sensor from ball presses (the standard one).
+
+Method (Johnson & Adelson 2009; Yuan et al. 2017; the calibration Taxim and gsrobotics use):
+
+1. Press a ball of known radius ``R`` into the gel a number of times, and take one no-contact
+   background frame.
+2. For each press, find the contact circle (centre ``c``, radius ``a`` in px): from labels when the
+   data has them, else :func:`locate_ball_contact` finds it from the colour change.
+3. Inside the contact the gel takes the ball's shape, so its gradient is known: at a pixel ``p``
+   at distance ``d = |p - c|`` (px), with ``R_px = R / mm_per_px``,
+   ``grad(depth) = -(p - c) / sqrt(R_px^2 - d^2)`` (depth is largest at the centre). Far outside
+   the contact the gel is flat: gradient 0.
+4. Each such pixel's colour *difference* to the background (RGB, signed) is binned in a 3-D lookup
+   table; each cell stores the mean gradient of the pixels that fell in it. Cells no press
+   reached take the value of the nearest reached cell (colour-space nearest neighbour).
+
+At run time each pixel's colour difference is looked up to get its gradient, and
+:mod:`tacpat.sensor.reconstruct` integrates the gradients to depth.
+
+Assumptions (stated, not hidden): the colour change depends on the surface gradient only, not on
+the position in the image (true to first order near the centre of the gel, where presses and
+parts are); the ball is rigid and the gel conforms to it exactly inside the contact; the
+background frame was taken under the same lighting as the presses.
+
+Calibration file (``.npz``, written atomically by :func:`save_calibration`): ``table_gxy``
+(Nr, Ng, Nb, 2) float32 gradients, ``diff_lo`` (3,) float32 colour difference of cell 0,
+``bin_size`` float, ``mm_per_px`` float, ``shape_hw`` (2,) int, ``ball_radius_mm`` float,
+``n_presses`` int, ``blur_sigma_px`` float, ``noise_diff`` float, ``format`` = "tacpat.colour_lut.v1".
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from tacpat.errors import TacpatError
+from tacpat.sensor.reconstruct import depth_mm_from_gradients
+
+CALIBRATION_FORMAT = "tacpat.colour_lut.v1"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+BACKGROUND_STEMS = ("background", "bg", "f0")
+
+
+# --------------------------------------------------------------------------------------------
+# Ball-press data
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class BallPresses:
+    """Images of a ball pressed into the gel, the no-contact background, optional contact labels.
+
+    ``rgb`` (N, H, W, 3) uint8 RGB; ``background_rgb`` (H, W, 3) uint8; ``centre_px`` (N, 2)
+    float (u, v) and ``radius_px`` (N,) float, the labelled contact circles, or None; ``names``
+    one name per press (file name or index) for messages.
+    """
+
+    rgb: np.ndarray
+    background_rgb: np.ndarray
+    centre_px: np.ndarray | None = None
+    radius_px: np.ndarray | None = None
+    names: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        n = len(self.rgb)
+        if self.rgb.ndim != 4 or self.rgb.shape[3] != 3 or self.rgb.dtype != np.uint8:
+            raise TacpatError(f"ball presses must be (N, H, W, 3) uint8 RGB, got "
+                              f"{self.rgb.dtype} {self.rgb.shape}")
+        if self.background_rgb.shape != self.rgb.shape[1:] or self.background_rgb.dtype != np.uint8:
+            raise TacpatError(f"background must be uint8 {self.rgb.shape[1:]}, got "
+                              f"{self.background_rgb.dtype} {self.background_rgb.shape}")
+        if (self.centre_px is None) != (self.radius_px is None):
+            raise TacpatError("contact labels need both centres and radii, or neither")
+        if self.centre_px is not None and (self.centre_px.shape != (n, 2)
+                                           or self.radius_px.shape != (n,)):
+            raise TacpatError(f"contact labels must be centres (N, 2) and radii (N,) for N={n} "
+                              f"presses, got {self.centre_px.shape} and {self.radius_px.shape}")
+        if not self.names:
+            object.__setattr__(self, "names", tuple(f"press {i}" for i in range(n)))
+
+    def __len__(self) -> int:
+        return len(self.rgb)
+
+    @property
+    def shape_hw(self) -> tuple[int, int]:
+        return (int(self.rgb.shape[1]), int(self.rgb.shape[2]))
+
+    def subset(self, indices) -> "BallPresses":
+        """The presses at ``indices`` (same background)."""
+        idx = np.asarray(indices, dtype=int)
+        return replace(self, rgb=self.rgb[idx],
+                       centre_px=None if self.centre_px is None else self.centre_px[idx],
+                       radius_px=None if self.radius_px is None else self.radius_px[idx],
+                       names=tuple(self.names[i] for i in idx))
+
+
+def load_ball_presses(path: str | Path, background: str | Path | None = None) -> BallPresses:
+    """Read ball presses from a folder of images or an ``.npz``.
+
+    Folder: every image file (png/jpg/bmp/tif) is one press, in name order, except the background,
+    which is ``background`` (or the file named background.*, bg.* or f0.* in the folder).
+    Unreadable images are refused with their name.
+
+    ``.npz``: either tacpat's layout, ``rgb`` (N, H, W, 3) uint8 RGB and ``background_rgb``
+    (H, W, 3), optional ``centre_px`` (N, 2) (u, v) and ``radius_px`` (N,); or Taxim's
+    ``dataPack.npz`` layout, ``imgs`` and ``f0`` in OpenCV's BGR order with labels
+    ``touch_center`` (N, 2) (u, v) and ``touch_radius`` (N,).
+    """
+    path = Path(path)
+    if path.is_dir():
+        return _load_press_folder(path, background)
+    if not path.is_file():
+        raise TacpatError(f"{path}: no such folder or .npz of ball presses")
+    try:
+        npz = np.load(path, allow_pickle=False)
+    except Exception as exc:
+        raise TacpatError(f"{path}: not a readable .npz of ball presses ({exc})") from exc
+    with npz:
+        keys = set(npz.files)
+        if {"imgs", "f0"} <= keys:  # Taxim dataPack, written with OpenCV: BGR
+            rgb = npz["imgs"][..., ::-1]
+            bg = npz["f0"][..., ::-1]
+            centre = npz["touch_center"].astype(float) if "touch_center" in keys else None
+            radius = npz["touch_radius"].astype(float) if "touch_radius" in keys else None
+        elif {"rgb", "background_rgb"} <= keys:
+            rgb, bg = npz["rgb"], npz["background_rgb"]
+            centre = npz["centre_px"].astype(float) if "centre_px" in keys else None
+            radius = npz["radius_px"].astype(float) if "radius_px" in keys else None
+        else:
+            raise TacpatError(f"{path}: expected keys rgb + background_rgb (tacpat) or imgs + f0 "
+                              f"(Taxim dataPack), found {sorted(keys)}")
+    if rgb.ndim == 3:  # a single press
+        rgb = rgb[None]
+    return BallPresses(np.ascontiguousarray(rgb), np.ascontiguousarray(bg), centre, radius,
+                       names=tuple(f"{path.name}[{i}]" for i in range(len(rgb))))
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise TacpatError(f"{path}: not a readable image; remove it or replace it")
+    return bgr[..., ::-1]
+
+
+def _load_press_folder(folder: Path, background: str | Path | None) -> BallPresses:
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if background is None:
+        bg_files = [p for p in files if p.stem.lower() in BACKGROUND_STEMS]
+        if not bg_files:
+            raise TacpatError(f"{folder}: no background image; name the no-contact frame "
+                              f"background.png (or pass --background FILE)")
+        bg_path = bg_files[0]
+    else:
+        bg_path = Path(background)
+    press_files = [p for p in files if p.resolve() != bg_path.resolve()
+                   and p.stem.lower() not in BACKGROUND_STEMS]
+    if not press_files:
+        raise TacpatError(f"{folder}: no ball-press images found ({', '.join(IMAGE_SUFFIXES)})")
+    bg = _read_rgb(bg_path)
+    imgs = []
+    for p in press_files:
+        img = _read_rgb(p)
+        if img.shape != bg.shape:
+            raise TacpatError(f"{p}: image is {img.shape[1]}x{img.shape[0]} but the background "
+                              f"{bg_path.name} is {bg.shape[1]}x{bg.shape[0]}; all images must "
+                              f"come from the same sensor setting")
+        imgs.append(img)
+    return BallPresses(np.stack(imgs), np.ascontiguousarray(bg),
+                       names=tuple(p.name for p in press_files))
+
+
+# --------------------------------------------------------------------------------------------
+# Contact from colour
+# --------------------------------------------------------------------------------------------
+
+def colour_difference(rgb: np.ndarray, background_rgb: np.ndarray,
+                      blur_sigma_px: float = 1.0) -> np.ndarray:
+    """Signed colour change (H, W, 3) float32 of a frame against its background, lightly blurred.
+
+    The blur (Gaussian, ``blur_sigma_px``) removes pixel noise before the lookup; it is small
+    against any contact feature.
+    """
+    if rgb.shape != background_rgb.shape or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise TacpatError(f"frame {rgb.shape} and background {background_rgb.shape} must both be "
+                          f"(H, W, 3) of the same size")
+    diff = rgb.astype(np.float32) - background_rgb.astype(np.float32)
+    if blur_sigma_px > 0:
+        diff = cv2.GaussianBlur(diff, (0, 0), blur_sigma_px)
+    return diff
+
+
+def noise_level(diff: np.ndarray) -> float:
+    """Robust per-pixel noise of a colour difference (median absolute deviation, all channels)."""
+    mag = np.linalg.norm(diff, axis=2)
+    return float(np.median(mag) * 1.4826 + 1e-6)
+
+
+def locate_ball_contact(rgb: np.ndarray, background_rgb: np.ndarray,
+                        min_radius_px: float = 3.0) -> tuple[np.ndarray, float]:
+    """Contact circle of a ball press from the colour change alone: ((u, v) px, radius px).
+
+    The region that changed colour clearly (more than 35 % of the strongest change and well above
+    the noise) is taken; its largest connected part is the contact, summarised by its centroid and
+    the radius of the circle of equal area. Raises TacpatError when nothing touches.
+    """
+    diff = colour_difference(rgb, background_rgb, blur_sigma_px=2.0)
+    mag = np.linalg.norm(diff, axis=2)
+    noise = noise_level(diff)
+    peak = float(np.percentile(mag, 99.95))
+    if peak < 8.0 * noise or peak < 10.0:
+        raise TacpatError(f"no contact found: the strongest colour change ({peak:.1f}) is at the "
+                          f"noise level ({noise:.1f}); press the ball into the gel")
+    mask = mag > max(0.35 * peak, 6.0 * noise)
+    labels, n = ndimage.label(mask)
+    sizes = ndimage.sum(mask, labels, index=np.arange(1, n + 1))
+    region = labels == (1 + int(np.argmax(sizes)))
+    radius = float(np.sqrt(region.sum() / np.pi))
+    if radius < min_radius_px:
+        raise TacpatError(f"no contact found: the changed region is only {radius:.1f} px across")
+    v, u = np.nonzero(region)
+    return np.array([u.mean(), v.mean()]), radius
+
+
+# --------------------------------------------------------------------------------------------
+# The lookup table
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ColourCalibration:
+    """Colour difference -> surface gradient lookup table (see the module docstring)."""
+
+    table_gxy: np.ndarray
+    diff_lo: np.ndarray
+    bin_size: float
+    mm_per_px: float
+    shape_hw: tuple[int, int]
+    ball_radius_mm: float
+    n_presses: int
+    blur_sigma_px: float = 1.0
+    noise_diff: float = 0.0
+
+    def gradients(self, rgb: np.ndarray, background_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-pixel gradient (gx, gy) of the indentation depth, dimensionless, from colour."""
+        self._check_shape(rgb.shape[:2])
+        diff = colour_difference(rgb, background_rgb, self.blur_sigma_px)
+        n_bins = np.array(self.table_gxy.shape[:3])
+        idx = np.floor((diff - self.diff_lo) / self.bin_size).astype(np.int64)
+        idx = np.clip(idx, 0, n_bins - 1)
+        g = self.table_gxy[idx[..., 0], idx[..., 1], idx[..., 2]]
+        # Pixels whose colour did not change beyond the noise are flat gel: no gradient, so that
+        # noise and slow lighting drift do not integrate into phantom depth.
+        still = np.linalg.norm(diff, axis=2) < 3.0 * self.noise_diff
+        g[still] = 0.0
+        return g[..., 0], g[..., 1]
+
+    def depth_mm(self, rgb: np.ndarray, background_rgb: np.ndarray) -> np.ndarray:
+        """Indentation depth (H, W) float32 mm from a frame and its background."""
+        gx, gy = self.gradients(rgb, background_rgb)
+        return depth_mm_from_gradients(gx, gy, self.mm_per_px)
+
+    def _check_shape(self, shape_hw) -> None:
+        if tuple(shape_hw) != tuple(self.shape_hw):
+            raise TacpatError(f"frame is {shape_hw[1]}x{shape_hw[0]} px but the calibration was "
+                              f"made at {self.shape_hw[1]}x{self.shape_hw[0]}; calibrate at the "
+                              f"sensor's configured resolution")
+
+
+def ball_gradients(shape_hw: tuple[int, int], centre_px, contact_radius_px: float,
+                   ball_radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gradient (gx, gy) of the depth of a ball press inside its contact, and the contact mask."""
+    if contact_radius_px >= ball_radius_px:
+        raise TacpatError(f"contact radius {contact_radius_px:.1f} px is not smaller than the ball "
+                          f"radius {ball_radius_px:.1f} px; check --ball-radius-mm and --mm-per-px")
+    h, w = shape_hw
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    du, dv = u - centre_px[0], v - centre_px[1]
+    d2 = du ** 2 + dv ** 2
+    inside = d2 < contact_radius_px ** 2
+    root = np.sqrt(np.clip(ball_radius_px ** 2 - d2, 1e-9, None))
+    gx = np.where(inside, -du / root, 0.0)
+    gy = np.where(inside, -dv / root, 0.0)
+    return gx, gy, inside
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    """What :func:`calibrate` used and skipped."""
+
+    calibration: ColourCalibration
+    used: tuple[str, ...]
+    skipped: tuple[tuple[str, str], ...]  # (press name, reason)
+    n_samples: int
+    n_cells_filled: int
+
+
+def calibrate(presses: BallPresses, ball_radius_mm: float, mm_per_px: float,
+              bin_size: float = 4.0, blur_sigma_px: float = 1.0,
+              flat_ring_factor: float = 2.0, flat_stride_px: int = 4) -> CalibrationReport:
+    """Build the colour -> gradient lookup table from ball presses of a known radius.
+
+    Parameters
+    ----------
+    presses : the ball presses and background; labelled contact circles are used when present,
+        otherwise each contact is located from the colour change.
+    ball_radius_mm : radius of the pressed ball (mm), e.g. 2.0 for a 4 mm ball.
+    mm_per_px : pixel pitch on the gel (mm/px) at the images' resolution.
+    bin_size : width of a lookup-table cell in colour-difference units (0..255 scale).
+    blur_sigma_px : Gaussian blur of the colour difference before binning (and at lookup).
+    flat_ring_factor : pixels farther than this many contact radii from the centre are taken as
+        flat gel (gradient 0); the ring between the contact and this distance, where the gel bends
+        outside the contact in an unknown way, is not used.
+    flat_stride_px : take every n-th flat pixel in u and v, so that flat gel does not dominate.
+
+    A press whose contact cannot be found or is implausible is skipped (and reported), the
+    others go on; at least one usable press is needed.
+    """
+    if not (ball_radius_mm > 0 and mm_per_px > 0 and bin_size > 0):
+        raise TacpatError(f"ball radius ({ball_radius_mm} mm), mm per px ({mm_per_px}) and bin "
+                          f"size ({bin_size}) must be positive")
+    ball_radius_px = ball_radius_mm / mm_per_px
+    h, w = presses.shape_hw
+    vv, uu = np.mgrid[0:h, 0:w]
+    stride = (uu % flat_stride_px == 0) & (vv % flat_stride_px == 0)
+    diffs, grads, used, skipped = [], [], [], []
+    noises = []
+    for i, name in enumerate(presses.names):
+        rgb = presses.rgb[i]
+        try:
+            if presses.centre_px is not None:
+                centre, radius = presses.centre_px[i], float(presses.radius_px[i])
+            else:
+                centre, radius = locate_ball_contact(rgb, presses.background_rgb)
+            gx, gy, inside = ball_gradients((h, w), centre, radius, ball_radius_px)
+        except TacpatError as exc:
+            skipped.append((name, str(exc)))
+            continue
+        diff = colour_difference(rgb, presses.background_rgb, blur_sigma_px)
+        d2 = (uu - centre[0]) ** 2 + (vv - centre[1]) ** 2
+        flat = (d2 > (flat_ring_factor * radius) ** 2) & stride
+        noises.append(noise_level(diff[d2 > (flat_ring_factor * radius) ** 2][:, None, :]))
+        take = inside | flat
+        diffs.append(diff[take])
+        grads.append(np.column_stack([gx[take], gy[take]]))
+        used.append(name)
+    if not used:
+        raise TacpatError("no usable ball press: " + "; ".join(f"{n}: {r}" for n, r in skipped))
+    diff_all = np.concatenate(diffs)
+    grad_all = np.concatenate(grads)
+    diff_lo = np.floor(diff_all.min(axis=0) / bin_size) * bin_size - bin_size
+    n_bins = (np.ceil((diff_all.max(axis=0) - diff_lo) / bin_size).astype(int) + 2)
+    idx = np.clip(np.floor((diff_all - diff_lo) / bin_size).astype(int), 0, n_bins - 1)
+    flat_idx = np.ravel_multi_index(idx.T, n_bins)
+    n_cells = int(np.prod(n_bins))
+    count = np.bincount(flat_idx, minlength=n_cells)
+    table = np.zeros((n_cells, 2))
+    for k in range(2):
+        table[:, k] = np.bincount(flat_idx, weights=grad_all[:, k], minlength=n_cells)
+    filled = count > 0
+    table[filled] /= count[filled, None]
+    table = table.reshape(*n_bins, 2)
+    # Unreached cells take the nearest reached cell's gradient (nearest in colour space).
+    _, nearest = ndimage.distance_transform_edt(~filled.reshape(n_bins), return_indices=True)
+    table = table[nearest[0], nearest[1], nearest[2]]
+    cal = ColourCalibration(table_gxy=table.astype(np.float32), diff_lo=diff_lo.astype(np.float32),
+                            bin_size=float(bin_size), mm_per_px=float(mm_per_px),
+                            shape_hw=(h, w), ball_radius_mm=float(ball_radius_mm),
+                            n_presses=len(used), blur_sigma_px=float(blur_sigma_px),
+                            noise_diff=float(np.median(noises)))
+    return CalibrationReport(cal, tuple(used), tuple(skipped), int(len(diff_all)), int(filled.sum()))
+
+
+# --------------------------------------------------------------------------------------------
+# File
+# --------------------------------------------------------------------------------------------
+
+def save_calibration(cal: ColourCalibration, path: str | Path) -> Path:
+    """Write a calibration ``.npz`` atomically (temp file in the same folder, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = dict(format=np.str_(CALIBRATION_FORMAT), table_gxy=cal.table_gxy, diff_lo=cal.diff_lo,
+                bin_size=np.float64(cal.bin_size), mm_per_px=np.float64(cal.mm_per_px),
+                shape_hw=np.asarray(cal.shape_hw, dtype=np.int64),
+                ball_radius_mm=np.float64(cal.ball_radius_mm), n_presses=np.int64(cal.n_presses),
+                blur_sigma_px=np.float64(cal.blur_sigma_px), noise_diff=np.float64(cal.noise_diff))
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez_compressed(fh, **data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_calibration(path: str | Path) -> ColourCalibration:
+    """Read a calibration written by :func:`save_calibration`; anything else is refused."""
+    path = Path(path)
+    if not path.is_file():
+        raise TacpatError(f"{path}: no such calibration file; make one with "
+                          f"`tacpat sensor calibrate PRESSES --ball-radius-mm R --out {path.name}`")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            d = {k: npz[k] for k in npz.files}
+    except Exception as exc:
+        raise TacpatError(f"{path}: not a readable calibration .npz ({exc})") from exc
+    if d.get("format", np.str_("")).item() != CALIBRATION_FORMAT:
+        raise TacpatError(f"{path}: not a tacpat colour calibration (format "
+                          f"{CALIBRATION_FORMAT!r} expected); recreate it with `tacpat sensor "
+                          f"calibrate`")
+    table = d["table_gxy"]
+    if table.ndim != 4 or table.shape[3] != 2 or not np.isfinite(table).all():
+        raise TacpatError(f"{path}: 'table_gxy' must be a finite (Nr, Ng, Nb, 2) array, got "
+                          f"{table.shape}")
+    return ColourCalibration(table_gxy=table.astype(np.float32),
+                             diff_lo=d["diff_lo"].astype(np.float32),
+                             bin_size=float(d["bin_size"]), mm_per_px=float(d["mm_per_px"]),
+                             shape_hw=tuple(int(x) for x in d["shape_hw"]),
+                             ball_radius_mm=float(d["ball_radius_mm"]),
+                             n_presses=int(d["n_presses"]), blur_sigma_px=float(d["blur_sigma_px"]),
+                             noise_diff=float(d["noise_diff"]))
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluation against labelled presses
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PressResult:
+    """One labelled ball press reconstructed with a calibration and measured."""
+
+    name: str
+    label_centre_px: np.ndarray
+    label_radius_px: float
+    centre_px: np.ndarray
+    contact_radius_px: float
+    sphere_radius_mm: float
+    max_depth_mm: float
+
+    @property
+    def centre_error_px(self) -> float:
+        return float(np.hypot(*(self.centre_px - self.label_centre_px)))
+
+    @property
+    def radius_error_px(self) -> float:
+        """Measured minus labelled contact radius (signed)."""
+        return float(self.contact_radius_px - self.label_radius_px)
+
+
+def evaluate_on_presses(cal: ColourCalibration, presses: BallPresses) -> list[PressResult]:
+    """Reconstruct each labelled press's depth from colour alone and measure the ball on it.
+
+    The labels are used only for comparison: centre and contact radius come from the depth map
+    (:func:`tacpat.sensor.reconstruct.measure_ball_press`).
+    """
+    from tacpat.sensor.reconstruct import measure_ball_press
+
+    if presses.centre_px is None:
+        raise TacpatError("evaluation needs presses labelled with contact centre and radius")
+    results = []
+    for i, name in enumerate(presses.names):
+        depth = cal.depth_mm(presses.rgb[i], presses.background_rgb)
+        fit = measure_ball_press(depth, cal.mm_per_px)
+        results.append(PressResult(name, presses.centre_px[i].astype(float),
+                                   float(presses.radius_px[i]), fit.centre_px,
+                                   fit.contact_radius_px, fit.sphere_radius_mm, fit.max_depth_mm))
+    return results
+
+
+def summarise(results: list[PressResult], ball_radius_mm: float) -> dict:
+    """Mean/median/max of the errors of :func:`evaluate_on_presses` (px, mm)."""
+    ce = np.array([r.centre_error_px for r in results])
+    re = np.array([r.radius_error_px for r in results])
+    rs = np.array([r.sphere_radius_mm for r in results])
+    return dict(n=len(results),
+                centre_error_px_mean=round(float(ce.mean()), 2),
+                centre_error_px_median=round(float(np.median(ce)), 2),
+                centre_error_px_max=round(float(ce.max()), 2),
+                radius_error_px_mean=round(float(re.mean()), 2),
+                radius_error_px_mean_abs=round(float(np.abs(re).mean()), 2),
+                sphere_radius_mm_mean=round(float(rs.mean()), 3),
+                sphere_radius_mm_std=round(float(rs.std()), 3),
+                sphere_radius_error_mm_mean_abs=round(float(np.abs(rs - ball_radius_mm).mean()), 3))
