@@ -18,6 +18,17 @@ sensor:
   width_px: 320
   height_px: 240
   mm_per_px: 0.0634
+  gelsight_mini:              # the real sensor (backend: gelsight_mini); docs/sensor_real.md
+    device_name: GelSight Mini  # matched in /sys/class/video4linux/*/name
+    device_path: null           # or a fixed /dev/v4l/by-id/... path
+    crop_fraction: 0.142857     # 1/7 border cut from each side, as gsrobotics does, then resize
+    flip_horizontal: false      # mounting correction so frames obey tacpat/frames.py
+    flip_vertical: false
+    rotation_deg: 0             # 0 | 90 | 180 | 270, clockwise, applied after the flips
+    background_frames: 10       # averaged at start, nothing touching the gel
+    warmup_frames: 5
+    max_read_retries: 5
+    calibration: null           # .npz from `tacpat sensor calibrate` at width_px x height_px
 
 perception:
   segmenter: classical        # classical | fastsam (needs local weights)

@@ -48,7 +48,18 @@ class SimSensorConfig(_Section):
 
 
 class GelSightMiniConfig(_Section):
-    """A real GelSight Mini (device, mounting, calibration)."""
+    """A real GelSight Mini (device, mounting, calibration); see docs/sensor_real.md."""
+
+    device_name: str = "GelSight Mini"          # matched in /sys/class/video4linux/*/name
+    device_path: str | None = None              # e.g. /dev/v4l/by-id/usb-...-video-index0
+    crop_fraction: float = Field(1 / 7, ge=0, lt=0.5)  # border cut from each side before resize
+    flip_horizontal: bool = False               # mounting: mirror image columns
+    flip_vertical: bool = False                 # mounting: mirror image rows
+    rotation_deg: Literal[0, 90, 180, 270] = 0  # mounting: rotate clockwise, after the flips
+    background_frames: int = Field(10, ge=1)    # frames averaged at start for the background
+    warmup_frames: int = Field(5, ge=0)         # frames dropped first (auto exposure settles)
+    max_read_retries: int = Field(5, ge=0)      # failed reads in a row before giving up
+    calibration: Path | None = None             # colour->gradient .npz (tacpat sensor calibrate)
 
 
 class SensorConfig(_Section):
