@@ -18,6 +18,14 @@ sensor:
   width_px: 320
   height_px: 240
   mm_per_px: 0.0634
+  sim:                        # simulated GelSight Mini, docs/sensor_sim.md
+    press_depth_mm: 0.5       # indentation of the deepest point of the part
+    noise_std_rgb: null       # null: measured on taxim's real frames; or [r, g, b] in 0..255
+    lighting_drift: 0.0       # LED brightness change since the background frame (0.05 = +5 %)
+    marker_pitch_mm: 0.0      # 0: no marker dots (standard Mini gel)
+    marker_radius_mm: 0.2
+    supersample: 4            # sub-pixels per axis when rasterising the part surface
+    lookup_reference: flat    # flat | taxim (see docs)
   gelsight_mini:              # the real sensor (backend: gelsight_mini); docs/sensor_real.md
     device_name: GelSight Mini  # matched in /sys/class/video4linux/*/name
     device_path: null           # or a fixed /dev/v4l/by-id/... path

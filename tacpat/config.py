@@ -44,7 +44,15 @@ class LibraryConfig(_Section):
 
 
 class SimSensorConfig(_Section):
-    """The simulated GelSight Mini (physics, optics, nuisances)."""
+    """The simulated GelSight Mini (physics, optics, nuisances); see docs/sensor_sim.md."""
+
+    press_depth_mm: float = Field(0.5, ge=0, le=3.0)
+    noise_std_rgb: list[float] | None = Field(None, min_length=3, max_length=3)  # None: measured
+    lighting_drift: float = Field(0.0, gt=-1)
+    marker_pitch_mm: float = Field(0.0, ge=0)     # 0: no markers (standard Mini gel)
+    marker_radius_mm: float = Field(0.2, gt=0)
+    supersample: int = Field(4, ge=1, le=8)
+    lookup_reference: Literal["flat", "taxim"] = "flat"
 
 
 class GelSightMiniConfig(_Section):

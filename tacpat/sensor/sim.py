@@ -1,0 +1,593 @@
+"""The simulated GelSight Mini: the default tactile sensor of the line.
+
+A frame is rendered in three steps, following Taxim (Si & Yuan 2022, "Taxim: an example-based
+simulation model for GelSight tactile sensors") with the real GelSight Mini calibration of the
+``taxim`` package (:mod:`tacpat.sensor.taxim_data`). Every assumption is listed in
+``docs/sensor_sim.md``.
+
+1. Part surface under the gel, as a map ``surface_z_mm`` of the part's z in the sensor frame
+   (:mod:`tacpat.frames`: z from the camera towards the part, gel surface at rest at z = 0, so the
+   part intrudes into the gel where z < 0). It comes either from the pattern geometry (a planar face
+   larger than the sensor with the pattern engraved ``pattern.depth_mm`` deep, optionally tilted) or
+   from a part mesh by ray casting (:func:`surface_z_from_mesh`).
+2. Gel deformation (Taxim): the gel takes the part's shape where the part presses deeper than
+   ``contact_scale`` x the press depth (the contact is *held*); everywhere else the elastic spread of
+   the gel is a pyramid of Gaussian blurs (sigmas from Taxim's GelSight Mini ``params.json``, in mm),
+   the held contact re-imposed after each blur, then a final small blur. The gel cannot pass
+   through the part. The engraved recess is not filled: over it the gel is free and only bulges in
+   partially, so the pattern shows as low indentation inside the contact, with rounded corners.
+3. Optics (Taxim): the slope of the gel surface gives a normal (tilt, direction), binned to the
+   125 x 125 lookup table whose per-pixel quadratic gives the colour change, added to the real
+   background frame; then lighting drift, optional marker dots and sensor noise. The real images
+   are at 640 x 480 and 0.0295 mm/px; other resolutions are rendered directly on their own pixel
+   grid by mapping each pixel's millimetre position onto the calibration (equivalent to rendering
+   at the calibration's pitch and resampling, but cheaper).
+
+Public API (others code against it)::
+
+    params = SimParams.from_config(load_line_config().sensor)
+    frame = render_pattern_press(pattern, x_mm, y_mm, theta_deg, params=params, seed=0)
+    sensor = SimulatedGelSight(params, seed=0); sensor.set_contact(Contact(pattern, ...))
+    frame = sensor.capture()
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from functools import lru_cache
+from typing import TYPE_CHECKING, Literal
+
+import cv2
+import numpy as np
+
+from tacpat.errors import TacpatError
+from tacpat.frame import GroundTruth, TactileFrame
+from tacpat.frames import pose_points_mm, px_from_mm
+from tacpat.sensor.taxim_data import (
+    GelSightMiniCalibration,
+    load_gelsight_mini_calibration,
+    measure_noise_std_rgb,
+)
+
+if TYPE_CHECKING:
+    from tacpat.config import SensorConfig
+    from tacpat.pattern import Pattern
+
+# cv2.fillPoly takes fixed-point vertices: 8 fractional bits give 1/256 px vertex precision.
+_FILL_SHIFT_BITS = 8
+# Surface farther than this behind the gel's rest surface cannot touch it; clipping keeps the
+# supersampling average finite where rays miss the part.
+_FAR_Z_MM = 5.0
+# Marker dots on a GelSight gel are printed dark; they keep this share of the light at their centre.
+_MARKER_TRANSMISSION = 0.35
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Everything the simulator needs (see ``docs/sensor_sim.md`` for each assumption).
+
+    Attributes
+    ----------
+    width_px, height_px : int
+        Output image size.
+    mm_per_px : float
+        Output pixel pitch on the gel.
+    press_depth_mm : float
+        Default indentation of the deepest point of the part into the gel.
+    noise_std_rgb : (3,) tuple of float
+        Per-pixel Gaussian sensor noise, 0..255 units, per channel (R, G, B). Default: measured on
+        the real frames of taxim's dataPack (:func:`tacpat.sensor.taxim_data.measure_noise_std_rgb`).
+    lighting_drift : float
+        Relative brightness change of the LEDs since the background frame was taken (0.05 = 5 %
+        brighter). Applied to the frame, not to its ``background_rgb``.
+    marker_pitch_mm : float
+        Pitch of a square grid of marker dots on the gel; 0 = no markers (the standard Mini gel).
+    marker_radius_mm : float
+        Radius of a marker dot.
+    supersample : int
+        Sub-pixels per pixel and axis when rasterising the part surface (anti-aliasing).
+    lookup_reference : "flat" or "taxim"
+        "flat": colour change relative to the lookup at zero slope, so an untouched or evenly
+        pressed flat gel shows the background exactly (measured closer to the real presses);
+        "taxim": the table as Taxim applies it (its zero-slope bin adds a colour everywhere).
+    sensor_id : str
+        Written into each frame.
+    """
+
+    width_px: int = 320
+    height_px: int = 240
+    mm_per_px: float = 0.0634
+    press_depth_mm: float = 0.5
+    noise_std_rgb: tuple[float, float, float] = field(default_factory=lambda: measure_noise_std_rgb())
+    lighting_drift: float = 0.0
+    marker_pitch_mm: float = 0.0
+    marker_radius_mm: float = 0.2
+    supersample: int = 4
+    lookup_reference: Literal["flat", "taxim"] = "flat"
+    sensor_id: str = "sim:gelsight_mini"
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.width_px >= 16 and self.height_px >= 16, "width_px and height_px must be >= 16"),
+            (self.mm_per_px > 0, "mm_per_px must be > 0"),
+            (self.press_depth_mm >= 0, "press_depth_mm must be >= 0"),
+            (len(self.noise_std_rgb) == 3 and min(self.noise_std_rgb) >= 0,
+             "noise_std_rgb must be three values >= 0"),
+            (self.lighting_drift > -1, "lighting_drift must be > -1"),
+            (self.marker_pitch_mm >= 0 and self.marker_radius_mm > 0,
+             "marker_pitch_mm must be >= 0 and marker_radius_mm > 0"),
+            (self.marker_pitch_mm == 0 or self.marker_pitch_mm > 2 * self.marker_radius_mm,
+             "marker_pitch_mm must exceed the marker diameter"),
+            (1 <= self.supersample <= 8, "supersample must be 1..8"),
+            (self.lookup_reference in ("flat", "taxim"), "lookup_reference must be 'flat' or 'taxim'"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise TacpatError(f"simulator parameters: {msg} (sensor.sim in line_config.yaml)")
+        object.__setattr__(self, "noise_std_rgb", tuple(float(s) for s in self.noise_std_rgb))
+
+    @property
+    def shape_hw(self) -> tuple[int, int]:
+        return (self.height_px, self.width_px)
+
+    @classmethod
+    def from_config(cls, sensor: SensorConfig) -> SimParams:
+        """Parameters from the ``sensor:`` section of ``line_config.yaml`` (its ``sim:`` sub-section)."""
+        sim = sensor.sim
+        kwargs = {"width_px": sensor.width_px, "height_px": sensor.height_px, "mm_per_px": sensor.mm_per_px,
+                  "press_depth_mm": sim.press_depth_mm, "lighting_drift": sim.lighting_drift,
+                  "marker_pitch_mm": sim.marker_pitch_mm, "marker_radius_mm": sim.marker_radius_mm,
+                  "supersample": sim.supersample, "lookup_reference": sim.lookup_reference}
+        if sim.noise_std_rgb is not None:
+            kwargs["noise_std_rgb"] = tuple(sim.noise_std_rgb)
+        return cls(**kwargs)
+
+    @classmethod
+    def calibration_grid(cls, **overrides) -> SimParams:
+        """The calibration's own grid: 640 x 480 at 0.0295 mm/px (what the real images use)."""
+        cal = load_gelsight_mini_calibration()
+        return cls(**{"width_px": cal.width_px, "height_px": cal.height_px,
+                      "mm_per_px": cal.mm_per_px, **overrides})
+
+
+@dataclass(frozen=True)
+class Contact:
+    """What touches the gel and how (the robot cell sets this; see :class:`SimulatedGelSight`).
+
+    Either a pattern engraved in a flat face (``pattern`` at pose ``x_mm, y_mm, theta_deg`` in the
+    sensor frame, the face tilted by ``tilt_x_deg`` about the sensor x axis and ``tilt_y_deg`` about
+    its y axis, through the pattern's centre) or a part mesh (``part_mesh``, a trimesh.Trimesh in mm,
+    placed by ``T_sensor_part``); with a mesh, ``pattern`` only names the ground truth.
+    ``press_depth_mm`` is the indentation of the deepest point (None: the parameters' default); for a
+    mesh with ``press_depth_mm=None`` the mesh's pose alone sets the indentation.
+    """
+
+    pattern: Pattern | None = None
+    x_mm: float = 0.0
+    y_mm: float = 0.0
+    theta_deg: float = 0.0
+    tilt_x_deg: float = 0.0
+    tilt_y_deg: float = 0.0
+    press_depth_mm: float | None = None
+    part_mesh: object | None = None
+    T_sensor_part: np.ndarray | None = None
+
+
+# ---------------------------------------------------------------------------------------------
+# Grids
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """The render grid: the output image plus a margin so the elastic spread sees beyond the view."""
+
+    shape_hw: tuple[int, int]     # output image
+    margin_px: int
+    mm_per_px: float
+
+    @property
+    def padded_hw(self) -> tuple[int, int]:
+        return (self.shape_hw[0] + 2 * self.margin_px, self.shape_hw[1] + 2 * self.margin_px)
+
+    def crop(self, a: np.ndarray) -> np.ndarray:
+        m = self.margin_px
+        return a[m:a.shape[0] - m, m:a.shape[1] - m]
+
+
+def _grid(params: SimParams) -> _Grid:
+    cal = load_gelsight_mini_calibration()
+    # Two of the largest elastic sigmas: the gel beyond the view still pulls on the view's edge.
+    margin_px = int(np.ceil(2.0 * max(cal.elastic_sigmas_mm) / params.mm_per_px))
+    return _Grid(params.shape_hw, margin_px, params.mm_per_px)
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. Part surface
+
+
+def _coverage(triangles_mm: np.ndarray, pose: tuple[float, float, float], shape_hw: tuple[int, int],
+              mm_per_px: float, supersample: int) -> np.ndarray:
+    """Share (0..1, float32) of each pixel covered by the triangles at a pose (sensor frame)."""
+    s = int(supersample)
+    fine_hw = (shape_hw[0] * s, shape_hw[1] * s)
+    pts_px = px_from_mm(pose_points_mm(np.asarray(triangles_mm, float), *pose), fine_hw, mm_per_px / s)
+    fixed = np.round(pts_px * (1 << _FILL_SHIFT_BITS)).astype(np.int32)
+    fine = np.zeros(fine_hw, np.uint8)
+    cv2.fillPoly(fine, list(fixed), 255, lineType=cv2.LINE_8, shift=_FILL_SHIFT_BITS)
+    if s > 1:  # block average: the sub-pixel block centred on each pixel (see tacpat.frames)
+        fine = cv2.resize(fine, (shape_hw[1], shape_hw[0]), interpolation=cv2.INTER_AREA)
+    return fine.astype(np.float32) * np.float32(1.0 / 255.0)
+
+
+@lru_cache(maxsize=8)
+def _xy_mm(padded_hw: tuple[int, int], mm_per_px: float) -> tuple[np.ndarray, np.ndarray]:
+    h, w = padded_hw
+    x = ((np.arange(w) - (w - 1) / 2.0) * mm_per_px).astype(np.float32)
+    y = ((np.arange(h) - (h - 1) / 2.0) * mm_per_px).astype(np.float32)
+    return x[None, :], y[:, None]
+
+
+def _face_z_mm(grid: _Grid, x0_mm: float, y0_mm: float, tilt_x_deg: float,
+               tilt_y_deg: float) -> np.ndarray:
+    """z of a planar face through (x0, y0, 0) tilted about the sensor x then y axes (padded grid)."""
+    x, y = _xy_mm(grid.padded_hw, grid.mm_per_px)
+    if tilt_x_deg == 0.0 and tilt_y_deg == 0.0:
+        return np.zeros(grid.padded_hw, np.float32)
+    ax, ay = np.deg2rad(tilt_x_deg), np.deg2rad(tilt_y_deg)
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    n = ry @ rx @ np.array([0.0, 0.0, 1.0])
+    if n[2] < 0.2:
+        raise TacpatError(f"tilt ({tilt_x_deg}, {tilt_y_deg}) deg is too steep for a face contact; "
+                          "use a tilt below ~78 deg")
+    # plane n . (p - p0) = 0  ->  z = -(n_x (x - x0) + n_y (y - y0)) / n_z
+    return (-(n[0] * (x - x0_mm) + n[1] * (y - y0_mm)) / n[2]).astype(np.float32)
+
+
+def surface_z_from_pattern(pattern: Pattern, x_mm: float, y_mm: float, theta_deg: float,
+                           grid: _Grid, supersample: int, tilt_x_deg: float = 0.0,
+                           tilt_y_deg: float = 0.0) -> np.ndarray:
+    """z (mm) of a flat part face with the pattern engraved, before pressing (face through z = 0).
+
+    The recess is ``pattern.depth_mm`` deep along z with vertical walls; pixels on its edge get the
+    covered share of the depth (anti-aliasing by ``supersample``). Tilt foreshortening of the
+    pattern outline (cos(tilt), < 1.5 % below 10 deg) is neglected.
+    """
+    face = _face_z_mm(grid, x_mm, y_mm, tilt_x_deg, tilt_y_deg)
+    cover = _coverage(pattern.triangles_mm, (x_mm, y_mm, theta_deg), grid.padded_hw, grid.mm_per_px,
+                      supersample)
+    return face + np.float32(pattern.depth_mm) * cover
+
+
+def surface_z_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[int, int],
+                        mm_per_px: float, supersample: int = 1) -> np.ndarray:
+    """z (mm, sensor frame) of the part surface seen from the camera, by ray casting the mesh.
+
+    One ray per (sub-)pixel along +z (from the camera towards the part) through open3d's
+    ``RaycastingScene``; where a ray misses the part, z is far (no contact).
+
+    Parameters
+    ----------
+    part_mesh : trimesh.Trimesh
+        The (carved) part, mm, part frame.
+    T_sensor_part : (4, 4) array
+        Pose of the part in the sensor frame, mm.
+    shape_hw : (int, int)
+        Grid size, pixels; centred on the sensor origin.
+    mm_per_px : float
+        Grid pitch.
+    """
+    import open3d as o3d  # heavy import, only needed for mesh contacts
+
+    T = np.asarray(T_sensor_part, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise TacpatError(f"T_sensor_part must be a finite 4x4 transform, got shape {T.shape}")
+    vertices = np.asarray(getattr(part_mesh, "vertices", None), dtype=float)
+    faces = np.asarray(getattr(part_mesh, "faces", None))
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or len(faces) == 0:
+        raise TacpatError("part_mesh must be a triangle mesh (trimesh.Trimesh) with faces")
+    v_sensor = vertices @ T[:3, :3].T + T[:3, 3]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v_sensor.astype(np.float32)),
+                        o3d.core.Tensor(faces.astype(np.uint32)))
+    s = int(supersample)
+    fine_hw = (shape_hw[0] * s, shape_hw[1] * s)
+    x, y = _xy_mm(fine_hw, mm_per_px / s)
+    z0 = float(v_sensor[:, 2].min()) - 1.0  # start every ray in front of the whole part
+    xx, yy = np.broadcast_arrays(x, y)
+    rays = np.zeros(fine_hw + (6,), np.float32)
+    rays[..., 0], rays[..., 1], rays[..., 2], rays[..., 5] = xx, yy, z0, 1.0
+    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    z = np.minimum(z0 + t_hit, _FAR_Z_MM).astype(np.float32)  # misses (inf) -> far
+    if s > 1:
+        z = cv2.resize(z, (shape_hw[1], shape_hw[0]), interpolation=cv2.INTER_AREA)
+    return z
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. Gel deformation
+
+
+def _blur(a: np.ndarray, sigma_px: float) -> np.ndarray:
+    if sigma_px < 0.3:  # below a third of a pixel a Gaussian does nothing measurable
+        return a
+    return cv2.GaussianBlur(a, (0, 0), sigmaX=sigma_px, sigmaY=sigma_px, borderType=cv2.BORDER_REFLECT)
+
+
+def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
+                       calibration: GelSightMiniCalibration | None = None) -> np.ndarray:
+    """Indentation of the gel (mm, >= 0) under a part surface, Taxim's elastic model.
+
+    Parameters
+    ----------
+    surface_z_mm : (H, W) float32
+        z of the part surface in the sensor frame (< 0 where it intrudes into the gel).
+    mm_per_px : float
+        Grid pitch; Taxim's sigmas are converted from the calibration's pixels to mm to this grid.
+    """
+    cal = calibration or load_gelsight_mini_calibration()
+    intrusion = -np.asarray(surface_z_mm, np.float32)        # > 0 where the part is in the gel
+    gel = np.maximum(intrusion, np.float32(0.0))             # the gel conforms to the part ...
+    press_mm = float(gel.max())
+    if press_mm <= 0.0:
+        return np.zeros_like(gel)
+    hold = intrusion > cal.contact_scale * press_mm           # ... and is held where pressed firmly
+    held = gel[hold]
+    out = gel
+    for sigma_mm in cal.elastic_sigmas_mm:                    # elastic spread, contact held
+        out = _blur(out, sigma_mm / mm_per_px)
+        out[hold] = held
+    out = _blur(out, cal.final_sigma_mm / mm_per_px)
+    # The gel cannot pass through the part (the last blur would otherwise lift sharp edges).
+    np.maximum(out, intrusion, out=out)
+    np.maximum(out, np.float32(0.0), out=out)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. Optics
+
+
+@dataclass(frozen=True)
+class _Optics:
+    """Per-grid precomputation: background, lookup features, marker mask (cropped to the output)."""
+
+    background: np.ndarray        # (H, W, 3) float32, 0..255, RGB
+    features: np.ndarray          # (H*W, 6) float32: x^2, y^2, xy, x, y, 1 in calibration pixels
+    table: np.ndarray             # (n_bins*n_bins, 3, 6) float32
+    zero_colour: np.ndarray       # (H*W, 3) float32: lookup at zero slope ("flat" reference)
+    marker_gain: np.ndarray | None  # (H, W, 1) float32 multiplier, None without markers
+    n_bins: int
+
+
+@lru_cache(maxsize=8)
+def _optics(shape_hw: tuple[int, int], mm_per_px: float, lookup_reference: str,
+            marker_pitch_mm: float, marker_radius_mm: float) -> _Optics:
+    cal = load_gelsight_mini_calibration()
+    h, w = shape_hw
+    x_mm, y_mm = _xy_mm(shape_hw, mm_per_px)
+    # each output pixel's position on the calibration image, calibration pixels (u, v)
+    u_cal = np.broadcast_to(x_mm / cal.mm_per_px + (cal.width_px - 1) / 2.0, (h, w)).astype(np.float32)
+    v_cal = np.broadcast_to(y_mm / cal.mm_per_px + (cal.height_px - 1) / 2.0, (h, w)).astype(np.float32)
+    bg = cal.background_rgb.astype(np.float32)
+    # The background frame carries one realisation of sensor noise; smooth it (the noise is added
+    # afresh per frame) and, when the output pitch is coarser, low-pass before resampling.
+    scale = mm_per_px / cal.mm_per_px
+    bg = cv2.GaussianBlur(bg, (0, 0), sigmaX=max(1.0, 0.5 * scale), borderType=cv2.BORDER_REFLECT)
+    bg = cv2.remap(bg, u_cal, v_cal, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    # Taxim evaluates the quadratic at pixel positions 0..W-1 of the calibration grid (pixel index).
+    xf, yf = u_cal.ravel().astype(np.float64), v_cal.ravel().astype(np.float64)
+    features = np.stack([xf * xf, yf * yf, xf * yf, xf, yf, np.ones_like(xf)], axis=1)
+    n = cal.n_bins
+    table = np.ascontiguousarray(np.moveaxis(cal.poly_rgb, 0, 2).reshape(n * n, 3, 6))
+    if lookup_reference == "flat":
+        zero_colour = np.einsum("pk,ck->pc", features, cal.poly_rgb[:, 0, 0, :])
+    else:
+        zero_colour = np.zeros((h * w, 3))
+    marker_gain = None
+    if marker_pitch_mm > 0:
+        # dots on a square grid centred on the sensor origin, soft edge over one pixel
+        dx = (x_mm + 0.5 * marker_pitch_mm) % marker_pitch_mm - 0.5 * marker_pitch_mm
+        dy = (y_mm + 0.5 * marker_pitch_mm) % marker_pitch_mm - 0.5 * marker_pitch_mm
+        r_px = np.sqrt(dx * dx + dy * dy) / mm_per_px
+        dot = np.clip(marker_radius_mm / mm_per_px + 0.5 - r_px, 0.0, 1.0)
+        marker_gain = (1.0 - (1.0 - _MARKER_TRANSMISSION) * dot).astype(np.float32)[..., None]
+    return _Optics(background=bg, features=features.astype(np.float32),
+                   table=table.astype(np.float32), zero_colour=zero_colour.astype(np.float32),
+                   marker_gain=marker_gain, n_bins=n)
+
+
+def shading_rgb(indentation_mm: np.ndarray, mm_per_px: float, optics: _Optics,
+                margin_px: int = 0) -> np.ndarray:
+    """Colour change (H, W, 3) float32, 0..255 units, of the gel's slopes via the lookup table.
+
+    ``indentation_mm`` may carry ``margin_px`` extra pixels on each side (the slopes at the output's
+    edge then use real neighbours); the result has the output size.
+    """
+    g = np.asarray(indentation_mm, np.float32)
+    m = margin_px
+    h, w = g.shape[0] - 2 * m, g.shape[1] - 2 * m
+    if m == 0:  # replicate the edge like Taxim
+        g = np.pad(g, 1, mode="edge")
+        m = 1
+    # central differences of the indentation, mm/mm (Taxim: dz along rows, dz along columns)
+    core = slice(m, m + h), slice(m, m + w)
+    dz_dv = (g[m + 1:m + 1 + h, m:m + w] - g[m - 1:m - 1 + h, m:m + w]) * np.float32(0.5 / mm_per_px)
+    dz_du = (g[m:m + h, m + 1:m + 1 + w] - g[m:m + h, m - 1:m - 1 + w]) * np.float32(0.5 / mm_per_px)
+    del core
+    n = optics.n_bins
+    tilt = np.arctan(np.sqrt(dz_dv * dz_dv + dz_du * dz_du))       # [0, pi/2)
+    direction = np.arctan2(dz_dv, dz_du)                            # [-pi, pi]
+    i_tilt = np.minimum((tilt * np.float32((n - 1) / (0.5 * np.pi))).astype(np.int32), n - 1)
+    i_dir = np.minimum(((direction + np.float32(np.pi)) * np.float32((n - 1) / (2 * np.pi)))
+                       .astype(np.int32), n - 1)
+    flat = (i_tilt * n + i_dir).ravel()
+    coef = optics.table[flat]                                       # (H*W, 3, 6)
+    colour = np.einsum("pck,pk->pc", coef, optics.features, optimize=False)
+    colour -= optics.zero_colour
+    return colour.reshape(h, w, 3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Frames
+
+
+def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | np.random.Generator | None = 0,
+                   press_depth_mm: float | None = None, noise_scale: float = 1.0,
+                   lighting_drift: float | None = None, margin_px: int | None = None,
+                   timestamp_s: float = 0.0, truth: GroundTruth | None = None) -> TactileFrame:
+    """Render a frame from a part surface map (sensor frame, padded by ``margin_px`` per side).
+
+    Parameters
+    ----------
+    surface_z_mm : (H + 2m, W + 2m) float32
+        z (mm) of the part surface in the sensor frame, on the output grid plus ``margin_px`` (m)
+        pixels per side (default: the simulator's margin for ``params``).
+    press_depth_mm : float or None
+        If given, the surface is shifted along z so that its deepest point intrudes this far into
+        the gel (Taxim's convention); None uses the surface as it is.
+    seed : int, Generator or None
+        Randomness of the sensor noise.
+    noise_scale, lighting_drift : float
+        Multiplier of the sensor noise; brightness change (None: from ``params``).
+    """
+    grid = _grid(params)
+    if margin_px is not None:
+        grid = replace(grid, margin_px=int(margin_px))
+    z = np.asarray(surface_z_mm, np.float32)
+    if z.shape != grid.padded_hw:
+        raise TacpatError(f"surface map shape {z.shape} does not match the render grid "
+                          f"{grid.padded_hw} (output {params.shape_hw} + {grid.margin_px} px margin)")
+    if not np.all(np.isfinite(z)):
+        raise TacpatError("surface map has non-finite values; use a large z where nothing touches")
+    if press_depth_mm is not None:
+        if press_depth_mm < 0:
+            raise TacpatError(f"press_depth_mm must be >= 0, got {press_depth_mm}")
+        # the deepest point within the view intrudes press_depth_mm
+        z = z - (grid.crop(z).min() + np.float32(press_depth_mm))
+    cal = load_gelsight_mini_calibration()
+    indentation = gel_indentation_mm(z, params.mm_per_px, cal)
+    optics = _optics(params.shape_hw, params.mm_per_px, params.lookup_reference,
+                     params.marker_pitch_mm, params.marker_radius_mm)
+    colour = optics.background + shading_rgb(indentation, params.mm_per_px, optics, grid.margin_px)
+    background = optics.background
+    if optics.marker_gain is not None:
+        colour *= optics.marker_gain
+        background = background * optics.marker_gain
+    drift = params.lighting_drift if lighting_drift is None else lighting_drift
+    if drift:
+        colour *= np.float32(1.0 + drift)
+    if noise_scale < 0:
+        raise TacpatError(f"noise_scale must be >= 0, got {noise_scale}")
+    if noise_scale > 0 and max(params.noise_std_rgb) > 0:
+        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        std = np.asarray(params.noise_std_rgb, np.float32) * np.float32(noise_scale)
+        colour += rng.standard_normal(colour.shape, dtype=np.float32) * std
+    depth = np.ascontiguousarray(grid.crop(indentation), dtype=np.float32)
+    return TactileFrame(rgb=_to_uint8(colour), depth_mm=depth, mm_per_px=float(params.mm_per_px),
+                        timestamp_s=float(timestamp_s), sensor_id=params.sensor_id,
+                        background_rgb=_to_uint8(background),
+                        unusable_reason=None if depth.max() > 0 else "no contact: nothing touches the gel",
+                        truth=truth)
+
+
+def _to_uint8(a: np.ndarray) -> np.ndarray:
+    return np.clip(a + np.float32(0.5), 0, 255).astype(np.uint8)
+
+
+def render_pattern_press(pattern: Pattern, x_mm: float = 0.0, y_mm: float = 0.0, theta_deg: float = 0.0,
+                         *, params: SimParams | None = None, seed: int | np.random.Generator | None = 0,
+                         tilt_x_deg: float = 0.0, tilt_y_deg: float = 0.0,
+                         press_depth_mm: float | None = None, noise_scale: float = 1.0,
+                         lighting_drift: float | None = None, timestamp_s: float = 0.0) -> TactileFrame:
+    """A frame of a flat part face with ``pattern`` engraved, pressed into the gel.
+
+    Parameters
+    ----------
+    pattern : Pattern
+        Triangles in the pattern frame (mm), engraved ``pattern.depth_mm`` deep.
+    x_mm, y_mm, theta_deg : float
+        Pose of the pattern in the sensor frame (:mod:`tacpat.frames`); (0, 0, 0) is centred with the
+        pattern's x along image columns and y along image rows. A pattern partly or wholly outside
+        the view is allowed (the face still presses the gel).
+    params : SimParams
+        Sensor and simulator parameters (default: ``SimParams()``, 320 x 240 at 0.0634 mm/px).
+    seed : int, Generator or None
+        Randomness of the sensor noise.
+    tilt_x_deg, tilt_y_deg : float
+        Tilt of the face about the sensor x and y axes through the pattern centre; with tilt only
+        part of the face touches (the deepest point is pressed ``press_depth_mm``).
+    press_depth_mm : float or None
+        Indentation of the deepest point of the face (None: ``params.press_depth_mm``).
+    noise_scale : float
+        Multiplier of the sensor noise (0: none).
+    lighting_drift : float or None
+        Brightness change against the background frame (None: ``params.lighting_drift``).
+
+    Returns
+    -------
+    TactileFrame
+        ``rgb``, ``depth_mm`` (gel indentation), ``background_rgb`` and ``truth`` (pattern id, pose).
+    """
+    params = params or default_params()
+    grid = _grid(params)
+    depth = params.press_depth_mm if press_depth_mm is None else float(press_depth_mm)
+    z = surface_z_from_pattern(pattern, x_mm, y_mm, theta_deg, grid, params.supersample,
+                               tilt_x_deg, tilt_y_deg)
+    truth = GroundTruth(int(pattern.pattern_id), float(x_mm), float(y_mm), float(theta_deg))
+    return render_surface(z, params=params, seed=seed, press_depth_mm=depth, noise_scale=noise_scale,
+                          lighting_drift=lighting_drift, timestamp_s=timestamp_s, truth=truth)
+
+
+@lru_cache(maxsize=1)
+def default_params() -> SimParams:
+    return SimParams()
+
+
+class SimulatedGelSight:
+    """A simulated GelSight Mini implementing :class:`tacpat.sensor.base.TactileSensor`.
+
+    The robot cell calls :meth:`set_contact` when the gripper closes on a part (or with None when it
+    opens) and :meth:`capture` to read a frame. Timestamps follow a simulated clock at ``fps``.
+    """
+
+    def __init__(self, params: SimParams | None = None, seed: int | None = 0, fps: float = 25.0) -> None:
+        self.params = params or default_params()
+        self.sensor_id = self.params.sensor_id
+        self._rng = np.random.default_rng(seed)
+        self._contact: Contact | None = None
+        self._period_s = 1.0 / float(fps)
+        self._n_frames = 0
+        self._closed = False
+
+    def set_contact(self, contact: Contact | None) -> None:
+        """What touches the gel from now on (None: nothing)."""
+        if contact is not None and contact.pattern is None and contact.part_mesh is None:
+            raise TacpatError("a Contact needs a pattern or a part_mesh; use set_contact(None) for "
+                              "no contact")
+        self._contact = contact
+
+    def capture(self) -> TactileFrame:
+        if self._closed:
+            raise TacpatError(f"{self.sensor_id}: sensor is closed")
+        t = self._n_frames * self._period_s
+        self._n_frames += 1
+        c, p = self._contact, self.params
+        if c is None:
+            z = np.full(_grid(p).padded_hw, _FAR_Z_MM, np.float32)
+            return render_surface(z, params=p, seed=self._rng, timestamp_s=t)
+        truth = (GroundTruth(int(c.pattern.pattern_id), float(c.x_mm), float(c.y_mm), float(c.theta_deg))
+                 if c.pattern is not None else None)
+        if c.part_mesh is not None:
+            if c.T_sensor_part is None:
+                raise TacpatError("a mesh Contact needs T_sensor_part (pose of the part in the sensor frame)")
+            z = surface_z_from_mesh(c.part_mesh, c.T_sensor_part, _grid(p).padded_hw, p.mm_per_px,
+                                    p.supersample)
+            return render_surface(z, params=p, seed=self._rng, press_depth_mm=c.press_depth_mm,
+                                  timestamp_s=t, truth=truth)
+        return render_pattern_press(c.pattern, c.x_mm, c.y_mm, c.theta_deg, params=p, seed=self._rng,
+                                    tilt_x_deg=c.tilt_x_deg, tilt_y_deg=c.tilt_y_deg,
+                                    press_depth_mm=c.press_depth_mm, timestamp_s=t)
+
+    def close(self) -> None:
+        self._closed = True
