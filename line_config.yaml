@@ -38,13 +38,32 @@ sensor:
     max_read_retries: 5
     calibration: null           # .npz from `tacpat sensor calibrate` at width_px x height_px
 
-perception:
-  segmenter: classical        # classical | fastsam (needs local weights)
+perception:                   # docs/perception.md
+  segmenter: classical        # classical | fastsam (needs local weights: fastsam_weights)
+  contact_min_depth_mm: 0.02  # deeper than this touches the part
+  min_face_depth_mm: 0.08     # the face must press this deep for the pattern to show
+  edge_fraction: 0.5          # pattern pixels: depth < edge_fraction x face depth
+  dilate_mm: 0.0              # elliptical dilation of library masks
+  shortlist: 24               # descriptor-nearest patterns that get the aligned IoU
+  max_theta_deg: 10.0         # in-plane rotations searched
+  accept_fraction: 0.5        # identified only if loss < accept_fraction x the pattern's separation
+  max_loss: 0.35              # ... and loss < max_loss
+  min_margin: 0.05            # ... and second-best loss - best loss >= min_margin
+  identify_incomplete: true   # try patterns partly outside the view (window-aware IoU)
+  incomplete_max_candidates: 2000
+  registration: filterreg     # filterreg | icp_point | icp_generalized
+  voxel_mm: 0.1
+  cache_dir: catalogs/cache   # precomputed library index, per library version and mm_per_px
 
-augment:
-  offset_from_top_mm: 1.0
-  margin_mm: 0.5
+augment:                      # build-job augmentation, docs/augment.md
+  offset_from_top_mm: 1.0     # gap from the face's top edge to the pattern (paper: 1 mm)
+  margin_mm: 0.5              # planar face needed around the pattern
   lease_db: catalogs/leases.sqlite
+  overshoot_mm: 0.2           # cutter height above the face
+  sensor_side: auto           # auto (gripper closes across the narrowest side, sensor at -) | +x | -x | +y | -y
+  max_face_tilt_deg: 10.0
+  workers: 2                  # parts carved in parallel
+  cache_dir: cache/geometry
 
 cell:
   backend: sim                # sim | real (UR5e + Hand-E via ur-rtde)

@@ -82,17 +82,37 @@ class SensorConfig(_Section):
 
 
 class PerceptionConfig(_Section):
-    """Segment -> identify by IoU -> register (paper §III-A)."""
+    """Segment -> identify by IoU -> register (paper §III-A); see docs/perception.md."""
 
     segmenter: Literal["classical", "fastsam"] = "classical"
+    fastsam_weights: Path | None = None          # local FastSAM .pt file (optional segmenter)
+    contact_min_depth_mm: float = Field(0.02, gt=0)
+    min_face_depth_mm: float = Field(0.08, gt=0)
+    edge_fraction: float = Field(0.5, gt=0, lt=1)  # pattern: depth < edge_fraction x face depth
+    dilate_mm: float = Field(0.0, ge=0)          # elliptical dilation of library masks
+    shortlist: int = Field(24, ge=2)             # descriptor-nearest patterns given an aligned IoU
+    max_theta_deg: float = Field(10.0, gt=0, le=180)
+    accept_fraction: float = Field(0.5, gt=0, le=0.5)  # loss < accept_fraction x nn separation
+    max_loss: float = Field(0.35, gt=0, lt=1)
+    min_margin: float = Field(0.05, ge=0, lt=1)
+    identify_incomplete: bool = True             # try patterns partly outside the view
+    incomplete_max_candidates: int = Field(2000, ge=1)
+    registration: Literal["filterreg", "icp_point", "icp_generalized"] = "filterreg"
+    voxel_mm: float = Field(0.1, gt=0)
+    cache_dir: Path = Path("catalogs/cache")
 
 
 class AugmentConfig(_Section):
-    """Build-job augmentation (carving patterns into parts)."""
+    """Build-job augmentation (carving patterns into parts); see docs/augment.md."""
 
-    offset_from_top_mm: float = Field(1.0, ge=0)
-    margin_mm: float = Field(0.5, ge=0)
+    offset_from_top_mm: float = Field(1.0, ge=0)    # gap between the face's top edge and the pattern
+    margin_mm: float = Field(0.5, ge=0)             # planar face needed all around the pattern
     lease_db: Path = Path("catalogs/leases.sqlite")
+    overshoot_mm: float = Field(0.2, gt=0)          # cutter height above the face: a clean cut
+    sensor_side: Literal["auto", "+x", "-x", "+y", "-y"] = "auto"  # face the tactile finger touches
+    max_face_tilt_deg: float = Field(10.0, ge=0, lt=90)  # side face normal vs the sensor side
+    workers: int = Field(2, ge=1, le=64)            # parts carved in parallel (processes)
+    cache_dir: Path = Path("cache/geometry")        # derived pattern artefacts per library version
 
 
 class CellConfig(_Section):
