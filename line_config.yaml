@@ -10,6 +10,7 @@ library:                      # pattern library, paper §III-B
   n_triangles_min: 10
   n_triangles_max: 20
   alpha: 0.1                  # dispersion threshold: delta(S) > alpha
+  symmetric_check: true       # also require d(Pj, Pnew) > alpha (the paper checks d(Pnew, Pj) only)
   seed: 1095
   size: 1095
 

@@ -36,4 +36,5 @@ def show_config(config: str = typer.Option(None, "--config", help="path to line_
 
 # Sub-command modules register themselves here (one line each).
 # from tacpat.cli_library import app as _library_app; app.add_typer(_library_app, name="library")
+from tacpat.cli_library import app as _library_app; app.add_typer(_library_app, name="library")  # noqa: E402, E702
 from tacpat.cli_sensor import app as _sensor_app; app.add_typer(_sensor_app, name="sensor")  # noqa: E402,E702

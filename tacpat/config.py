@@ -32,6 +32,7 @@ class LibraryConfig(_Section):
     n_triangles_min: int = Field(10, ge=1)
     n_triangles_max: int = Field(20, ge=1)
     alpha: float = Field(0.1, gt=0)
+    symmetric_check: bool = True     # also require d(P_j, P_new) > alpha (d is asymmetric)
     seed: int = 1095
     size: int = Field(1095, ge=1)
 

@@ -1,0 +1,345 @@
+"""Building and expanding a pattern library with the incremental dispersion check (paper §III-B).
+
+Candidates are annealed in batches (tacpat.library.anneal) and then checked one by one, in
+candidate order, against every pattern already accepted: a candidate P_i is accepted only if
+d(P_i, P_j) > alpha for every P_j in the library (the paper's check; d divides by the new
+pattern's moments). Since d is asymmetric, tacpat also requires d(P_j, P_i) > alpha
+(``symmetric_check``, on by default), so that delta(S) = min over *all ordered* pairs > alpha
+holds for the whole library, as the issue states, not only in the direction of insertion.
+
+The check is exact and fast: a conflict (d <= alpha in either direction) needs every log-Hu
+coordinate within a factor (1 -+ beta), beta = alpha / (1 - alpha), of the new pattern's, i.e.
+within rho = -ln(1 - beta) in G = sign(H) ln|H|. A k-d tree over G (Chebyshev radius rho) returns
+a superset of the conflicting patterns, and d is evaluated exactly on those only. Patterns
+accepted since the last tree rebuild are scanned directly. For alpha >= 0.5 the bound does not
+hold and every pattern is scanned.
+
+Candidate seeds: candidate c of a run with seed s and stream t (t = first new id) has seed
+SeedSequence([s, t, c]).generate_state(1, uint64) >> 1, so each pattern is reproducible from the
+seed recorded in its row, and a build is reproducible from (seed, size) alone.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+from scipy.spatial import cKDTree
+
+from tacpat.errors import TacpatError
+from tacpat.library import anneal as _anneal
+from tacpat.library.catalog import HU_COLS, HU_LOG_COLS, SCHEMA, PatternLibrary, library_from_rows
+from tacpat.library.grid import GRID_KIND, TriangleGrid, staggered_grid
+from tacpat.library.hu import HU_CLAMP, MOMENT_PQ, hu_from_raw, log_hu, triangle_raw_moments
+from tacpat.progress import progress_bar
+
+BATCH = 1024            # candidates annealed together
+_REBUILD_MIN = 1024     # rebuild the k-d tree when this many (or n/8) patterns are unindexed
+_G_FLOOR = 1e-9         # |H| floor for G = sign(H) ln|H| (|H| >= 0.3 in practice)
+
+
+def candidate_seeds(seed: int, stream: int, start: int, count: int) -> np.ndarray:
+    """Seeds of candidates start .. start+count-1 of (seed, stream), non-negative int64."""
+    out = np.empty(count, dtype=np.int64)
+    for k in range(count):
+        ss = np.random.SeedSequence([int(seed), int(stream), int(start + k)])
+        out[k] = int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
+    return out
+
+
+def _g_coords(H: np.ndarray) -> np.ndarray:
+    H = np.asarray(H, dtype=float)
+    return np.sign(H) * np.log(np.maximum(np.abs(H), _G_FLOOR))
+
+
+class DispersionIndex:
+    """The log-Hu moments of a growing library, with the exact incremental conflict test.
+
+    Parameters
+    ----------
+    H : (n, 7) float array
+        Log-Hu moments of the existing patterns.
+    alpha : float
+        Dispersion threshold (> 0).
+    symmetric : bool
+        Also require d(P_j, P_new) > alpha (see module docstring).
+    """
+
+    def __init__(self, H: np.ndarray, alpha: float, symmetric: bool = True):
+        self.alpha = float(alpha)
+        self.symmetric = bool(symmetric)
+        beta = self.alpha / (1 - self.alpha) if symmetric else self.alpha
+        self.use_tree = beta < 1.0
+        # Slightly enlarged radius so rounding can never drop a true conflict.
+        self.rho = -np.log1p(-beta) * (1 + 1e-9) + 1e-12 if self.use_tree else np.inf
+        H = np.asarray(H, dtype=float).reshape(-1, 7)
+        self._H = np.empty((max(1024, 2 * len(H)), 7))
+        self._H[:len(H)] = H
+        self.n = len(H)
+        self._tree = None
+        self._n_tree = 0
+        self._rebuild()
+
+    @property
+    def H(self) -> np.ndarray:
+        return self._H[:self.n]
+
+    def _rebuild(self) -> None:
+        if self.use_tree and self.n:
+            self._tree = cKDTree(_g_coords(self.H))
+            self._n_tree = self.n
+        else:
+            self._tree, self._n_tree = None, 0
+
+    def add(self, h: np.ndarray) -> None:
+        """Append one accepted pattern's log-Hu moments (7,)."""
+        if self.n == len(self._H):
+            grown = np.empty((2 * len(self._H), 7))
+            grown[:self.n] = self.H
+            self._H = grown
+        self._H[self.n] = h
+        self.n += 1
+        if self.use_tree and self.n - self._n_tree >= max(_REBUILD_MIN, self._n_tree // 8):
+            self._rebuild()
+
+    def tree_hits(self, H_new: np.ndarray) -> tuple[list[np.ndarray], int]:
+        """Candidate conflicts among the tree-indexed patterns, for each row of ``H_new``.
+
+        Returns (hits, n_indexed): hits[i] is a superset of the indexed patterns (rows
+        < n_indexed) that may conflict with candidate i; rows >= n_indexed are not covered.
+        """
+        H_new = np.asarray(H_new, dtype=float).reshape(-1, 7)
+        if self._tree is None:
+            return [np.arange(self._n_tree)] * len(H_new), self._n_tree
+        hits = self._tree.query_ball_point(_g_coords(H_new), r=self.rho, p=np.inf)
+        return [np.asarray(h, dtype=np.int64) for h in hits], self._n_tree
+
+    def min_d(self, h: np.ndarray, rows: np.ndarray) -> float:
+        """Exact min over the given rows of d(new, j) (and d(j, new) if symmetric); inf if none."""
+        if len(rows) == 0:
+            return np.inf
+        Hj = self._H[rows]
+        diff = np.abs(Hj - h)
+        d = diff @ (1.0 / np.abs(h))
+        if self.symmetric:
+            d = np.minimum(d, (diff / np.abs(Hj)).sum(axis=1))
+        return float(d.min())
+
+    def accepts(self, h: np.ndarray, hits: np.ndarray | None = None,
+                n_indexed: int | None = None) -> bool:
+        """True if the pattern with log-Hu ``h`` keeps delta(S) > alpha against the whole index.
+
+        ``hits, n_indexed`` may come from an earlier :meth:`tree_hits` call (patterns added
+        since are scanned directly, so the answer stays exact).
+        """
+        if hits is None:
+            (hits,), n_indexed = self.tree_hits(h)
+        recent = np.arange(n_indexed, self.n)
+        return self.min_d(h, hits) > self.alpha and self.min_d(h, recent) > self.alpha
+
+    def min_d_brute(self, h: np.ndarray) -> float:
+        """Exact min d against every pattern by a full vectorised scan (reference)."""
+        return self.min_d(h, np.arange(self.n))
+
+
+@dataclass
+class GrowStats:
+    """What a build or expansion did."""
+
+    requested: int
+    accepted: int = 0
+    candidates: int = 0
+    rejected_dispersion: int = 0
+    failed_anneal: int = 0
+    acceptance_curve: list = field(default_factory=list)  # (library size, acceptance rate in window)
+
+    def as_dict(self) -> dict:
+        return {"requested": self.requested, "accepted": self.accepted, "candidates": self.candidates,
+                    "rejected_dispersion": self.rejected_dispersion, "failed_anneal": self.failed_anneal,
+                    "acceptance_curve": self.acceptance_curve}
+
+
+def check_params(rows: int, cols: int, size_mm: float, n_min: int, n_max: int, alpha: float,
+                 depth_mm: float = 1.0) -> TriangleGrid:
+    """Validate generation parameters; returns the grid. TacpatError names the bad parameter."""
+    grid = staggered_grid(rows, cols, size_mm)
+    if int(n_min) != n_min or int(n_max) != n_max or n_min < 1 or n_min > n_max:
+        raise TacpatError(f"triangle count range [{n_min}, {n_max}]: need whole numbers "
+                          "1 <= n_triangles_min <= n_triangles_max (library.n_triangles_min/max)")
+    if n_max >= grid.n_triangles:
+        raise TacpatError(f"n_triangles_max = {n_max}: the {rows}x{cols} grid has only "
+                          f"{grid.n_triangles} triangles and annealing needs a free one; use at most "
+                          f"{grid.n_triangles - 1} or a larger grid")
+    if not np.isfinite(alpha) or alpha <= 0:
+        raise TacpatError(f"alpha = {alpha}: the dispersion threshold must be > 0 (library.alpha)")
+    if not np.isfinite(depth_mm) or depth_mm <= 0:
+        raise TacpatError(f"depth_mm = {depth_mm}: must be > 0 (library.depth_mm)")
+    return grid
+
+
+def _grow(grid: TriangleGrid, index: DispersionIndex, k: int, seed: int, stream: int,
+          first_id: int, n_min: int, n_max: int, depth_mm: float, max_candidates: int | None,
+          progress: bool, label: str) -> tuple[pd.DataFrame, GrowStats]:
+    """Accept k new patterns (or stop after max_candidates); returns their rows and the stats."""
+    stats = GrowStats(requested=k)
+    tri_mm = grid.triangles_mm
+    tri_moments = triangle_raw_moments(tri_mm)                  # (T, 10), additive over triangles
+    accepted_sel, accepted_seed, accepted_n, accepted_target, accepted_conn = [], [], [], [], []
+    accepted_raw, accepted_H, accepted_h = [], [], []
+    window_acc, window_tot = 0, 0
+    window = max(100, min(5000, k // 20))
+    with progress_bar(label, total=k, enabled=progress) as advance:
+        while stats.accepted < k and (max_candidates is None or stats.candidates < max_candidates):
+            count = BATCH if max_candidates is None else min(BATCH, max_candidates - stats.candidates)
+            seeds = candidate_seeds(seed, stream, stats.candidates, count)
+            res = _anneal.anneal_candidates(grid, seeds, n_min, n_max)
+            raw = res.selected.astype(float) @ tri_moments           # (B, 10)
+            h = hu_from_raw(raw)
+            H = log_hu(h)
+            hits, n_indexed = index.tree_hits(H)
+            for i in range(count):
+                stats.candidates += 1
+                window_tot += 1
+                if not res.converged[i]:
+                    stats.failed_anneal += 1
+                elif index.accepts(H[i], hits[i], n_indexed):
+                    index.add(H[i])
+                    accepted_sel.append(res.selected[i])
+                    accepted_seed.append(seeds[i])
+                    accepted_n.append(res.n_triangles[i])
+                    accepted_target.append(res.target[i])
+                    accepted_conn.append(res.achieved[i])
+                    accepted_raw.append(raw[i])
+                    accepted_h.append(h[i])
+                    accepted_H.append(H[i])
+                    stats.accepted += 1
+                    window_acc += 1
+                    advance()
+                else:
+                    stats.rejected_dispersion += 1
+                if window_tot == window:
+                    stats.acceptance_curve.append([index.n, round(window_acc / window_tot, 4)])
+                    window_acc = window_tot = 0
+                if stats.accepted == k:
+                    break
+    if window_tot:
+        stats.acceptance_curve.append([index.n, round(window_acc / window_tot, 4)])
+    now = pd.Timestamp(_dt.datetime.now(_dt.UTC)).floor("us")
+    rows = []
+    for j in range(stats.accepted):
+        idx = np.nonzero(accepted_sel[j])[0]
+        raw = accepted_raw[j]
+        centroid = raw[1:3] / raw[0]
+        tris = tri_mm[idx] - centroid                              # pattern frame: area centroid
+        rows.append({
+            "pattern_id": first_id + j, "status": "available",
+            "n_triangles": int(accepted_n[j]), "target_connectivity": int(accepted_target[j]),
+            "achieved_connectivity": int(accepted_conn[j]),
+            "triangle_index": idx.astype(np.int32), "triangles_mm": tris.reshape(-1),
+            "grid_kind": GRID_KIND, "grid_rows": grid.rows, "grid_cols": grid.cols,
+            "pattern_size_mm": grid.size_mm, "depth_mm": float(depth_mm),
+            "area_mm2": float(raw[0]),
+            **{c: float(v) for c, v in zip(HU_COLS, accepted_h[j])},
+            **{c: float(v) for c, v in zip(HU_LOG_COLS, accepted_H[j])},
+            "seed": int(accepted_seed[j]), "created_at": now,
+        })
+    return pd.DataFrame(rows, columns=[f.name for f in SCHEMA]), stats
+
+
+def _spec(grid: TriangleGrid, n_min: int, n_max: int, alpha: float, depth_mm: float,
+          symmetric: bool) -> dict:
+    return {"grid": grid.spec(), "n_triangles_min": int(n_min), "n_triangles_max": int(n_max),
+            "alpha": float(alpha), "symmetric_check": bool(symmetric), "depth_mm": float(depth_mm),
+            "hu_clamp": HU_CLAMP, "moments": "exact polygon moments " + ",".join(
+                f"m{p}{q}" for p, q in MOMENT_PQ),
+            "anneal": {"t0": _anneal.T0, "cooling_a": _anneal.COOLING_A,
+                       "max_steps": _anneal.MAX_STEPS}, "history": []}
+
+
+def build_library(size: int | None = None, seed: int | None = None, *,
+                  grid_rows: int | None = None, grid_cols: int | None = None,
+                  pattern_size_mm: float | None = None, depth_mm: float | None = None,
+                  n_triangles_min: int | None = None, n_triangles_max: int | None = None,
+                  alpha: float | None = None, symmetric_check: bool | None = None,
+                  max_candidates: int | None = None, progress: bool = True,
+                  config=None) -> PatternLibrary:
+    """Build a new library of ``size`` patterns; unset parameters come from line_config.yaml.
+
+    Parameters
+    ----------
+    size : int
+        Patterns to accept (the paper's 1095 by default).
+    seed : int
+        Build seed; the same (seed, size, parameters) gives the same patterns.
+    grid_rows, grid_cols, pattern_size_mm : grid (4 x 4 cells, 5 mm square by default).
+    depth_mm : engraving depth, mm.
+    n_triangles_min, n_triangles_max : range of N, inclusive.
+    alpha : dispersion threshold, > 0.
+    symmetric_check : also require d(P_j, P_new) > alpha (config default True; False is exactly
+        the paper's check).
+    max_candidates : stop after this many candidates even if fewer than ``size`` were accepted
+        (then the library is smaller; its history says so). Default: no limit.
+    progress : show a progress bar on stderr.
+    config : tacpat.config.LibraryConfig, optional
+        Where unset parameters come from (default: the project's line_config.yaml).
+    """
+    if config is None:
+        from tacpat.config import load_line_config
+        config = load_line_config().library
+    cfg = config
+    size = _pick(size, cfg.size)
+    seed = _pick(seed, cfg.seed)
+    p = {"rows": _pick(grid_rows, cfg.grid_rows), "cols": _pick(grid_cols, cfg.grid_cols),
+         "size_mm": _pick(pattern_size_mm, cfg.pattern_size_mm),
+         "n_min": _pick(n_triangles_min, cfg.n_triangles_min),
+         "n_max": _pick(n_triangles_max, cfg.n_triangles_max),
+         "alpha": _pick(alpha, cfg.alpha), "depth_mm": _pick(depth_mm, cfg.depth_mm)}
+    symmetric_check = _pick(symmetric_check, cfg.symmetric_check)
+    if int(size) != size or size < 1:
+        raise TacpatError(f"size = {size}: a library needs a whole number >= 1 of patterns")
+    grid = check_params(**p)
+    index = DispersionIndex(np.zeros((0, 7)), p["alpha"], symmetric_check)
+    rows, stats = _grow(grid, index, int(size), int(seed), 0, 0, p["n_min"], p["n_max"],
+                        p["depth_mm"], max_candidates, progress, f"build {size} patterns")
+    spec = _spec(grid, p["n_min"], p["n_max"], p["alpha"], p["depth_mm"], symmetric_check)
+    spec["seed"] = int(seed)
+    spec["history"] = [_history("build", seed, 0, stats)]
+    return library_from_rows(rows, spec)
+
+
+def expand_library(lib: PatternLibrary, k: int, seed: int, *, max_candidates: int | None = None,
+                   progress: bool = True) -> PatternLibrary:
+    """A new library with ``k`` more patterns; existing patterns are untouched and ids continue.
+
+    Each candidate is checked against every pattern already in ``lib`` and every one accepted
+    before it (incremental delta(S)), with the library's own grid, N range and alpha.
+    """
+    if int(k) != k or k < 1:
+        raise TacpatError(f"k = {k}: expansion needs a whole number >= 1 of new patterns")
+    s = lib.spec
+    g = s["grid"]
+    grid = check_params(g["grid_rows"], g["grid_cols"], g["pattern_size_mm"],
+                        s["n_triangles_min"], s["n_triangles_max"], s["alpha"], s["depth_mm"])
+    index = DispersionIndex(lib.hu_log, s["alpha"], s.get("symmetric_check", True))
+    first_id = int(lib.ids.max()) + 1 if len(lib) else 0
+    rows, stats = _grow(grid, index, int(k), int(seed), first_id, first_id,
+                        s["n_triangles_min"], s["n_triangles_max"], s["depth_mm"],
+                        max_candidates, progress, f"expand by {k} patterns")
+    spec = dict(s)
+    spec["history"] = list(s.get("history", [])) + [_history("expand", seed, first_id, stats)]
+    table = pd.concat([lib.table, rows], ignore_index=True) if len(rows) else lib.table.copy()
+    return PatternLibrary(table, spec)
+
+
+def _pick(value, default):
+    """The explicit value, or the configured default when it was not given (None)."""
+    return default if value is None else value
+
+
+def _history(op: str, seed: int, stream: int, stats: GrowStats) -> dict:
+    import tacpat
+    return {"op": op, "seed": int(seed), "stream": int(stream),
+            "at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            "tacpat_version": getattr(tacpat, "__version__", "unknown"), **stats.as_dict()}

@@ -1,0 +1,267 @@
+"""The pattern catalog: one Parquet file, one row per pattern, readable by any Parquet tool.
+
+Columns (see docs/library.md for the full description)
+    pattern_id             int64    stable id, never reused or renumbered
+    status                 string   available | leased | retired
+    n_triangles            int32    N
+    target_connectivity    int32    drawn from [N - 2, N]
+    achieved_connectivity  int32    largest edge-connected group reached by annealing
+    triangle_index         list<int32>   grid triangle numbers (see tacpat.library.grid)
+    triangles_mm           list<double>  6 N numbers: x0 y0 x1 y1 x2 y2 per triangle, mm, in the
+                                         pattern frame (origin at the pattern's area centroid)
+    grid_kind, grid_rows, grid_cols, pattern_size_mm   the grid the pattern was drawn from
+    depth_mm, area_mm2     double
+    hu_1 .. hu_7           double   exact Hu moments
+    hu_log_1 .. hu_log_7   double   -sign(h) log10(max(|h|, hu_clamp))
+    seed                   int64    the candidate's own seed: anneal_candidates(grid, [seed], ...)
+                                    reproduces the pattern
+    created_at             timestamp[us, UTC]
+
+File metadata key ``tacpat`` holds JSON: ``format`` ("tacpat.pattern_catalog"), ``format_version``,
+``library_version``, the generation parameters and the build/expand history. A Parquet file
+without it is refused as foreign. Writes are atomic (temp file in the same folder + os.replace).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from tacpat.errors import TacpatError
+from tacpat.library.grid import GRID_KIND, TriangleGrid, staggered_grid
+from tacpat.pattern import Pattern
+
+CATALOG_FORMAT = "tacpat.pattern_catalog"
+FORMAT_VERSION = 1
+META_KEY = b"tacpat"
+STATUSES = ("available", "leased", "retired")
+HU_COLS = [f"hu_{m}" for m in range(1, 8)]
+HU_LOG_COLS = [f"hu_log_{m}" for m in range(1, 8)]
+
+SCHEMA = pa.schema([
+    ("pattern_id", pa.int64()),
+    ("status", pa.string()),
+    ("n_triangles", pa.int32()),
+    ("target_connectivity", pa.int32()),
+    ("achieved_connectivity", pa.int32()),
+    ("triangle_index", pa.list_(pa.int32())),
+    ("triangles_mm", pa.list_(pa.float64())),
+    ("grid_kind", pa.string()),
+    ("grid_rows", pa.int32()),
+    ("grid_cols", pa.int32()),
+    ("pattern_size_mm", pa.float64()),
+    ("depth_mm", pa.float64()),
+    ("area_mm2", pa.float64()),
+    *[(c, pa.float64()) for c in HU_COLS],
+    *[(c, pa.float64()) for c in HU_LOG_COLS],
+    ("seed", pa.int64()),
+    ("created_at", pa.timestamp("us", tz="UTC")),
+])
+
+
+class PatternLibrary:
+    """An immutable pattern library: the catalog rows plus its generation parameters.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        One row per pattern with the columns of :data:`SCHEMA`, ascending ``pattern_id``.
+    spec : dict
+        Generation parameters and history (the ``tacpat`` file metadata without the version).
+    source : Path, optional
+        The file it was loaded from.
+    """
+
+    def __init__(self, table: pd.DataFrame, spec: dict, source: Path | None = None):
+        self.table = table.reset_index(drop=True)
+        self.spec = spec
+        self.source = source
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+    def __repr__(self) -> str:
+        return f"PatternLibrary({len(self)} patterns, {self.version}, source={self.source})"
+
+    @cached_property
+    def ids(self) -> np.ndarray:
+        """Pattern ids, ascending, int64."""
+        return self.table["pattern_id"].to_numpy(dtype=np.int64)
+
+    @cached_property
+    def _row_of_id(self) -> dict[int, int]:
+        return {int(i): r for r, i in enumerate(self.ids)}
+
+    @cached_property
+    def hu(self) -> np.ndarray:
+        """(n, 7) exact Hu moments."""
+        return self.table[HU_COLS].to_numpy(dtype=float).reshape(-1, 7)
+
+    @cached_property
+    def hu_log(self) -> np.ndarray:
+        """(n, 7) log-transformed Hu moments (see tacpat.library.hu.log_hu)."""
+        return self.table[HU_LOG_COLS].to_numpy(dtype=float).reshape(-1, 7)
+
+    @cached_property
+    def status(self) -> np.ndarray:
+        return self.table["status"].to_numpy(dtype=object)
+
+    @cached_property
+    def grid(self) -> TriangleGrid:
+        g = self.spec["grid"]
+        return staggered_grid(g["grid_rows"], g["grid_cols"], g["pattern_size_mm"])
+
+    @cached_property
+    def version(self) -> str:
+        """``v<format>-<hash8>``: changes whenever ids, triangles or statuses change."""
+        h = hashlib.sha256()
+        h.update(self.ids.tobytes())
+        for tri in self.table["triangles_mm"]:
+            h.update(np.round(np.asarray(tri, dtype=float), 9).tobytes())
+        h.update("\0".join(self.table["status"].astype(str)).encode())
+        return f"v{FORMAT_VERSION}-{h.hexdigest()[:8]}"
+
+    @cached_property
+    def patterns(self) -> list[Pattern]:
+        """All patterns, ascending id."""
+        return [self._pattern_at(r) for r in range(len(self))]
+
+    def by_id(self, pattern_id: int) -> Pattern:
+        """The pattern with this id; TacpatError if the library has no such id."""
+        row = self._row_of_id.get(int(pattern_id))
+        if row is None:
+            lo, hi = (int(self.ids[0]), int(self.ids[-1])) if len(self) else (None, None)
+            raise TacpatError(f"pattern id {pattern_id} is not in library {self.version} "
+                              f"({len(self)} patterns, ids {lo}..{hi}); check the id or the catalog")
+        if "patterns" in self.__dict__:
+            return self.patterns[row]
+        return self._pattern_at(row)
+
+    def _pattern_at(self, row: int) -> Pattern:
+        r = self.table.iloc[row]
+        tri = np.asarray(r["triangles_mm"], dtype=float).reshape(-1, 3, 2)
+        tri.setflags(write=False)
+        meta = {k: (r[k].item() if hasattr(r[k], "item") else r[k])
+                for k in ("status", "n_triangles", "target_connectivity", "achieved_connectivity",
+                          "grid_kind", "grid_rows", "grid_cols", "pattern_size_mm", "seed")}
+        meta["triangle_index"] = np.asarray(r["triangle_index"], dtype=np.int64)
+        meta["created_at"] = r["created_at"]
+        meta["hu_log"] = np.asarray([r[c] for c in HU_LOG_COLS], dtype=float)
+        return Pattern(int(r["pattern_id"]), tri, float(r["depth_mm"]), meta)
+
+    def with_status(self, pattern_ids, status: str) -> PatternLibrary:
+        """A copy with the given patterns' status changed (available / leased / retired)."""
+        if status not in STATUSES:
+            raise TacpatError(f"status {status!r}: must be one of {', '.join(STATUSES)}")
+        rows = [self._row_of_id.get(int(i)) for i in np.atleast_1d(pattern_ids)]
+        missing = [int(i) for i, r in zip(np.atleast_1d(pattern_ids), rows) if r is None]
+        if missing:
+            raise TacpatError(f"pattern ids {missing[:10]} are not in library {self.version}")
+        table = self.table.copy()
+        table.loc[rows, "status"] = status
+        return PatternLibrary(table, self.spec, self.source)
+
+
+def library_from_rows(rows: pd.DataFrame, spec: dict) -> PatternLibrary:
+    """A library from catalog rows (validated), e.g. freshly generated ones."""
+    _validate_table(rows, "<new rows>")
+    return PatternLibrary(rows.sort_values("pattern_id"), spec)
+
+
+def save_library(lib: PatternLibrary, path: str | Path) -> Path:
+    """Write the catalog atomically: a crash leaves the previous file intact.
+
+    Returns the path written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = dict(lib.spec)
+    meta.update(format=CATALOG_FORMAT, format_version=FORMAT_VERSION, library_version=lib.version,
+                n_patterns=len(lib))
+    table = pa.Table.from_pandas(lib.table[[f.name for f in SCHEMA]], schema=SCHEMA,
+                                 preserve_index=False)
+    table = table.replace_schema_metadata({META_KEY: json.dumps(meta, default=str).encode()})
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            pq.write_table(table, fh, compression="zstd")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_library(path: str | Path | None = None) -> PatternLibrary:
+    """Load a pattern catalog; by default the one named in line_config.yaml (library.catalog).
+
+    Raises TacpatError when the file is missing, not Parquet, not a tacpat pattern catalog, of a
+    newer format, or inconsistent.
+    """
+    if path is None:
+        from tacpat.config import load_line_config
+        cfg = load_line_config()
+        path = cfg.resolve(cfg.library.catalog)
+    path = Path(path)
+    if not path.is_file():
+        raise TacpatError(f"{path}: no such pattern catalog; build one with "
+                          f"`tacpat library build --out {path}`")
+    try:
+        pf = pq.ParquetFile(path)
+        file_meta = pf.schema_arrow.metadata or {}
+    except (pa.ArrowException, OSError, ValueError) as exc:  # a damaged or non-Parquet file
+        raise TacpatError(f"{path}: not a readable Parquet file ({exc}); restore it from git "
+                          "or rebuild it with `tacpat library build`") from None
+    if META_KEY not in file_meta:
+        raise TacpatError(f"{path}: a Parquet file but not a tacpat pattern catalog (no 'tacpat' "
+                          "metadata); pass the right catalog")
+    try:
+        meta = json.loads(file_meta[META_KEY])
+    except ValueError:
+        raise TacpatError(f"{path}: its 'tacpat' metadata is not valid JSON; the file is "
+                          "corrupt, restore it from git or rebuild it") from None
+    if meta.get("format") != CATALOG_FORMAT:
+        raise TacpatError(f"{path}: a tacpat file of kind {meta.get('format')!r}, not a pattern "
+                          "catalog; pass the right catalog")
+    if int(meta.get("format_version", -1)) > FORMAT_VERSION or int(meta.get("format_version", -1)) < 1:
+        raise TacpatError(f"{path}: catalog format version {meta.get('format_version')} is not "
+                          f"supported by this tacpat (reads 1..{FORMAT_VERSION}); upgrade tacpat")
+    try:
+        table = pf.read().to_pandas()
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise TacpatError(f"{path}: the catalog data cannot be read ({exc}); the file is "
+                          "corrupt, restore it from git or rebuild it") from None
+    _validate_table(table, str(path))
+    spec = {k: v for k, v in meta.items()
+            if k not in ("format", "format_version", "library_version", "n_patterns")}
+    return PatternLibrary(table, spec, source=path.resolve())
+
+
+def _validate_table(table: pd.DataFrame, where: str) -> None:
+    missing = [f.name for f in SCHEMA if f.name not in table.columns]
+    if missing:
+        raise TacpatError(f"{where}: catalog is missing columns {missing}; it is corrupt or foreign")
+    ids = table["pattern_id"].to_numpy()
+    if len(ids) and (np.any(np.diff(np.sort(ids)) == 0) or ids.min() < 0):
+        raise TacpatError(f"{where}: pattern ids must be unique and >= 0; the catalog is corrupt")
+    bad_status = set(table["status"]) - set(STATUSES)
+    if bad_status:
+        raise TacpatError(f"{where}: unknown status values {sorted(bad_status)}; allowed: "
+                          f"{', '.join(STATUSES)}")
+    n_vals = table["triangles_mm"].map(len).to_numpy()
+    if np.any(n_vals != 6 * table["n_triangles"].to_numpy()):
+        raise TacpatError(f"{where}: triangles_mm must hold 6 numbers per triangle "
+                          "(x0 y0 x1 y1 x2 y2); the catalog is corrupt")
+    if len(table) and set(table["grid_kind"]) != {GRID_KIND}:
+        raise TacpatError(f"{where}: unknown grid kind {sorted(set(table['grid_kind']))}")
