@@ -13,6 +13,8 @@ from tacpat.errors import TacpatError
 app = typer.Typer(help="The pattern library (paper §III-B): build, expand, report.",
                   no_args_is_help=True)
 
+# typer declares options as parameter defaults; ruff's B008 is disabled for that in this module.
+# ruff: noqa: B008
 _CONFIG = typer.Option(None, "--config", help="path to line_config.yaml (default: the project's)")
 _JSON = typer.Option(False, "--json", help="print the result as JSON on stdout")
 
@@ -104,3 +106,29 @@ def expand(
           f"added {op['accepted']} of {k} patterns ({op['candidates']} candidates, "
           f"{op['rejected_dispersion']} rejected by dispersion): {len(lib)} -> {len(new)} "
           f"-> {path} [{new.version}]")
+
+
+@app.command("report")
+def report(
+    catalog: Path = typer.Option(None, "--catalog", help="catalog to report on (default: library.catalog)"),
+    out: Path = typer.Option(Path("out/library_report"), "--out",
+                             help="folder for report.json, contact_sheet.png, closest_pairs.png"),
+    sheet_max: int = typer.Option(1200, "--sheet-max", help="patterns on the contact sheet"),
+    n_refine: int = typer.Option(100, "--n-refine",
+                                 help="closest centroid-aligned pairs refined by best alignment"),
+    config: str = _CONFIG,
+    as_json: bool = _JSON,
+) -> None:
+    """Size, delta(S), nearest-neighbour d, IoU separability; JSON + contact sheet + closest pairs."""
+    from tacpat.library import load_library
+    from tacpat.library.report import format_report, write_report
+    cfg, lcfg = _library_config(config)
+    src = Path(catalog) if catalog is not None else cfg.resolve(lcfg.catalog)
+    lib = load_library(src)
+    rep = write_report(lib, out, mm_per_px=cfg.sensor.mm_per_px, sheet_max=sheet_max,
+                       n_refine=n_refine)
+    if as_json:
+        typer.echo(json.dumps(rep, indent=2, default=str))
+    else:
+        typer.echo(format_report(rep))
+        typer.echo("wrote " + ", ".join(rep["files"].values()))
