@@ -1,4 +1,4 @@
-"""Colour -> gradient calibration and Poisson depth, checked on the 24 real GelSight Mini presses."""
+"""Colour -> gradient calibration and Poisson depth, on the 24 real GelSight Mini presses."""
 
 import json
 import subprocess
@@ -10,14 +10,21 @@ import numpy as np
 import pytest
 
 from tacpat.errors import TacpatError
-from tacpat.sensor.calibration import (BallPresses, calibrate, evaluate_on_presses,
-                                       load_ball_presses, load_calibration, locate_ball_contact,
-                                       save_calibration, summarise)
+from tacpat.sensor.calibration import (
+    BallPresses,
+    calibrate,
+    evaluate_on_presses,
+    load_ball_presses,
+    load_calibration,
+    locate_ball_contact,
+    save_calibration,
+    summarise,
+)
 from tacpat.sensor.reconstruct import fit_sphere, measure_ball_press, poisson_depth_px
 from tacpat.sensor.taxim_data import calibration_dir
 
-MM_PER_PX = 0.0295      # Taxim's GelSight Mini data: 640 x 480 at 0.0295 mm/px
-BALL_RADIUS_MM = 2.0    # 4.00 mm ball (Taxim's calibration procedure; the data does not say)
+MM_PER_PX = 0.0295  # Taxim's GelSight Mini data: 640 x 480 at 0.0295 mm/px
+BALL_RADIUS_MM = 2.0  # 4.00 mm ball (Taxim's calibration procedure; the data does not say)
 TACPAT = Path(sys.executable).with_name("tacpat")
 
 
@@ -37,16 +44,16 @@ def cal_first_half(presses):
 
 
 def _sphere_cap(shape_hw, centre, ball_r_px, depth_px):
-    v, u = np.mgrid[0:shape_hw[0], 0:shape_hw[1]].astype(float)
+    v, u = np.mgrid[0 : shape_hw[0], 0 : shape_hw[1]].astype(float)
     d2 = (u - centre[0]) ** 2 + (v - centre[1]) ** 2
-    return np.clip(np.sqrt(np.clip(ball_r_px ** 2 - d2, 0, None)) - (ball_r_px - depth_px), 0, None)
+    return np.clip(np.sqrt(np.clip(ball_r_px**2 - d2, 0, None)) - (ball_r_px - depth_px), 0, None)
 
 
 def test_poisson_integrates_a_sphere_cap_back():
     z = _sphere_cap((120, 160), (83.3, 55.7), 40.0, 10.0)
     gy, gx = np.gradient(z)
     zr = poisson_depth_px(gx, gy)
-    assert np.abs(zr - z).max() < 0.3          # px, with z up to 10 px
+    assert np.abs(zr - z).max() < 0.3  # px, with z up to 10 px
     assert zr[0].max() == 0 and zr[:, -1].max() == 0
 
 
@@ -54,10 +61,10 @@ def test_measure_ball_press_on_an_exact_cap():
     mm = 0.05
     depth = _sphere_cap((200, 240), (121.4, 97.2), 2.0 / mm, 0.6 / mm) * mm
     fit = measure_ball_press(depth, mm)
-    contact_px = np.sqrt(2 * 2.0 * 0.6 - 0.6 ** 2) / mm
+    contact_px = np.sqrt(2 * 2.0 * 0.6 - 0.6**2) / mm
     assert np.hypot(*(fit.centre_px - (121.4, 97.2))) < 0.1
     assert abs(fit.sphere_radius_mm - 2.0) < 0.01
-    assert abs(fit.contact_radius_px - contact_px) < 2.5   # px: the slope peak is ~2 px wide
+    assert abs(fit.contact_radius_px - contact_px) < 2.5  # px: the slope peak is ~2 px wide
 
 
 def test_fit_sphere_refuses_too_few_points():
@@ -80,7 +87,7 @@ def test_held_out_real_presses(presses, train, test):
     assert s["radius_error_px_mean_abs"] < 20.0
     assert abs(s["sphere_radius_mm_mean"] - BALL_RADIUS_MM) < 0.3
     for r in results:
-        assert 0.4 < r.max_depth_mm < 2.0           # pressed, not flat, not through the gel
+        assert 0.4 < r.max_depth_mm < 2.0  # pressed, not flat, not through the gel
         assert 1.3 < r.sphere_radius_mm < 2.8
 
 
@@ -94,8 +101,12 @@ def test_calibration_without_labels_locates_contacts(presses):
 
 
 def test_locate_contact_agrees_with_labels(presses):
-    errs = [np.hypot(*(locate_ball_contact(presses.rgb[i], presses.background_rgb)[0]
-                       - presses.centre_px[i])) for i in range(24)]
+    errs = [
+        np.hypot(
+            *(locate_ball_contact(presses.rgb[i], presses.background_rgb)[0] - presses.centre_px[i])
+        )
+        for i in range(24)
+    ]
     assert np.median(errs) < 10.0
 
 
@@ -104,7 +115,7 @@ def test_no_contact_gives_no_depth_and_locating_fails(presses, cal_first_half):
     bg = presses.background_rgb
     noisy = np.clip(bg + rng.normal(0, 2.0, bg.shape), 0, 255).astype(np.uint8)
     depth = cal_first_half.calibration.depth_mm(noisy, bg)
-    assert depth.max() < 0.05                       # mm: noise does not integrate into a dent
+    assert depth.max() < 0.05  # mm: noise does not integrate into a dent
     with pytest.raises(TacpatError, match="no contact"):
         locate_ball_contact(noisy, bg)
 
@@ -112,7 +123,7 @@ def test_no_contact_gives_no_depth_and_locating_fails(presses, cal_first_half):
 def test_calibration_file_roundtrip_and_refusals(tmp_path, presses, cal_first_half):
     cal = cal_first_half.calibration
     path = save_calibration(cal, tmp_path / "cal.npz")
-    assert [p.name for p in tmp_path.iterdir()] == ["cal.npz"]   # no temp file left behind
+    assert [p.name for p in tmp_path.iterdir()] == ["cal.npz"]  # no temp file left behind
     back = load_calibration(path)
     d1 = cal.depth_mm(presses.rgb[20], presses.background_rgb)
     assert np.array_equal(d1, back.depth_mm(presses.rgb[20], presses.background_rgb))
@@ -143,14 +154,33 @@ def _write_folder(folder: Path, presses: BallPresses, indices, background=True):
 def test_cli_calibrate_folder_and_evaluate(tmp_path, presses, datapack):
     _write_folder(tmp_path / "presses", presses, range(6))
     out = tmp_path / "cal.npz"
-    res = subprocess.run([str(TACPAT), "sensor", "calibrate", str(tmp_path / "presses"),
-                          "--ball-radius-mm", "2.0", "--mm-per-px", "0.0295", "--out", str(out),
-                          "--json"], capture_output=True, text=True)
+    res = subprocess.run(
+        [
+            str(TACPAT),
+            "sensor",
+            "calibrate",
+            str(tmp_path / "presses"),
+            "--ball-radius-mm",
+            "2.0",
+            "--mm-per-px",
+            "0.0295",
+            "--out",
+            str(out),
+            "--json",
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)
     assert summary["presses_used"] == 6 and summary["labels"] == "located from colour"
-    res = subprocess.run([str(TACPAT), "sensor", "evaluate", str(out), str(datapack),
-                          "--select", "12:24", "--json"], capture_output=True, text=True)
+    res = subprocess.run(
+        [str(TACPAT), "sensor", "evaluate", str(out), str(datapack), "--select", "12:24", "--json"],
+        check=False,
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr
     ev = json.loads(res.stdout)
     assert ev["n"] == 12 and ev["centre_error_px_median"] < 12.0
@@ -158,20 +188,58 @@ def test_cli_calibrate_folder_and_evaluate(tmp_path, presses, datapack):
 
 def test_cli_calibrate_bad_inputs(tmp_path, presses):
     _write_folder(tmp_path / "nobg", presses, range(2), background=False)
-    res = subprocess.run([str(TACPAT), "sensor", "calibrate", str(tmp_path / "nobg"),
-                          "--ball-radius-mm", "2", "--mm-per-px", "0.0295",
-                          "--out", str(tmp_path / "c.npz")], capture_output=True, text=True)
+    res = subprocess.run(
+        [
+            str(TACPAT),
+            "sensor",
+            "calibrate",
+            str(tmp_path / "nobg"),
+            "--ball-radius-mm",
+            "2",
+            "--mm-per-px",
+            "0.0295",
+            "--out",
+            str(tmp_path / "c.npz"),
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 2 and "no background image" in res.stderr
     # Images not at the configured 320x240 and no --mm-per-px: refused, nothing written.
     _write_folder(tmp_path / "big", presses, range(2))
     (tmp_path / "big" / "broken.png").write_bytes(b"not a png")
-    res = subprocess.run([str(TACPAT), "sensor", "calibrate", str(tmp_path / "big"),
-                          "--ball-radius-mm", "2", "--out", str(tmp_path / "c.npz")],
-                         capture_output=True, text=True)
+    res = subprocess.run(
+        [
+            str(TACPAT),
+            "sensor",
+            "calibrate",
+            str(tmp_path / "big"),
+            "--ball-radius-mm",
+            "2",
+            "--out",
+            str(tmp_path / "c.npz"),
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 2 and "broken.png: not a readable image" in res.stderr
     (tmp_path / "big" / "broken.png").unlink()
-    res = subprocess.run([str(TACPAT), "sensor", "calibrate", str(tmp_path / "big"),
-                          "--ball-radius-mm", "2", "--out", str(tmp_path / "c.npz")],
-                         capture_output=True, text=True)
+    res = subprocess.run(
+        [
+            str(TACPAT),
+            "sensor",
+            "calibrate",
+            str(tmp_path / "big"),
+            "--ball-radius-mm",
+            "2",
+            "--out",
+            str(tmp_path / "c.npz"),
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 2 and "pass --mm-per-px" in res.stderr
     assert not (tmp_path / "c.npz").exists()

@@ -25,7 +25,8 @@ background frame was taken under the same lighting as the presses.
 Calibration file (``.npz``, written atomically by :func:`save_calibration`): ``table_gxy``
 (Nr, Ng, Nb, 2) float32 gradients, ``diff_lo`` (3,) float32 colour difference of cell 0,
 ``bin_size`` float, ``mm_per_px`` float, ``shape_hw`` (2,) int, ``ball_radius_mm`` float,
-``n_presses`` int, ``blur_sigma_px`` float, ``noise_diff`` float, ``format`` = "tacpat.colour_lut.v1".
+``n_presses`` int, ``blur_sigma_px`` float, ``noise_diff`` float,
+``format`` = "tacpat.colour_lut.v1".
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ BACKGROUND_STEMS = ("background", "bg", "f0")
 # Ball-press data
 # --------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class BallPresses:
     """Images of a ball pressed into the gel, the no-contact background, optional contact labels.
@@ -69,17 +71,24 @@ class BallPresses:
     def __post_init__(self) -> None:
         n = len(self.rgb)
         if self.rgb.ndim != 4 or self.rgb.shape[3] != 3 or self.rgb.dtype != np.uint8:
-            raise TacpatError(f"ball presses must be (N, H, W, 3) uint8 RGB, got "
-                              f"{self.rgb.dtype} {self.rgb.shape}")
+            raise TacpatError(
+                f"ball presses must be (N, H, W, 3) uint8 RGB, got "
+                f"{self.rgb.dtype} {self.rgb.shape}"
+            )
         if self.background_rgb.shape != self.rgb.shape[1:] or self.background_rgb.dtype != np.uint8:
-            raise TacpatError(f"background must be uint8 {self.rgb.shape[1:]}, got "
-                              f"{self.background_rgb.dtype} {self.background_rgb.shape}")
+            raise TacpatError(
+                f"background must be uint8 {self.rgb.shape[1:]}, got "
+                f"{self.background_rgb.dtype} {self.background_rgb.shape}"
+            )
         if (self.centre_px is None) != (self.radius_px is None):
             raise TacpatError("contact labels need both centres and radii, or neither")
-        if self.centre_px is not None and (self.centre_px.shape != (n, 2)
-                                           or self.radius_px.shape != (n,)):
-            raise TacpatError(f"contact labels must be centres (N, 2) and radii (N,) for N={n} "
-                              f"presses, got {self.centre_px.shape} and {self.radius_px.shape}")
+        if self.centre_px is not None and (
+            self.centre_px.shape != (n, 2) or self.radius_px.shape != (n,)
+        ):
+            raise TacpatError(
+                f"contact labels must be centres (N, 2) and radii (N,) for N={n} "
+                f"presses, got {self.centre_px.shape} and {self.radius_px.shape}"
+            )
         if not self.names:
             object.__setattr__(self, "names", tuple(f"press {i}" for i in range(n)))
 
@@ -90,13 +99,16 @@ class BallPresses:
     def shape_hw(self) -> tuple[int, int]:
         return (int(self.rgb.shape[1]), int(self.rgb.shape[2]))
 
-    def subset(self, indices) -> "BallPresses":
+    def subset(self, indices) -> BallPresses:
         """The presses at ``indices`` (same background)."""
         idx = np.asarray(indices, dtype=int)
-        return replace(self, rgb=self.rgb[idx],
-                       centre_px=None if self.centre_px is None else self.centre_px[idx],
-                       radius_px=None if self.radius_px is None else self.radius_px[idx],
-                       names=tuple(self.names[i] for i in idx))
+        return replace(
+            self,
+            rgb=self.rgb[idx],
+            centre_px=None if self.centre_px is None else self.centre_px[idx],
+            radius_px=None if self.radius_px is None else self.radius_px[idx],
+            names=tuple(self.names[i] for i in idx),
+        )
 
 
 def load_ball_presses(path: str | Path, background: str | Path | None = None) -> BallPresses:
@@ -132,12 +144,19 @@ def load_ball_presses(path: str | Path, background: str | Path | None = None) ->
             centre = npz["centre_px"].astype(float) if "centre_px" in keys else None
             radius = npz["radius_px"].astype(float) if "radius_px" in keys else None
         else:
-            raise TacpatError(f"{path}: expected keys rgb + background_rgb (tacpat) or imgs + f0 "
-                              f"(Taxim dataPack), found {sorted(keys)}")
+            raise TacpatError(
+                f"{path}: expected keys rgb + background_rgb (tacpat) or imgs + f0 "
+                f"(Taxim dataPack), found {sorted(keys)}"
+            )
     if rgb.ndim == 3:  # a single press
         rgb = rgb[None]
-    return BallPresses(np.ascontiguousarray(rgb), np.ascontiguousarray(bg), centre, radius,
-                       names=tuple(f"{path.name}[{i}]" for i in range(len(rgb))))
+    return BallPresses(
+        np.ascontiguousarray(rgb),
+        np.ascontiguousarray(bg),
+        centre,
+        radius,
+        names=tuple(f"{path.name}[{i}]" for i in range(len(rgb))),
+    )
 
 
 def _read_rgb(path: Path) -> np.ndarray:
@@ -152,13 +171,18 @@ def _load_press_folder(folder: Path, background: str | Path | None) -> BallPress
     if background is None:
         bg_files = [p for p in files if p.stem.lower() in BACKGROUND_STEMS]
         if not bg_files:
-            raise TacpatError(f"{folder}: no background image; name the no-contact frame "
-                              f"background.png (or pass --background FILE)")
+            raise TacpatError(
+                f"{folder}: no background image; name the no-contact frame "
+                f"background.png (or pass --background FILE)"
+            )
         bg_path = bg_files[0]
     else:
         bg_path = Path(background)
-    press_files = [p for p in files if p.resolve() != bg_path.resolve()
-                   and p.stem.lower() not in BACKGROUND_STEMS]
+    press_files = [
+        p
+        for p in files
+        if p.resolve() != bg_path.resolve() and p.stem.lower() not in BACKGROUND_STEMS
+    ]
     if not press_files:
         raise TacpatError(f"{folder}: no ball-press images found ({', '.join(IMAGE_SUFFIXES)})")
     bg = _read_rgb(bg_path)
@@ -166,28 +190,35 @@ def _load_press_folder(folder: Path, background: str | Path | None) -> BallPress
     for p in press_files:
         img = _read_rgb(p)
         if img.shape != bg.shape:
-            raise TacpatError(f"{p}: image is {img.shape[1]}x{img.shape[0]} but the background "
-                              f"{bg_path.name} is {bg.shape[1]}x{bg.shape[0]}; all images must "
-                              f"come from the same sensor setting")
+            raise TacpatError(
+                f"{p}: image is {img.shape[1]}x{img.shape[0]} but the background "
+                f"{bg_path.name} is {bg.shape[1]}x{bg.shape[0]}; all images must "
+                f"come from the same sensor setting"
+            )
         imgs.append(img)
-    return BallPresses(np.stack(imgs), np.ascontiguousarray(bg),
-                       names=tuple(p.name for p in press_files))
+    return BallPresses(
+        np.stack(imgs), np.ascontiguousarray(bg), names=tuple(p.name for p in press_files)
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Contact from colour
 # --------------------------------------------------------------------------------------------
 
-def colour_difference(rgb: np.ndarray, background_rgb: np.ndarray,
-                      blur_sigma_px: float = 1.0) -> np.ndarray:
+
+def colour_difference(
+    rgb: np.ndarray, background_rgb: np.ndarray, blur_sigma_px: float = 1.0
+) -> np.ndarray:
     """Signed colour change (H, W, 3) float32 of a frame against its background, lightly blurred.
 
     The blur (Gaussian, ``blur_sigma_px``) removes pixel noise before the lookup; it is small
     against any contact feature.
     """
     if rgb.shape != background_rgb.shape or rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise TacpatError(f"frame {rgb.shape} and background {background_rgb.shape} must both be "
-                          f"(H, W, 3) of the same size")
+        raise TacpatError(
+            f"frame {rgb.shape} and background {background_rgb.shape} must both be "
+            f"(H, W, 3) of the same size"
+        )
     diff = rgb.astype(np.float32) - background_rgb.astype(np.float32)
     if blur_sigma_px > 0:
         diff = cv2.GaussianBlur(diff, (0, 0), blur_sigma_px)
@@ -200,8 +231,9 @@ def noise_level(diff: np.ndarray) -> float:
     return float(np.median(mag) * 1.4826 + 1e-6)
 
 
-def locate_ball_contact(rgb: np.ndarray, background_rgb: np.ndarray,
-                        min_radius_px: float = 3.0) -> tuple[np.ndarray, float]:
+def locate_ball_contact(
+    rgb: np.ndarray, background_rgb: np.ndarray, min_radius_px: float = 3.0
+) -> tuple[np.ndarray, float]:
     """Contact circle of a ball press from the colour change alone: ((u, v) px, radius px).
 
     The region that changed colour clearly (more than 35 % of the strongest change and well above
@@ -213,8 +245,10 @@ def locate_ball_contact(rgb: np.ndarray, background_rgb: np.ndarray,
     noise = noise_level(diff)
     peak = float(np.percentile(mag, 99.95))
     if peak < 8.0 * noise or peak < 10.0:
-        raise TacpatError(f"no contact found: the strongest colour change ({peak:.1f}) is at the "
-                          f"noise level ({noise:.1f}); press the ball into the gel")
+        raise TacpatError(
+            f"no contact found: the strongest colour change ({peak:.1f}) is at the "
+            f"noise level ({noise:.1f}); press the ball into the gel"
+        )
     mask = mag > max(0.35 * peak, 6.0 * noise)
     labels, n = ndimage.label(mask)
     sizes = ndimage.sum(mask, labels, index=np.arange(1, n + 1))
@@ -230,6 +264,7 @@ def locate_ball_contact(rgb: np.ndarray, background_rgb: np.ndarray,
 # The lookup table
 # --------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class ColourCalibration:
     """Colour difference -> surface gradient lookup table (see the module docstring)."""
@@ -244,7 +279,9 @@ class ColourCalibration:
     blur_sigma_px: float = 1.0
     noise_diff: float = 0.0
 
-    def gradients(self, rgb: np.ndarray, background_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def gradients(
+        self, rgb: np.ndarray, background_rgb: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel gradient (gx, gy) of the indentation depth, dimensionless, from colour."""
         self._check_shape(rgb.shape[:2])
         diff = colour_difference(rgb, background_rgb, self.blur_sigma_px)
@@ -265,23 +302,28 @@ class ColourCalibration:
 
     def _check_shape(self, shape_hw) -> None:
         if tuple(shape_hw) != tuple(self.shape_hw):
-            raise TacpatError(f"frame is {shape_hw[1]}x{shape_hw[0]} px but the calibration was "
-                              f"made at {self.shape_hw[1]}x{self.shape_hw[0]}; calibrate at the "
-                              f"sensor's configured resolution")
+            raise TacpatError(
+                f"frame is {shape_hw[1]}x{shape_hw[0]} px but the calibration was "
+                f"made at {self.shape_hw[1]}x{self.shape_hw[0]}; calibrate at the "
+                f"sensor's configured resolution"
+            )
 
 
-def ball_gradients(shape_hw: tuple[int, int], centre_px, contact_radius_px: float,
-                   ball_radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ball_gradients(
+    shape_hw: tuple[int, int], centre_px, contact_radius_px: float, ball_radius_px: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gradient (gx, gy) of the depth of a ball press inside its contact, and the contact mask."""
     if contact_radius_px >= ball_radius_px:
-        raise TacpatError(f"contact radius {contact_radius_px:.1f} px is not smaller than the ball "
-                          f"radius {ball_radius_px:.1f} px; check --ball-radius-mm and --mm-per-px")
+        raise TacpatError(
+            f"contact radius {contact_radius_px:.1f} px is not smaller than the ball "
+            f"radius {ball_radius_px:.1f} px; check --ball-radius-mm and --mm-per-px"
+        )
     h, w = shape_hw
     v, u = np.mgrid[0:h, 0:w].astype(float)
     du, dv = u - centre_px[0], v - centre_px[1]
-    d2 = du ** 2 + dv ** 2
-    inside = d2 < contact_radius_px ** 2
-    root = np.sqrt(np.clip(ball_radius_px ** 2 - d2, 1e-9, None))
+    d2 = du**2 + dv**2
+    inside = d2 < contact_radius_px**2
+    root = np.sqrt(np.clip(ball_radius_px**2 - d2, 1e-9, None))
     gx = np.where(inside, -du / root, 0.0)
     gy = np.where(inside, -dv / root, 0.0)
     return gx, gy, inside
@@ -298,9 +340,15 @@ class CalibrationReport:
     n_cells_filled: int
 
 
-def calibrate(presses: BallPresses, ball_radius_mm: float, mm_per_px: float,
-              bin_size: float = 4.0, blur_sigma_px: float = 1.0,
-              flat_ring_factor: float = 2.0, flat_stride_px: int = 4) -> CalibrationReport:
+def calibrate(
+    presses: BallPresses,
+    ball_radius_mm: float,
+    mm_per_px: float,
+    bin_size: float = 4.0,
+    blur_sigma_px: float = 1.0,
+    flat_ring_factor: float = 2.0,
+    flat_stride_px: int = 4,
+) -> CalibrationReport:
     """Build the colour -> gradient lookup table from ball presses of a known radius.
 
     Parameters
@@ -320,8 +368,10 @@ def calibrate(presses: BallPresses, ball_radius_mm: float, mm_per_px: float,
     others go on; at least one usable press is needed.
     """
     if not (ball_radius_mm > 0 and mm_per_px > 0 and bin_size > 0):
-        raise TacpatError(f"ball radius ({ball_radius_mm} mm), mm per px ({mm_per_px}) and bin "
-                          f"size ({bin_size}) must be positive")
+        raise TacpatError(
+            f"ball radius ({ball_radius_mm} mm), mm per px ({mm_per_px}) and bin "
+            f"size ({bin_size}) must be positive"
+        )
     ball_radius_px = ball_radius_mm / mm_per_px
     h, w = presses.shape_hw
     vv, uu = np.mgrid[0:h, 0:w]
@@ -352,7 +402,7 @@ def calibrate(presses: BallPresses, ball_radius_mm: float, mm_per_px: float,
     diff_all = np.concatenate(diffs)
     grad_all = np.concatenate(grads)
     diff_lo = np.floor(diff_all.min(axis=0) / bin_size) * bin_size - bin_size
-    n_bins = (np.ceil((diff_all.max(axis=0) - diff_lo) / bin_size).astype(int) + 2)
+    n_bins = np.ceil((diff_all.max(axis=0) - diff_lo) / bin_size).astype(int) + 2
     idx = np.clip(np.floor((diff_all - diff_lo) / bin_size).astype(int), 0, n_bins - 1)
     flat_idx = np.ravel_multi_index(idx.T, n_bins)
     n_cells = int(np.prod(n_bins))
@@ -366,27 +416,41 @@ def calibrate(presses: BallPresses, ball_radius_mm: float, mm_per_px: float,
     # Unreached cells take the nearest reached cell's gradient (nearest in colour space).
     _, nearest = ndimage.distance_transform_edt(~filled.reshape(n_bins), return_indices=True)
     table = table[nearest[0], nearest[1], nearest[2]]
-    cal = ColourCalibration(table_gxy=table.astype(np.float32), diff_lo=diff_lo.astype(np.float32),
-                            bin_size=float(bin_size), mm_per_px=float(mm_per_px),
-                            shape_hw=(h, w), ball_radius_mm=float(ball_radius_mm),
-                            n_presses=len(used), blur_sigma_px=float(blur_sigma_px),
-                            noise_diff=float(np.median(noises)))
-    return CalibrationReport(cal, tuple(used), tuple(skipped), int(len(diff_all)), int(filled.sum()))
+    cal = ColourCalibration(
+        table_gxy=table.astype(np.float32),
+        diff_lo=diff_lo.astype(np.float32),
+        bin_size=float(bin_size),
+        mm_per_px=float(mm_per_px),
+        shape_hw=(h, w),
+        ball_radius_mm=float(ball_radius_mm),
+        n_presses=len(used),
+        blur_sigma_px=float(blur_sigma_px),
+        noise_diff=float(np.median(noises)),
+    )
+    return CalibrationReport(cal, tuple(used), tuple(skipped), len(diff_all), int(filled.sum()))
 
 
 # --------------------------------------------------------------------------------------------
 # File
 # --------------------------------------------------------------------------------------------
 
+
 def save_calibration(cal: ColourCalibration, path: str | Path) -> Path:
     """Write a calibration ``.npz`` atomically (temp file in the same folder, then rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = dict(format=np.str_(CALIBRATION_FORMAT), table_gxy=cal.table_gxy, diff_lo=cal.diff_lo,
-                bin_size=np.float64(cal.bin_size), mm_per_px=np.float64(cal.mm_per_px),
-                shape_hw=np.asarray(cal.shape_hw, dtype=np.int64),
-                ball_radius_mm=np.float64(cal.ball_radius_mm), n_presses=np.int64(cal.n_presses),
-                blur_sigma_px=np.float64(cal.blur_sigma_px), noise_diff=np.float64(cal.noise_diff))
+    data = {
+        "format": np.str_(CALIBRATION_FORMAT),
+        "table_gxy": cal.table_gxy,
+        "diff_lo": cal.diff_lo,
+        "bin_size": np.float64(cal.bin_size),
+        "mm_per_px": np.float64(cal.mm_per_px),
+        "shape_hw": np.asarray(cal.shape_hw, dtype=np.int64),
+        "ball_radius_mm": np.float64(cal.ball_radius_mm),
+        "n_presses": np.int64(cal.n_presses),
+        "blur_sigma_px": np.float64(cal.blur_sigma_px),
+        "noise_diff": np.float64(cal.noise_diff),
+    }
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
     try:
         with os.fdopen(fd, "wb") as fh:
@@ -402,33 +466,43 @@ def load_calibration(path: str | Path) -> ColourCalibration:
     """Read a calibration written by :func:`save_calibration`; anything else is refused."""
     path = Path(path)
     if not path.is_file():
-        raise TacpatError(f"{path}: no such calibration file; make one with "
-                          f"`tacpat sensor calibrate PRESSES --ball-radius-mm R --out {path.name}`")
+        raise TacpatError(
+            f"{path}: no such calibration file; make one with "
+            f"`tacpat sensor calibrate PRESSES --ball-radius-mm R --out {path.name}`"
+        )
     try:
         with np.load(path, allow_pickle=False) as npz:
             d = {k: npz[k] for k in npz.files}
     except Exception as exc:
         raise TacpatError(f"{path}: not a readable calibration .npz ({exc})") from exc
     if d.get("format", np.str_("")).item() != CALIBRATION_FORMAT:
-        raise TacpatError(f"{path}: not a tacpat colour calibration (format "
-                          f"{CALIBRATION_FORMAT!r} expected); recreate it with `tacpat sensor "
-                          f"calibrate`")
+        raise TacpatError(
+            f"{path}: not a tacpat colour calibration (format "
+            f"{CALIBRATION_FORMAT!r} expected); recreate it with `tacpat sensor "
+            f"calibrate`"
+        )
     table = d["table_gxy"]
     if table.ndim != 4 or table.shape[3] != 2 or not np.isfinite(table).all():
-        raise TacpatError(f"{path}: 'table_gxy' must be a finite (Nr, Ng, Nb, 2) array, got "
-                          f"{table.shape}")
-    return ColourCalibration(table_gxy=table.astype(np.float32),
-                             diff_lo=d["diff_lo"].astype(np.float32),
-                             bin_size=float(d["bin_size"]), mm_per_px=float(d["mm_per_px"]),
-                             shape_hw=tuple(int(x) for x in d["shape_hw"]),
-                             ball_radius_mm=float(d["ball_radius_mm"]),
-                             n_presses=int(d["n_presses"]), blur_sigma_px=float(d["blur_sigma_px"]),
-                             noise_diff=float(d["noise_diff"]))
+        raise TacpatError(
+            f"{path}: 'table_gxy' must be a finite (Nr, Ng, Nb, 2) array, got {table.shape}"
+        )
+    return ColourCalibration(
+        table_gxy=table.astype(np.float32),
+        diff_lo=d["diff_lo"].astype(np.float32),
+        bin_size=float(d["bin_size"]),
+        mm_per_px=float(d["mm_per_px"]),
+        shape_hw=tuple(int(x) for x in d["shape_hw"]),
+        ball_radius_mm=float(d["ball_radius_mm"]),
+        n_presses=int(d["n_presses"]),
+        blur_sigma_px=float(d["blur_sigma_px"]),
+        noise_diff=float(d["noise_diff"]),
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Evaluation against labelled presses
 # --------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class PressResult:
@@ -466,9 +540,17 @@ def evaluate_on_presses(cal: ColourCalibration, presses: BallPresses) -> list[Pr
     for i, name in enumerate(presses.names):
         depth = cal.depth_mm(presses.rgb[i], presses.background_rgb)
         fit = measure_ball_press(depth, cal.mm_per_px)
-        results.append(PressResult(name, presses.centre_px[i].astype(float),
-                                   float(presses.radius_px[i]), fit.centre_px,
-                                   fit.contact_radius_px, fit.sphere_radius_mm, fit.max_depth_mm))
+        results.append(
+            PressResult(
+                name,
+                presses.centre_px[i].astype(float),
+                float(presses.radius_px[i]),
+                fit.centre_px,
+                fit.contact_radius_px,
+                fit.sphere_radius_mm,
+                fit.max_depth_mm,
+            )
+        )
     return results
 
 
@@ -477,12 +559,14 @@ def summarise(results: list[PressResult], ball_radius_mm: float) -> dict:
     ce = np.array([r.centre_error_px for r in results])
     re = np.array([r.radius_error_px for r in results])
     rs = np.array([r.sphere_radius_mm for r in results])
-    return dict(n=len(results),
-                centre_error_px_mean=round(float(ce.mean()), 2),
-                centre_error_px_median=round(float(np.median(ce)), 2),
-                centre_error_px_max=round(float(ce.max()), 2),
-                radius_error_px_mean=round(float(re.mean()), 2),
-                radius_error_px_mean_abs=round(float(np.abs(re).mean()), 2),
-                sphere_radius_mm_mean=round(float(rs.mean()), 3),
-                sphere_radius_mm_std=round(float(rs.std()), 3),
-                sphere_radius_error_mm_mean_abs=round(float(np.abs(rs - ball_radius_mm).mean()), 3))
+    return {
+        "n": len(results),
+        "centre_error_px_mean": round(float(ce.mean()), 2),
+        "centre_error_px_median": round(float(np.median(ce)), 2),
+        "centre_error_px_max": round(float(ce.max()), 2),
+        "radius_error_px_mean": round(float(re.mean()), 2),
+        "radius_error_px_mean_abs": round(float(np.abs(re).mean()), 2),
+        "sphere_radius_mm_mean": round(float(rs.mean()), 3),
+        "sphere_radius_mm_std": round(float(rs.std()), 3),
+        "sphere_radius_error_mm_mean_abs": round(float(np.abs(rs - ball_radius_mm).mean()), 3),
+    }

@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Self
 
 import cv2
 import numpy as np
@@ -60,7 +61,9 @@ class VideoDevice:
         return "gelsight" in self.name.lower()
 
 
-def list_video_devices(sys_root: Path = Path("/sys"), dev_root: Path = Path("/dev")) -> list[VideoDevice]:
+def list_video_devices(
+    sys_root: Path = Path("/sys"), dev_root: Path = Path("/dev")
+) -> list[VideoDevice]:
     """Every video4linux capture node (``index`` 0: a UVC camera also creates metadata nodes)."""
     class_dir = Path(sys_root) / "class" / "video4linux"
     if not class_dir.is_dir():
@@ -79,36 +82,54 @@ def list_video_devices(sys_root: Path = Path("/sys"), dev_root: Path = Path("/de
         index = int(index_text) if index_text.isdigit() else 0
         if index != 0:
             continue
-        devices.append(VideoDevice(Path(dev_root) / node.name, name, _video_number(node.name),
-                                   tuple(links.get(node.name, []))))
+        devices.append(
+            VideoDevice(
+                Path(dev_root) / node.name,
+                name,
+                _video_number(node.name),
+                tuple(links.get(node.name, [])),
+            )
+        )
     return devices
 
 
-def find_gelsight(device_name: str = "GelSight Mini", device_path: str | Path | None = None,
-                  sys_root: Path = Path("/sys"), dev_root: Path = Path("/dev")) -> VideoDevice:
+def find_gelsight(
+    device_name: str = "GelSight Mini",
+    device_path: str | Path | None = None,
+    sys_root: Path = Path("/sys"),
+    dev_root: Path = Path("/dev"),
+) -> VideoDevice:
     """The GelSight to open: the one at ``device_path`` (checked) or the only one named so."""
     devices = list_video_devices(sys_root, dev_root)
     if device_path is not None:
         wanted = Path(device_path)
-        wanted_name = (Path(wanted.readlink()).name if wanted.is_symlink() else wanted.name)
+        wanted_name = Path(wanted.readlink()).name if wanted.is_symlink() else wanted.name
         for dev in devices:
             if dev.path.name == wanted_name or wanted in dev.by_id:
                 if device_name.lower() not in dev.name.lower():
-                    raise TacpatError(f"{device_path} is {dev.name!r}, not a {device_name!r}; "
-                                      f"set sensor.gelsight_mini.device_path to the GelSight "
-                                      f"(see `tacpat sensor list`)")
+                    raise TacpatError(
+                        f"{device_path} is {dev.name!r}, not a {device_name!r}; "
+                        f"set sensor.gelsight_mini.device_path to the GelSight "
+                        f"(see `tacpat sensor list`)"
+                    )
                 return dev
-        raise TacpatError(f"{device_path}: no such video device; plug the sensor in or fix "
-                          f"sensor.gelsight_mini.device_path (see `tacpat sensor list`)")
+        raise TacpatError(
+            f"{device_path}: no such video device; plug the sensor in or fix "
+            f"sensor.gelsight_mini.device_path (see `tacpat sensor list`)"
+        )
     matches = [d for d in devices if device_name.lower() in d.name.lower()]
     if not matches:
         seen = ", ".join(f"{d.path} ({d.name})" for d in devices) or "none"
-        raise TacpatError(f"no video device named {device_name!r} found (video devices: {seen}); "
-                          f"plug in the GelSight Mini or set sensor.gelsight_mini.device_path")
+        raise TacpatError(
+            f"no video device named {device_name!r} found (video devices: {seen}); "
+            f"plug in the GelSight Mini or set sensor.gelsight_mini.device_path"
+        )
     if len(matches) > 1:
-        raise TacpatError(f"{len(matches)} devices named {device_name!r}: "
-                          f"{', '.join(str(d.path) for d in matches)}; choose one with "
-                          f"sensor.gelsight_mini.device_path (a /dev/v4l/by-id link is stable)")
+        raise TacpatError(
+            f"{len(matches)} devices named {device_name!r}: "
+            f"{', '.join(str(d.path) for d in matches)}; choose one with "
+            f"sensor.gelsight_mini.device_path (a /dev/v4l/by-id link is stable)"
+        )
     return matches[0]
 
 
@@ -128,19 +149,23 @@ def _video_number(name: str) -> int:
 # Image path: crop, resize, mount
 # --------------------------------------------------------------------------------------------
 
-def crop_and_resize(raw: np.ndarray, crop_fraction: float, width_px: int, height_px: int) -> np.ndarray:
+
+def crop_and_resize(
+    raw: np.ndarray, crop_fraction: float, width_px: int, height_px: int
+) -> np.ndarray:
     """Cut ``crop_fraction`` of the height/width from each border, then resize (area filter)."""
     h, w = raw.shape[:2]
     dy, dx = int(h * crop_fraction), int(w * crop_fraction)
-    inner = raw[dy:h - dy, dx:w - dx]
+    inner = raw[dy : h - dy, dx : w - dx]
     if inner.shape[0] < 2 or inner.shape[1] < 2:
         raise TacpatError(f"crop_fraction {crop_fraction} leaves nothing of a {w}x{h} frame")
     interp = cv2.INTER_AREA if inner.shape[1] >= width_px else cv2.INTER_LINEAR
     return cv2.resize(inner, (width_px, height_px), interpolation=interp)
 
 
-def apply_mounting(img: np.ndarray, flip_horizontal: bool, flip_vertical: bool,
-                   rotation_deg: int) -> np.ndarray:
+def apply_mounting(
+    img: np.ndarray, flip_horizontal: bool, flip_vertical: bool, rotation_deg: int
+) -> np.ndarray:
     """Mounting correction: mirror columns and/or rows, then rotate clockwise by 0/90/180/270."""
     if flip_horizontal:
         img = img[:, ::-1]
@@ -159,8 +184,10 @@ def unusable_reason(rgb: np.ndarray, background_rgb: np.ndarray | None) -> str |
         return f"black image (mean brightness {mean:.1f} of 255): LEDs off or lens covered"
     saturated = float((rgb == 255).any(axis=2).mean())
     if saturated > SATURATED_SHARE:
-        return (f"saturated image ({100 * saturated:.1f}% of pixels at 255): exposure too high "
-                f"or stray light")
+        return (
+            f"saturated image ({100 * saturated:.1f}% of pixels at 255): exposure too high "
+            f"or stray light"
+        )
     if background_rgb is not None:
         change = np.linalg.norm(colour_difference(rgb, background_rgb, 2.0), axis=2)
         if float((change > CONTACT_DIFF_LEVEL).mean()) < CONTACT_MIN_SHARE:
@@ -171,6 +198,7 @@ def unusable_reason(rgb: np.ndarray, background_rgb: np.ndarray | None) -> str |
 # --------------------------------------------------------------------------------------------
 # The sensor
 # --------------------------------------------------------------------------------------------
+
 
 class GelSightMini:
     """A real GelSight Mini behind :class:`tacpat.sensor.base.TactileSensor`.
@@ -188,12 +216,18 @@ class GelSightMini:
     clock : timestamp source, seconds.
     """
 
-    def __init__(self, config: SensorConfig, calibration: ColourCalibration | None = None, *,
-                 allow_uncalibrated: bool = False,
-                 open_capture: Callable[[str], object] | None = None,
-                 sys_root: Path = Path("/sys"), dev_root: Path = Path("/dev"),
-                 clock: Callable[[], float] = time.time,
-                 config_dir: Path | None = None) -> None:
+    def __init__(
+        self,
+        config: SensorConfig,
+        calibration: ColourCalibration | None = None,
+        *,
+        allow_uncalibrated: bool = False,
+        open_capture: Callable[[str], object] | None = None,
+        sys_root: Path = Path("/sys"),
+        dev_root: Path = Path("/dev"),
+        clock: Callable[[], float] = time.time,
+        config_dir: Path | None = None,
+    ) -> None:
         self.config = config
         gs: GelSightMiniConfig = config.gelsight_mini
         self._gs = gs
@@ -204,20 +238,25 @@ class GelSightMini:
                 path = config_dir / path
             calibration = load_calibration(path)
         if calibration is None and not allow_uncalibrated:
-            raise TacpatError("the GelSight Mini has no colour calibration, so it cannot measure "
-                              "depth; set sensor.gelsight_mini.calibration to a file made by "
-                              "`tacpat sensor calibrate` (or capture raw images with --no-depth)")
+            raise TacpatError(
+                "the GelSight Mini has no colour calibration, so it cannot measure "
+                "depth; set sensor.gelsight_mini.calibration to a file made by "
+                "`tacpat sensor calibrate` (or capture raw images with --no-depth)"
+            )
         self.calibration = calibration
         self.device = find_gelsight(gs.device_name, gs.device_path, sys_root, dev_root)
-        self.sensor_id = "gelsight_mini:" + (self.device.by_id[0].name if self.device.by_id
-                                             else self.device.path.name)
+        self.sensor_id = "gelsight_mini:" + (
+            self.device.by_id[0].name if self.device.by_id else self.device.path.name
+        )
         self._check_calibration_fits()
         opener = open_capture or (lambda p: cv2.VideoCapture(p, cv2.CAP_V4L2))
         self._cap = opener(str(self.device.path))
         if not self._cap.isOpened():
-            raise TacpatError(f"{self.device.path} ({self.device.name}) could not be opened; is it "
-                              f"in use by another program, or do you lack permission (group "
-                              f"'video')?")
+            raise TacpatError(
+                f"{self.device.path} ({self.device.name}) could not be opened; is it "
+                f"in use by another program, or do you lack permission (group "
+                f"'video')?"
+            )
         try:
             for _ in range(gs.warmup_frames):
                 self._read_raw()
@@ -232,10 +271,12 @@ class GelSightMini:
             return
         shape = self.output_shape_hw
         if tuple(cal.shape_hw) != shape or abs(cal.mm_per_px / self.config.mm_per_px - 1) > 0.01:
-            raise TacpatError(f"the calibration was made at {cal.shape_hw[1]}x{cal.shape_hw[0]} px, "
-                              f"{cal.mm_per_px} mm/px, but the sensor is configured for "
-                              f"{shape[1]}x{shape[0]} px, {self.config.mm_per_px} mm/px; calibrate "
-                              f"again at the configured resolution")
+            raise TacpatError(
+                f"the calibration was made at {cal.shape_hw[1]}x{cal.shape_hw[0]} px, "
+                f"{cal.mm_per_px} mm/px, but the sensor is configured for "
+                f"{shape[1]}x{shape[0]} px, {self.config.mm_per_px} mm/px; calibrate "
+                f"again at the configured resolution"
+            )
 
     @property
     def output_shape_hw(self) -> tuple[int, int]:
@@ -250,16 +291,20 @@ class GelSightMini:
             ok, bgr = self._cap.read()
             if ok and bgr is not None and bgr.ndim == 3 and bgr.shape[2] == 3:
                 return bgr
-        raise TacpatError(f"{self.device.path}: {attempts} frame reads in a row failed (cable, "
-                          f"USB bandwidth, or the camera was unplugged); reconnect the sensor")
+        raise TacpatError(
+            f"{self.device.path}: {attempts} frame reads in a row failed (cable, "
+            f"USB bandwidth, or the camera was unplugged); reconnect the sensor"
+        )
 
     def _read_rgb(self) -> np.ndarray:
         """One frame: BGR -> RGB, border crop + resize, mounting correction."""
         bgr = self._read_raw()
-        img = crop_and_resize(bgr, self._gs.crop_fraction, self.config.width_px,
-                              self.config.height_px)
-        img = apply_mounting(img[..., ::-1], self._gs.flip_horizontal, self._gs.flip_vertical,
-                             self._gs.rotation_deg)
+        img = crop_and_resize(
+            bgr, self._gs.crop_fraction, self.config.width_px, self.config.height_px
+        )
+        img = apply_mounting(
+            img[..., ::-1], self._gs.flip_horizontal, self._gs.flip_vertical, self._gs.rotation_deg
+        )
         return np.ascontiguousarray(img)
 
     def _capture_background(self, n_frames: int) -> np.ndarray:
@@ -267,9 +312,11 @@ class GelSightMini:
         h, w = raw.shape[:2]
         want = self.config.width_px / self.config.height_px
         if abs((w / h) / want - 1) > 0.05:
-            raise TacpatError(f"{self.device.path} streams {w}x{h} frames, not the {want:.2f}:1 "
-                              f"aspect of a GelSight Mini (3280x2464 raw); is this the right "
-                              f"camera, and are sensor.width_px/height_px right?")
+            raise TacpatError(
+                f"{self.device.path} streams {w}x{h} frames, not the {want:.2f}:1 "
+                f"aspect of a GelSight Mini (3280x2464 raw); is this the right "
+                f"camera, and are sensor.width_px/height_px right?"
+            )
         frames = [self._read_rgb().astype(np.float64) for _ in range(n_frames)]
         background = np.clip(np.rint(np.mean(frames, axis=0)), 0, 255).astype(np.uint8)
         reason = unusable_reason(background, None)
@@ -287,14 +334,20 @@ class GelSightMini:
             reason = "no colour calibration: depth_mm was not measured"
         if reason is None:
             depth_mm = self.calibration.depth_mm(rgb, self.background_rgb)
-        return TactileFrame(rgb=rgb, depth_mm=depth_mm, mm_per_px=float(self.config.mm_per_px),
-                            timestamp_s=timestamp_s, sensor_id=self.sensor_id,
-                            background_rgb=self.background_rgb, unusable_reason=reason)
+        return TactileFrame(
+            rgb=rgb,
+            depth_mm=depth_mm,
+            mm_per_px=float(self.config.mm_per_px),
+            timestamp_s=timestamp_s,
+            sensor_id=self.sensor_id,
+            background_rgb=self.background_rgb,
+            unusable_reason=reason,
+        )
 
     def close(self) -> None:
         self._cap.release()
 
-    def __enter__(self) -> "GelSightMini":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

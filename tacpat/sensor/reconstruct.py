@@ -1,9 +1,9 @@
 """Surface gradients -> indentation depth, by Poisson integration, and sphere fitting.
 
 A GelSight image gives, per pixel, the gradient of the gel surface (see
-:mod:`tacpat.sensor.calibration`). The depth map whose gradient is closest to it in the least-squares
-sense solves the Poisson equation ``laplacian(z) = d(gx)/dx + d(gy)/dy``. We solve it with zero depth
-on the image border (Dirichlet): the border of a GelSight image never touches anything, and with
+:mod:`tacpat.sensor.calibration`). The depth map whose gradient is closest to it in the
+least-squares sense solves the Poisson equation ``laplacian(z) = d(gx)/dx + d(gy)/dy``. We solve
+it with zero depth on the image border (Dirichlet): the border of a GelSight image never touches anything, and with
 this boundary the discrete Laplacian is diagonalised by the type-I discrete sine transform, so one
 forward and one inverse DST solve it exactly in O(N log N) (the "fast Poisson solver" of
 GelSight's own reconstruction code).
@@ -38,8 +38,10 @@ def poisson_depth_px(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
     gx = np.asarray(gx, dtype=float)
     gy = np.asarray(gy, dtype=float)
     if gx.shape != gy.shape or gx.ndim != 2 or min(gx.shape) < 3:
-        raise TacpatError(f"gradients must be two equal (H, W) arrays with H, W >= 3, got "
-                          f"{gx.shape} and {gy.shape}")
+        raise TacpatError(
+            f"gradients must be two equal (H, W) arrays with H, W >= 3, got "
+            f"{gx.shape} and {gy.shape}"
+        )
     # Gradients are sampled at pixel centres; averaging neighbours puts them on the half-pixel
     # grid of the 5-point Laplacian, i.e. a central-difference divergence. No half-pixel shift.
     div = np.zeros_like(gx)
@@ -78,7 +80,7 @@ def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
     if p.ndim != 2 or p.shape[1] != 3 or len(p) < 4:
         raise TacpatError(f"a sphere fit needs at least 4 points (M, 3), got shape {p.shape}")
     a = np.column_stack([2.0 * p, np.ones(len(p))])
-    b = (p ** 2).sum(axis=1)
+    b = (p**2).sum(axis=1)
     sol, *_ = np.linalg.lstsq(a, b, rcond=None)
     centre = sol[:3]
     r2 = sol[3] + centre @ centre
@@ -91,14 +93,15 @@ def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
 class BallFit:
     """A ball press measured on a reconstructed depth map."""
 
-    centre_px: np.ndarray        # (u, v) of the fitted sphere's axis
-    contact_radius_px: float     # where the radial slope of the gel peaks (the contact edge)
-    sphere_radius_mm: float      # radius of the sphere fitted to the deepest part of the cap
+    centre_px: np.ndarray  # (u, v) of the fitted sphere's axis
+    contact_radius_px: float  # where the radial slope of the gel peaks (the contact edge)
+    sphere_radius_mm: float  # radius of the sphere fitted to the deepest part of the cap
     max_depth_mm: float
 
 
-def measure_ball_press(depth_mm: np.ndarray, mm_per_px: float,
-                       core_fraction: float = 0.5) -> BallFit:
+def measure_ball_press(
+    depth_mm: np.ndarray, mm_per_px: float, core_fraction: float = 0.5
+) -> BallFit:
     """Fit a sphere to a ball press's reconstructed depth and find its contact edge.
 
     The sphere is fitted (:func:`fit_sphere`) to the pixels deeper than ``core_fraction`` of the
@@ -117,7 +120,7 @@ def measure_ball_press(depth_mm: np.ndarray, mm_per_px: float,
     centre, radius_mm = fit_sphere(pts)
     cu, cv = centre[0] / mm_per_px, centre[1] / mm_per_px
     gv, gu = np.gradient(depth)
-    vv, uu = np.mgrid[0:depth.shape[0], 0:depth.shape[1]]
+    vv, uu = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
     ru, rv = uu - cu, vv - cv
     r = np.hypot(ru, rv)
     radial_slope = -(gu * ru + gv * rv) / np.maximum(r, 1e-9)

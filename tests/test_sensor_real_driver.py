@@ -1,0 +1,257 @@
+"""The real GelSight Mini driver, without hardware: a fake /sys + /dev tree and a recorded stream.
+
+The fake capture only replaces cv2.VideoCapture (read/isOpened/release); discovery, crop and
+resize, mounting, background averaging, checks and depth are the driver's real code paths.
+"""
+
+import os
+
+import numpy as np
+import pytest
+
+from tacpat.config import GelSightMiniConfig, SensorConfig
+from tacpat.errors import TacpatError
+from tacpat.frame import load_frame, save_frame
+from tacpat.sensor.base import TactileSensor
+from tacpat.sensor.calibration import calibrate, load_ball_presses
+from tacpat.sensor.gelsight_mini import (
+    GelSightMini,
+    apply_mounting,
+    crop_and_resize,
+    find_gelsight,
+    list_video_devices,
+)
+from tacpat.sensor.reconstruct import measure_ball_press
+from tacpat.sensor.taxim_data import calibration_dir
+
+MM_PER_PX = 0.0295
+
+
+class RecordedCapture:
+    """cv2.VideoCapture stand-in: yields recorded BGR frames; None in the list is a failed read."""
+
+    def __init__(self, frames, opened=True):
+        self.frames = list(frames)
+        self.opened = opened
+        self.released = False
+        self.reads = 0
+
+    def isOpened(self):
+        return self.opened
+
+    def read(self):
+        self.reads += 1
+        if not self.frames:
+            return False, None
+        f = self.frames.pop(0)
+        return (False, None) if f is None else (True, f.copy())
+
+    def release(self):
+        self.released = True
+
+
+def make_v4l_tree(root, devices):
+    """devices: list of (node, name, index, by_id or None) -> fake /sys and /dev under root."""
+    sys_root, dev_root = root / "sys", root / "dev"
+    by_id = dev_root / "v4l" / "by-id"
+    by_id.mkdir(parents=True)
+    for node, name, index, link in devices:
+        d = sys_root / "class" / "video4linux" / node
+        d.mkdir(parents=True)
+        (d / "name").write_text(name + "\n")
+        (d / "index").write_text(f"{index}\n")
+        (dev_root / node).write_text("")
+        if link:
+            os.symlink(f"../../{node}", by_id / link)
+    return sys_root, dev_root
+
+
+GELSIGHT_LINK = "usb-GelSight_GelSight_Mini_2BPJ-video-index0"
+
+
+@pytest.fixture
+def tree(tmp_path):
+    return make_v4l_tree(
+        tmp_path,
+        [
+            ("video0", "Integrated Camera: Integrated C", 0, None),
+            ("video1", "Integrated Camera: Integrated C", 1, None),
+            ("video2", "GelSight Mini: GelSight Mini", 0, GELSIGHT_LINK),
+            ("video3", "GelSight Mini: GelSight Mini", 1, None),
+        ],
+    )
+
+
+@pytest.fixture(scope="module")
+def presses():
+    return load_ball_presses(calibration_dir() / "dataPack.npz")
+
+
+@pytest.fixture(scope="module")
+def calibration(presses):
+    return calibrate(presses.subset(range(12)), 2.0, MM_PER_PX).calibration
+
+
+def sensor_config(**gs):
+    """640x480 at 0.0295 mm/px with no crop: the recorded Taxim frames are already cropped."""
+    return SensorConfig(
+        backend="gelsight_mini",
+        width_px=640,
+        height_px=480,
+        mm_per_px=MM_PER_PX,
+        gelsight_mini=GelSightMiniConfig(
+            **{"crop_fraction": 0.0, "background_frames": 4, "warmup_frames": 2, **gs}
+        ),
+    )
+
+
+def noisy_backgrounds(presses, n, seed=0):
+    rng = np.random.default_rng(seed)
+    bg = presses.background_rgb.astype(float)
+    return [
+        np.clip(bg + rng.normal(0, 2.0, bg.shape), 0, 255).astype(np.uint8)[..., ::-1]
+        for _ in range(n)
+    ]
+
+
+def open_sensor(tree, stream, calibration, **kw):
+    sys_root, dev_root = tree
+    return GelSightMini(
+        sensor_config(**kw.pop("gs", {})),
+        calibration,
+        sys_root=sys_root,
+        dev_root=dev_root,
+        open_capture=lambda path: stream,
+        clock=lambda: 12.5,
+        **kw,
+    )
+
+
+def test_discovery_by_name_skips_metadata_nodes_and_other_cameras(tree):
+    devices = list_video_devices(*tree)
+    assert [d.path.name for d in devices] == ["video0", "video2"]
+    dev = find_gelsight("GelSight Mini", None, *tree)
+    assert dev.path.name == "video2" and dev.by_id[0].name == GELSIGHT_LINK
+
+
+def test_device_path_is_checked(tree):
+    _sys_root, dev_root = tree
+    link = dev_root / "v4l" / "by-id" / GELSIGHT_LINK
+    assert find_gelsight("GelSight Mini", link, *tree).path.name == "video2"
+    with pytest.raises(TacpatError, match="not a 'GelSight Mini'"):
+        find_gelsight("GelSight Mini", dev_root / "video0", *tree)
+    with pytest.raises(TacpatError, match="no such video device"):
+        find_gelsight("GelSight Mini", dev_root / "video9", *tree)
+
+
+def test_no_camera_and_two_gelsights(tmp_path):
+    empty = make_v4l_tree(tmp_path / "a", [("video0", "USB Webcam", 0, None)])
+    with pytest.raises(TacpatError, match="no video device named 'GelSight Mini'.*USB Webcam"):
+        find_gelsight("GelSight Mini", None, *empty)
+    two = make_v4l_tree(
+        tmp_path / "b", [("video0", "GelSight Mini", 0, None), ("video2", "GelSight Mini", 0, None)]
+    )
+    with pytest.raises(TacpatError, match="2 devices named"):
+        find_gelsight("GelSight Mini", None, *two)
+    assert list_video_devices(tmp_path / "nothing", tmp_path / "nothing") == []
+
+
+def test_crop_keeps_the_centre_and_resizes():
+    raw = np.zeros((2464, 3280, 3), np.uint8)
+    raw[:352] = 255  # top border band (1/7 of 2464 = 352 rows): cut away
+    raw[1200:1264, 1608:1672] = (10, 20, 30)  # a square at the centre
+    img = crop_and_resize(raw, 1 / 7, 320, 240)
+    assert img.shape == (240, 320, 3) and img[0].max() == 0
+    v, u = np.nonzero(img[..., 2] == 30)
+    assert abs(u.mean() - 159.5) < 1.0 and abs(v.mean() - 119.5) < 1.0
+
+
+def test_mounting_correction_moves_pixels_as_documented():
+    img = np.zeros((4, 6), np.uint8)
+    img[0, 0] = 1  # top-left
+    assert apply_mounting(img, True, False, 0)[0, 5] == 1  # mirrored columns: top-right
+    assert apply_mounting(img, False, True, 0)[3, 0] == 1  # mirrored rows: bottom-left
+    turned = apply_mounting(img, False, False, 90)  # clockwise quarter turn
+    assert turned.shape == (6, 4) and turned[0, 3] == 1  # top-left -> top-right
+    assert apply_mounting(img, False, False, 180)[3, 5] == 1
+
+
+def test_capture_real_press_through_the_driver(tree, presses, calibration, tmp_path):
+    stream = RecordedCapture(noisy_backgrounds(presses, 7) + [presses.rgb[20][..., ::-1]])
+    with open_sensor(tree, stream, calibration) as sensor:
+        assert isinstance(sensor, TactileSensor)
+        frame = sensor.capture()
+    assert stream.released and stream.reads == 8
+    assert frame.usable and frame.sensor_id == f"gelsight_mini:{GELSIGHT_LINK}"
+    assert frame.timestamp_s == 12.5 and frame.mm_per_px == MM_PER_PX
+    assert np.array_equal(frame.rgb, presses.rgb[20])  # BGR -> RGB, no crop here
+    # The background is the mean of 4 frames with noise std 2: its own noise is about 2 / sqrt(4).
+    assert np.std(frame.background_rgb.astype(float) - presses.background_rgb) < 1.3
+    fit = measure_ball_press(frame.depth_mm, MM_PER_PX)
+    assert np.hypot(*(fit.centre_px - presses.centre_px[20])) < 12
+    assert 1.5 < fit.sphere_radius_mm < 2.6
+    back = load_frame(save_frame(frame, tmp_path / "f.npz"))
+    assert np.array_equal(back.depth_mm, frame.depth_mm) and back.usable
+
+
+def test_mounting_applies_to_frames_and_depth(tree, presses, calibration):
+    """A sensor mounted upside down: with rotation 180 the contact lands where it belongs."""
+    upside_down = [f[::-1, ::-1] for f in noisy_backgrounds(presses, 7)]
+    stream = RecordedCapture(upside_down + [presses.rgb[20][::-1, ::-1, ::-1]])
+    with open_sensor(tree, stream, calibration, gs={"rotation_deg": 180}) as sensor:
+        frame = sensor.capture()
+    assert np.array_equal(frame.rgb, presses.rgb[20])
+    assert frame.usable and frame.depth_mm.max() > 0.4
+
+
+def test_dropped_frames_are_retried_then_refused(tree, presses, calibration):
+    frames = noisy_backgrounds(presses, 7)
+    stream = RecordedCapture([None, None] + frames + [None, presses.rgb[3][..., ::-1]])
+    with open_sensor(tree, stream, calibration, gs={"max_read_retries": 2}) as sensor:
+        assert sensor.capture().usable
+        stream.frames = [None, None, None, presses.rgb[3][..., ::-1]]
+        with pytest.raises(TacpatError, match="3 frame reads in a row failed"):
+            sensor.capture()
+
+
+def test_unusable_frames_are_flagged(tree, presses, calibration):
+    black = np.full_like(presses.background_rgb, 3)
+    white = np.full_like(presses.background_rgb, 255)
+    stream = RecordedCapture(
+        noisy_backgrounds(presses, 7) + [black, white] + noisy_backgrounds(presses, 1, seed=9)
+    )
+    with open_sensor(tree, stream, calibration) as sensor:
+        reasons = [sensor.capture().unusable_reason for _ in range(3)]
+    assert reasons[0].startswith("black image")
+    assert reasons[1].startswith("saturated image")
+    assert reasons[2].startswith("no contact")
+
+
+def test_opening_errors(tree, presses, calibration):
+    with pytest.raises(TacpatError, match="could not be opened"):
+        open_sensor(tree, RecordedCapture([], opened=False), calibration)
+    square = [np.zeros((480, 480, 3), np.uint8) + 90] * 8  # not a 4:3 GelSight stream
+    with pytest.raises(TacpatError, match="not the 1.33:1 aspect"):
+        open_sensor(tree, RecordedCapture(square), calibration)
+    with pytest.raises(TacpatError, match="background frame is unusable: black"):
+        open_sensor(tree, RecordedCapture([np.zeros((480, 640, 3), np.uint8)] * 8), calibration)
+    with pytest.raises(TacpatError, match="no colour calibration"):
+        open_sensor(tree, RecordedCapture(noisy_backgrounds(presses, 7)), None)
+    sys_root, dev_root = tree
+    cfg = sensor_config().model_copy(update={"width_px": 320, "height_px": 240, "mm_per_px": 0.059})
+    with pytest.raises(TacpatError, match="calibrate again at the configured resolution"):
+        GelSightMini(
+            cfg,
+            calibration,
+            sys_root=sys_root,
+            dev_root=dev_root,
+            open_capture=lambda p: RecordedCapture([]),
+        )
+
+
+def test_uncalibrated_capture_is_flagged_not_silent(tree, presses):
+    stream = RecordedCapture(noisy_backgrounds(presses, 7) + [presses.rgb[5][..., ::-1]])
+    with open_sensor(tree, stream, None, allow_uncalibrated=True) as sensor:
+        frame = sensor.capture()
+    assert not frame.usable and "no colour calibration" in frame.unusable_reason
+    assert frame.depth_mm.max() == 0
