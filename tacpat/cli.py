@@ -38,3 +38,5 @@ def show_config(config: str = typer.Option(None, "--config", help="path to line_
 # from tacpat.cli_library import app as _library_app; app.add_typer(_library_app, name="library")
 from tacpat.cli_library import app as _library_app; app.add_typer(_library_app, name="library")  # noqa: E402, E702
 from tacpat.cli_sensor import app as _sensor_app; app.add_typer(_sensor_app, name="sensor")  # noqa: E402,E702
+from tacpat.cli_augment import app as _augment_app; app.add_typer(_augment_app, name="augment")  # noqa: E402,E702
+from tacpat.cli_sim import app as _sim_app; app.add_typer(_sim_app, name="sim")  # noqa: E402,E702

@@ -178,7 +178,7 @@ class Contact:
 
 
 @dataclass(frozen=True)
-class _Grid:
+class RenderGrid:
     """The render grid: the output image plus a margin so the elastic spread sees beyond the view."""
 
     shape_hw: tuple[int, int]     # output image
@@ -194,11 +194,12 @@ class _Grid:
         return a[m:a.shape[0] - m, m:a.shape[1] - m]
 
 
-def _grid(params: SimParams) -> _Grid:
+def render_grid(params: SimParams) -> RenderGrid:
+    """The grid a surface map for :func:`render_surface` must use (output + margin, see ``padded_hw``)."""
     cal = load_gelsight_mini_calibration()
     # Two of the largest elastic sigmas: the gel beyond the view still pulls on the view's edge.
     margin_px = int(np.ceil(2.0 * max(cal.elastic_sigmas_mm) / params.mm_per_px))
-    return _Grid(params.shape_hw, margin_px, params.mm_per_px)
+    return RenderGrid(params.shape_hw, margin_px, params.mm_per_px)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -220,17 +221,17 @@ def _coverage(triangles_mm: np.ndarray, pose: tuple[float, float, float], shape_
 
 
 @lru_cache(maxsize=8)
-def _xy_mm(padded_hw: tuple[int, int], mm_per_px: float) -> tuple[np.ndarray, np.ndarray]:
+def grid_xy_mm(padded_hw: tuple[int, int], mm_per_px: float) -> tuple[np.ndarray, np.ndarray]:
     h, w = padded_hw
     x = ((np.arange(w) - (w - 1) / 2.0) * mm_per_px).astype(np.float32)
     y = ((np.arange(h) - (h - 1) / 2.0) * mm_per_px).astype(np.float32)
     return x[None, :], y[:, None]
 
 
-def _face_z_mm(grid: _Grid, x0_mm: float, y0_mm: float, tilt_x_deg: float,
+def _face_z_mm(grid: RenderGrid, x0_mm: float, y0_mm: float, tilt_x_deg: float,
                tilt_y_deg: float) -> np.ndarray:
     """z of a planar face through (x0, y0, 0) tilted about the sensor x then y axes (padded grid)."""
-    x, y = _xy_mm(grid.padded_hw, grid.mm_per_px)
+    x, y = grid_xy_mm(grid.padded_hw, grid.mm_per_px)
     if tilt_x_deg == 0.0 and tilt_y_deg == 0.0:
         return np.zeros(grid.padded_hw, np.float32)
     ax, ay = np.deg2rad(tilt_x_deg), np.deg2rad(tilt_y_deg)
@@ -245,7 +246,7 @@ def _face_z_mm(grid: _Grid, x0_mm: float, y0_mm: float, tilt_x_deg: float,
 
 
 def surface_z_from_pattern(pattern: Pattern, x_mm: float, y_mm: float, theta_deg: float,
-                           grid: _Grid, supersample: int, tilt_x_deg: float = 0.0,
+                           grid: RenderGrid, supersample: int, tilt_x_deg: float = 0.0,
                            tilt_y_deg: float = 0.0) -> np.ndarray:
     """z (mm) of a flat part face with the pattern engraved, before pressing (face through z = 0).
 
@@ -292,7 +293,7 @@ def surface_z_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[in
                         o3d.core.Tensor(faces.astype(np.uint32)))
     s = int(supersample)
     fine_hw = (shape_hw[0] * s, shape_hw[1] * s)
-    x, y = _xy_mm(fine_hw, mm_per_px / s)
+    x, y = grid_xy_mm(fine_hw, mm_per_px / s)
     z0 = float(v_sensor[:, 2].min()) - 1.0  # start every ray in front of the whole part
     xx, yy = np.broadcast_arrays(x, y)
     rays = np.zeros(fine_hw + (6,), np.float32)
@@ -308,14 +309,37 @@ def surface_z_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[in
 # 2. Gel deformation
 
 
+# Wide blurs run on a grid coarsened so that sigma stays >= this many coarse pixels: the result is
+# smooth at that scale, so coarsening changes it by < 0.5 % of the press depth (tested) at a
+# fraction of the cost (the widest elastic sigma is 14 px at 320 x 240, 30 px at 640 x 480).
+_COARSE_SIGMA_PX = 4.0
+
+
 def _blur(a: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Gaussian blur (reflecting edges); wide ones on a coarser grid (see _COARSE_SIGMA_PX)."""
     if sigma_px < 0.3:  # below a third of a pixel a Gaussian does nothing measurable
+        return a
+    factor = int(sigma_px // _COARSE_SIGMA_PX)
+    if factor < 2:
+        return cv2.GaussianBlur(a, (0, 0), sigmaX=sigma_px, sigmaY=sigma_px,
+                                borderType=cv2.BORDER_REFLECT)
+    h, w = a.shape
+    small = cv2.resize(a, (-(-w // factor), -(-h // factor)), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigmaX=sigma_px / factor, sigmaY=sigma_px / factor,
+                             borderType=cv2.BORDER_REFLECT)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def _blur_exact(a: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Full-resolution Gaussian blur (the reference the coarse path is tested against)."""
+    if sigma_px < 0.3:
         return a
     return cv2.GaussianBlur(a, (0, 0), sigmaX=sigma_px, sigmaY=sigma_px, borderType=cv2.BORDER_REFLECT)
 
 
 def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
-                       calibration: GelSightMiniCalibration | None = None) -> np.ndarray:
+                       calibration: GelSightMiniCalibration | None = None,
+                       exact_blur: bool = False) -> np.ndarray:
     """Indentation of the gel (mm, >= 0) under a part surface, Taxim's elastic model.
 
     Parameters
@@ -324,7 +348,10 @@ def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
         z of the part surface in the sensor frame (< 0 where it intrudes into the gel).
     mm_per_px : float
         Grid pitch; Taxim's sigmas are converted from the calibration's pixels to mm to this grid.
+    exact_blur : bool
+        Blur at full resolution even for wide sigmas (slower; for checking the fast path).
     """
+    blur = _blur_exact if exact_blur else _blur
     cal = calibration or load_gelsight_mini_calibration()
     intrusion = -np.asarray(surface_z_mm, np.float32)        # > 0 where the part is in the gel
     gel = np.maximum(intrusion, np.float32(0.0))             # the gel conforms to the part ...
@@ -332,12 +359,11 @@ def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
     if press_mm <= 0.0:
         return np.zeros_like(gel)
     hold = intrusion > cal.contact_scale * press_mm           # ... and is held where pressed firmly
-    held = gel[hold]
     out = gel
     for sigma_mm in cal.elastic_sigmas_mm:                    # elastic spread, contact held
-        out = _blur(out, sigma_mm / mm_per_px)
-        out[hold] = held
-    out = _blur(out, cal.final_sigma_mm / mm_per_px)
+        out = blur(out, sigma_mm / mm_per_px)
+        np.copyto(out, gel, where=hold)
+    out = blur(out, cal.final_sigma_mm / mm_per_px)
     # The gel cannot pass through the part (the last blur would otherwise lift sharp edges).
     np.maximum(out, intrusion, out=out)
     np.maximum(out, np.float32(0.0), out=out)
@@ -353,11 +379,12 @@ class _Optics:
     """Per-grid precomputation: background, lookup features, marker mask (cropped to the output)."""
 
     background: np.ndarray        # (H, W, 3) float32, 0..255, RGB
+    background_rgb: np.ndarray    # (H, W, 3) uint8: what the sensor sees with nothing touching
     features: np.ndarray          # (H*W, 6) float32: x^2, y^2, xy, x, y, 1 in calibration pixels
     table: np.ndarray             # (n_bins*n_bins, 3, 6) float32
-    zero_colour: np.ndarray       # (H*W, 3) float32: lookup at zero slope ("flat" reference)
     marker_gain: np.ndarray | None  # (H, W, 1) float32 multiplier, None without markers
     n_bins: int
+    zero_tilt_is_zero: bool       # the table's zero-tilt bins are 0 ("flat" reference)
 
 
 @lru_cache(maxsize=8)
@@ -365,7 +392,7 @@ def _optics(shape_hw: tuple[int, int], mm_per_px: float, lookup_reference: str,
             marker_pitch_mm: float, marker_radius_mm: float) -> _Optics:
     cal = load_gelsight_mini_calibration()
     h, w = shape_hw
-    x_mm, y_mm = _xy_mm(shape_hw, mm_per_px)
+    x_mm, y_mm = grid_xy_mm(shape_hw, mm_per_px)
     # each output pixel's position on the calibration image, calibration pixels (u, v)
     u_cal = np.broadcast_to(x_mm / cal.mm_per_px + (cal.width_px - 1) / 2.0, (h, w)).astype(np.float32)
     v_cal = np.broadcast_to(y_mm / cal.mm_per_px + (cal.height_px - 1) / 2.0, (h, w)).astype(np.float32)
@@ -379,11 +406,13 @@ def _optics(shape_hw: tuple[int, int], mm_per_px: float, lookup_reference: str,
     xf, yf = u_cal.ravel().astype(np.float64), v_cal.ravel().astype(np.float64)
     features = np.stack([xf * xf, yf * yf, xf * yf, xf, yf, np.ones_like(xf)], axis=1)
     n = cal.n_bins
-    table = np.ascontiguousarray(np.moveaxis(cal.poly_rgb, 0, 2).reshape(n * n, 3, 6))
+    poly = cal.poly_rgb
     if lookup_reference == "flat":
-        zero_colour = np.einsum("pk,ck->pc", features, cal.poly_rgb[:, 0, 0, :])
-    else:
-        zero_colour = np.zeros((h * w, 3))
+        # Colour change against the zero-tilt bin of the same direction: a flat gel (untouched or
+        # evenly pressed) shows the background exactly. Taxim's table puts a colour of its own in
+        # the zero-tilt bins (e.g. +30 in B at the centre) which real untouched pixels do not show.
+        poly = poly - poly[:, :1, :, :]
+    table = np.ascontiguousarray(np.moveaxis(poly, 0, 2).reshape(n * n, 3, 6))
     marker_gain = None
     if marker_pitch_mm > 0:
         # dots on a square grid centred on the sensor origin, soft edge over one pixel
@@ -392,9 +421,10 @@ def _optics(shape_hw: tuple[int, int], mm_per_px: float, lookup_reference: str,
         r_px = np.sqrt(dx * dx + dy * dy) / mm_per_px
         dot = np.clip(marker_radius_mm / mm_per_px + 0.5 - r_px, 0.0, 1.0)
         marker_gain = (1.0 - (1.0 - _MARKER_TRANSMISSION) * dot).astype(np.float32)[..., None]
-    return _Optics(background=bg, features=features.astype(np.float32),
-                   table=table.astype(np.float32), zero_colour=zero_colour.astype(np.float32),
-                   marker_gain=marker_gain, n_bins=n)
+    bg_seen = bg if marker_gain is None else bg * marker_gain  # markers show in the background too
+    return _Optics(background=bg, background_rgb=_to_uint8(bg_seen), features=features.astype(np.float32),
+                   table=table.astype(np.float32),
+                   marker_gain=marker_gain, n_bins=n, zero_tilt_is_zero=lookup_reference == "flat")
 
 
 def shading_rgb(indentation_mm: np.ndarray, mm_per_px: float, optics: _Optics,
@@ -411,20 +441,24 @@ def shading_rgb(indentation_mm: np.ndarray, mm_per_px: float, optics: _Optics,
         g = np.pad(g, 1, mode="edge")
         m = 1
     # central differences of the indentation, mm/mm (Taxim: dz along rows, dz along columns)
-    core = slice(m, m + h), slice(m, m + w)
-    dz_dv = (g[m + 1:m + 1 + h, m:m + w] - g[m - 1:m - 1 + h, m:m + w]) * np.float32(0.5 / mm_per_px)
-    dz_du = (g[m:m + h, m + 1:m + 1 + w] - g[m:m + h, m - 1:m - 1 + w]) * np.float32(0.5 / mm_per_px)
-    del core
+    dz_dv = (g[m + 1:m + 1 + h, m:m + w] - g[m - 1:m - 1 + h, m:m + w]).ravel()
+    dz_du = (g[m:m + h, m + 1:m + 1 + w] - g[m:m + h, m - 1:m - 1 + w]).ravel()
+    inv_step = np.float32(0.5 / mm_per_px)
     n = optics.n_bins
-    tilt = np.arctan(np.sqrt(dz_dv * dz_dv + dz_du * dz_du))       # [0, pi/2)
-    direction = np.arctan2(dz_dv, dz_du)                            # [-pi, pi]
-    i_tilt = np.minimum((tilt * np.float32((n - 1) / (0.5 * np.pi))).astype(np.int32), n - 1)
-    i_dir = np.minimum(((direction + np.float32(np.pi)) * np.float32((n - 1) / (2 * np.pi)))
-                       .astype(np.int32), n - 1)
-    flat = (i_tilt * n + i_dir).ravel()
-    coef = optics.table[flat]                                       # (H*W, 3, 6)
-    colour = np.einsum("pck,pk->pc", coef, optics.features, optimize=False)
-    colour -= optics.zero_colour
+    tilt_bin_rad = 0.5 * np.pi / (n - 1)
+    slope2 = (dz_dv * dz_dv + dz_du * dz_du) * inv_step * inv_step
+    colour = np.zeros((h * w, 3), np.float32)
+    # With the "flat" reference the zero-tilt bins are 0: only pixels with some slope need the table.
+    pick = (np.flatnonzero(slope2 >= np.float32(np.tan(tilt_bin_rad) ** 2)) if optics.zero_tilt_is_zero
+            else np.arange(h * w))
+    if pick.size:
+        tilt = np.arctan(np.sqrt(slope2[pick]))                           # [0, pi/2)
+        direction = np.arctan2(dz_dv[pick], dz_du[pick])                  # [-pi, pi]
+        i_tilt = np.minimum((tilt * np.float32(1.0 / tilt_bin_rad)).astype(np.int32), n - 1)
+        i_dir = np.minimum(((direction + np.float32(np.pi)) * np.float32((n - 1) / (2 * np.pi)))
+                           .astype(np.int32), n - 1)
+        coef = optics.table[i_tilt * n + i_dir]                           # (P, 3, 6)
+        colour[pick] = np.einsum("pck,pk->pc", coef, optics.features[pick])
     return colour.reshape(h, w, 3)
 
 
@@ -451,7 +485,7 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
     noise_scale, lighting_drift : float
         Multiplier of the sensor noise; brightness change (None: from ``params``).
     """
-    grid = _grid(params)
+    grid = render_grid(params)
     if margin_px is not None:
         grid = replace(grid, margin_px=int(margin_px))
     z = np.asarray(surface_z_mm, np.float32)
@@ -470,10 +504,8 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
     optics = _optics(params.shape_hw, params.mm_per_px, params.lookup_reference,
                      params.marker_pitch_mm, params.marker_radius_mm)
     colour = optics.background + shading_rgb(indentation, params.mm_per_px, optics, grid.margin_px)
-    background = optics.background
     if optics.marker_gain is not None:
         colour *= optics.marker_gain
-        background = background * optics.marker_gain
     drift = params.lighting_drift if lighting_drift is None else lighting_drift
     if drift:
         colour *= np.float32(1.0 + drift)
@@ -486,7 +518,7 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
     depth = np.ascontiguousarray(grid.crop(indentation), dtype=np.float32)
     return TactileFrame(rgb=_to_uint8(colour), depth_mm=depth, mm_per_px=float(params.mm_per_px),
                         timestamp_s=float(timestamp_s), sensor_id=params.sensor_id,
-                        background_rgb=_to_uint8(background),
+                        background_rgb=optics.background_rgb.copy(),
                         unusable_reason=None if depth.max() > 0 else "no contact: nothing touches the gel",
                         truth=truth)
 
@@ -530,7 +562,7 @@ def render_pattern_press(pattern: Pattern, x_mm: float = 0.0, y_mm: float = 0.0,
         ``rgb``, ``depth_mm`` (gel indentation), ``background_rgb`` and ``truth`` (pattern id, pose).
     """
     params = params or default_params()
-    grid = _grid(params)
+    grid = render_grid(params)
     depth = params.press_depth_mm if press_depth_mm is None else float(press_depth_mm)
     z = surface_z_from_pattern(pattern, x_mm, y_mm, theta_deg, grid, params.supersample,
                                tilt_x_deg, tilt_y_deg)
@@ -574,14 +606,14 @@ class SimulatedGelSight:
         self._n_frames += 1
         c, p = self._contact, self.params
         if c is None:
-            z = np.full(_grid(p).padded_hw, _FAR_Z_MM, np.float32)
+            z = np.full(render_grid(p).padded_hw, _FAR_Z_MM, np.float32)
             return render_surface(z, params=p, seed=self._rng, timestamp_s=t)
         truth = (GroundTruth(int(c.pattern.pattern_id), float(c.x_mm), float(c.y_mm), float(c.theta_deg))
                  if c.pattern is not None else None)
         if c.part_mesh is not None:
             if c.T_sensor_part is None:
                 raise TacpatError("a mesh Contact needs T_sensor_part (pose of the part in the sensor frame)")
-            z = surface_z_from_mesh(c.part_mesh, c.T_sensor_part, _grid(p).padded_hw, p.mm_per_px,
+            z = surface_z_from_mesh(c.part_mesh, c.T_sensor_part, render_grid(p).padded_hw, p.mm_per_px,
                                     p.supersample)
             return render_surface(z, params=p, seed=self._rng, press_depth_mm=c.press_depth_mm,
                                   timestamp_s=t, truth=truth)

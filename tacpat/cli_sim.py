@@ -1,0 +1,125 @@
+"""`tacpat sim ...`: the simulated GelSight Mini (render a frame, validate against real presses)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from tacpat.errors import TacpatError
+
+app = typer.Typer(help="Simulated GelSight Mini: render tactile frames, check realism.",
+                  no_args_is_help=True)
+
+
+@app.command("frame")
+def frame_cmd(
+    pattern_id: Annotated[int, typer.Option("--pattern-id", help="library pattern to press")],
+    out: Annotated[Path, typer.Option("--out", help="frame file to write (.npz, docs/sensor_sim.md)")],
+    x_mm: Annotated[float, typer.Option("--x-mm", help="pattern x in the sensor frame (image right)")] = 0.0,
+    y_mm: Annotated[float, typer.Option("--y-mm", help="pattern y in the sensor frame (image down)")] = 0.0,
+    theta_deg: Annotated[float, typer.Option("--theta-deg", help="in-plane rotation, x towards y")] = 0.0,
+    tilt_x_deg: Annotated[float, typer.Option("--tilt-x-deg", help="face tilt about sensor x")] = 0.0,
+    tilt_y_deg: Annotated[float, typer.Option("--tilt-y-deg", help="face tilt about sensor y")] = 0.0,
+    press_depth_mm: Annotated[float | None, typer.Option(
+        "--press-depth-mm", help="indentation of the deepest point (default: sensor.sim)")] = None,
+    noise_scale: Annotated[float, typer.Option("--noise-scale", help="sensor noise multiplier")] = 1.0,
+    lighting_drift: Annotated[float | None, typer.Option(
+        "--lighting-drift", help="LED brightness change, 0.05 = +5 % (default: sensor.sim)")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="noise seed")] = 0,
+    catalog: Annotated[Path | None, typer.Option(
+        "--catalog", help="pattern catalog (default: library.catalog in line_config.yaml)")] = None,
+    png: Annotated[Path | None, typer.Option("--png", help="also write the RGB image as PNG")] = None,
+    config: Annotated[Path | None, typer.Option("--config", help="path to line_config.yaml")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary on stdout")] = False,
+) -> None:
+    """Render one frame of a library pattern pressed at a pose and save it as .npz."""
+    from tacpat.config import load_line_config
+    from tacpat.frame import save_frame
+    from tacpat.library.catalog import load_library
+    from tacpat.sensor.sim import SimParams, render_pattern_press
+
+    cfg = load_line_config(config)
+    lib = load_library(catalog if catalog is not None else cfg.resolve(cfg.library.catalog))
+    pattern = lib.by_id(pattern_id)
+    if out.suffix != ".npz":
+        raise TacpatError(f"--out {out}: a frame file must end in .npz")
+    params = SimParams.from_config(cfg.sensor)
+    frame = render_pattern_press(pattern, x_mm, y_mm, theta_deg, params=params, seed=seed,
+                                 tilt_x_deg=tilt_x_deg, tilt_y_deg=tilt_y_deg,
+                                 press_depth_mm=press_depth_mm, noise_scale=noise_scale,
+                                 lighting_drift=lighting_drift)
+    save_frame(frame, out)
+    if png is not None:
+        _write_png(png, frame.rgb)
+    summary = {"out": str(out), "pattern_id": pattern_id, "x_mm": x_mm, "y_mm": y_mm,
+               "theta_deg": theta_deg, "shape_hw": list(frame.shape_hw), "mm_per_px": frame.mm_per_px,
+               "max_depth_mm": round(float(frame.depth_mm.max()), 4),
+               "usable": frame.usable, "unusable_reason": frame.unusable_reason}
+    if as_json:
+        typer.echo(json.dumps(summary))
+    else:
+        typer.echo(f"wrote {out}: pattern {pattern_id} at ({x_mm}, {y_mm}) mm, {theta_deg} deg, "
+                   f"{frame.shape_hw[1]}x{frame.shape_hw[0]} px, max indentation "
+                   f"{summary['max_depth_mm']} mm", err=True)
+
+
+def _write_png(path: Path, rgb) -> None:
+    import os
+    import tempfile
+
+    import cv2
+
+    if path.suffix.lower() != ".png":
+        raise TacpatError(f"--png {path}: must end in .png")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ok, buf = cv2.imencode(".png", rgb[..., ::-1])
+    if not ok:
+        raise TacpatError(f"--png {path}: could not encode the image")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(buf.tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@app.command("validate")
+def validate_cmd(
+    reference: Annotated[str, typer.Option(
+        "--reference", help="lookup reference: flat (default) or taxim")] = "flat",
+    as_json: Annotated[bool, typer.Option("--json", help="print the full result as JSON on stdout")] = False,
+) -> None:
+    """Render the 24 real GelSight Mini ball presses and compare with the real images."""
+    from tacpat.progress import progress_bar
+    from tacpat.sensor.validate_sim import validate
+
+    if reference not in ("flat", "taxim"):
+        raise TacpatError(f"--reference {reference!r}: choose flat or taxim")
+    with progress_bar("rendering ball presses", 24, enabled=not as_json) as advance:
+        result = validate(reference, progress=advance)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    typer.echo(format_validation(result))
+
+
+def format_validation(result: dict) -> str:
+    """The validation means as a small text table."""
+    lines = [(f"{result['n_presses']} real GelSight Mini ball presses (ball {result['ball_diameter_mm']} mm, "
+             f"{result['mm_per_px']} mm/px), lookup reference {result['lookup_reference']!r}"),
+             (f"{'':12s} {'MAE R,G,B (frame)':>22s} {'MAE R,G,B (contact)':>24s} {'SSIM frame':>11s} "
+             f"{'SSIM contact':>13s}")]
+    for kind, name in (("sim", "simulator"), ("background", "background")):
+        r = result[kind]
+        lines.append(f"{name:12s} {_rgb(r['mae_rgb']):>22s} {_rgb(r['mae_contact_rgb']):>24s} "
+                     f"{r['ssim']:11.4f} {r['ssim_contact']:13.4f}")
+    return "\n".join(lines)
+
+
+def _rgb(v) -> str:
+    return ", ".join(f"{x:.2f}" for x in v)

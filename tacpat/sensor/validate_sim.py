@@ -1,0 +1,124 @@
+"""Realism of the simulator against the 24 real GelSight Mini ball presses of taxim's dataPack.
+
+Each real press is labelled with its contact centre and radius (px, 640 x 480 at 0.0295 mm/px).
+We render the same press (a ball of :data:`~tacpat.sensor.taxim_data.BALL_DIAMETER_MM`, pressed so
+that its contact radius equals the label: press depth = R - sqrt(R^2 - a^2)) on the calibration grid
+without sensor noise, and compare with the real image:
+
+- per-pixel colour mean absolute error per channel (R, G, B; 0..255), over the whole frame and over
+  the contact region (a disk of twice the labelled contact radius, where the press shows);
+- SSIM (``skimage.metrics.structural_similarity``, RGB, data range 255) over the whole frame and
+  over the square crop of side four contact radii around the contact.
+
+The baseline is the unshaded background alone (the simulator's background frame, no contact): the
+error a simulator that renders nothing would have. A simulator worth its name must beat it in the
+contact region. The press images are real; the lookup table was fitted by Taxim's authors on presses
+of this sensor (possibly these), so this is a check of our physics + optics pipeline against the
+data, not an independent test of the calibration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from skimage.metrics import structural_similarity
+
+from tacpat.sensor.sim import SimParams, grid_xy_mm, render_grid, render_surface
+from tacpat.sensor.taxim_data import BALL_DIAMETER_MM, BallPress, load_ball_presses
+
+_FAR_Z_MM = 5.0
+
+
+def ball_surface_z_mm(centre_px: np.ndarray, radius_px: float, params: SimParams,
+                      ball_diameter_mm: float = BALL_DIAMETER_MM) -> tuple[np.ndarray, float]:
+    """Surface map of a ball whose contact circle has the given centre and radius (px).
+
+    Returns the z map (sensor frame, on :func:`render_grid`'s padded grid) and the press depth (mm).
+    """
+    grid = render_grid(params)
+    r_mm = 0.5 * ball_diameter_mm
+    a_mm = float(radius_px) * params.mm_per_px
+    if a_mm >= r_mm:
+        raise ValueError(f"contact radius {a_mm:.3f} mm is not smaller than the ball radius {r_mm} mm")
+    press_mm = r_mm - np.sqrt(r_mm ** 2 - a_mm ** 2)
+    h, w = params.shape_hw
+    cx_mm = (float(centre_px[0]) - (w - 1) / 2.0) * params.mm_per_px
+    cy_mm = (float(centre_px[1]) - (h - 1) / 2.0) * params.mm_per_px
+    x, y = grid_xy_mm(grid.padded_hw, params.mm_per_px)
+    rho2 = (x - cx_mm) ** 2 + (y - cy_mm) ** 2
+    inside = rho2 < r_mm ** 2
+    cap = r_mm - np.sqrt(np.where(inside, r_mm ** 2 - rho2, 0.0))
+    z = np.where(inside, cap - press_mm, _FAR_Z_MM).astype(np.float32)
+    return z, float(press_mm)
+
+
+@dataclass(frozen=True)
+class PressScore:
+    """Errors of one image against one real press."""
+
+    mae_rgb: tuple[float, float, float]           # whole frame
+    mae_contact_rgb: tuple[float, float, float]   # disk of 2 x contact radius
+    ssim: float                                   # whole frame
+    ssim_contact: float                           # crop of 4 x contact radius
+
+
+def score(image_rgb: np.ndarray, real: BallPress) -> PressScore:
+    """Colour MAE and SSIM of an image against a real press (see the module docstring)."""
+    a = image_rgb.astype(np.float64)
+    b = real.rgb.astype(np.float64)
+    err = np.abs(a - b)
+    h, w = real.rgb.shape[:2]
+    v, u = np.mgrid[:h, :w]
+    cu, cv = real.centre_px
+    disk = (u - cu) ** 2 + (v - cv) ** 2 <= (2.0 * real.radius_px) ** 2
+    half = round(2.0 * real.radius_px)
+    u0, u1 = max(0, int(cu) - half), min(w, int(cu) + half + 1)
+    v0, v1 = max(0, int(cv) - half), min(h, int(cv) + half + 1)
+    ssim_full = structural_similarity(image_rgb, real.rgb, channel_axis=2, data_range=255)
+    ssim_crop = structural_similarity(image_rgb[v0:v1, u0:u1], real.rgb[v0:v1, u0:u1], channel_axis=2,
+                                      data_range=255)
+    return PressScore(tuple(err.mean(axis=(0, 1)).tolist()), tuple(err[disk].mean(axis=0).tolist()),
+                      float(ssim_full), float(ssim_crop))
+
+
+def render_ball_press(real: BallPress, params: SimParams) -> np.ndarray:
+    """The simulator's noise-free image of one labelled ball press (calibration grid)."""
+    z, _ = ball_surface_z_mm(real.centre_px, real.radius_px, params)
+    return render_surface(z, params=params, noise_scale=0.0).rgb
+
+
+def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = None,
+             progress=None) -> dict:
+    """Score the simulator and the unshaded-background baseline on the real ball presses.
+
+    Returns a dict with per-press rows and the means (``sim`` and ``background`` entries).
+    """
+    presses = load_ball_presses() if presses is None else presses
+    params = SimParams.calibration_grid(lookup_reference=lookup_reference)
+    background = render_surface(np.full(render_grid(params).padded_hw, _FAR_Z_MM, np.float32),
+                                params=params, noise_scale=0.0).background_rgb
+    rows = []
+    for i, press in enumerate(presses):
+        sim = score(render_ball_press(press, params), press)
+        base = score(background, press)
+        rows.append({"press": i, "radius_px": press.radius_px, "sim": sim, "background": base})
+        if progress is not None:
+            progress()
+
+    def mean(kind: str) -> dict:
+        s = [r[kind] for r in rows]
+        return {"mae_rgb": np.mean([x.mae_rgb for x in s], axis=0).round(3).tolist(),
+                "mae_contact_rgb": np.mean([x.mae_contact_rgb for x in s], axis=0).round(3).tolist(),
+                "ssim": round(float(np.mean([x.ssim for x in s])), 4),
+                "ssim_contact": round(float(np.mean([x.ssim_contact for x in s])), 4)}
+
+    return {"n_presses": len(rows), "ball_diameter_mm": BALL_DIAMETER_MM,
+            "mm_per_px": params.mm_per_px, "lookup_reference": lookup_reference,
+            "sim": mean("sim"), "background": mean("background"),
+            "per_press": [{"press": r["press"], "radius_px": r["radius_px"],
+                           "sim_mae_contact_rgb": [round(v, 3) for v in r["sim"].mae_contact_rgb],
+                           "background_mae_contact_rgb": [round(v, 3) for v in r["background"].mae_contact_rgb],
+                           "sim_ssim_contact": round(r["sim"].ssim_contact, 4),
+                           "background_ssim_contact": round(r["background"].ssim_contact, 4)}
+                          for r in rows]}
