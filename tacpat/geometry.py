@@ -39,6 +39,8 @@ GEOMETRY_VERSION = 1
 BRIDGE_MM = 0.01
 # Default height of the cutter above the part face, so the boolean never meets a coplanar face.
 DEFAULT_OVERSHOOT_MM = 0.2
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
 def pattern_region(pattern: Pattern) -> manifold3d.CrossSection:
@@ -66,7 +68,7 @@ def pattern_region(pattern: Pattern) -> manifold3d.CrossSection:
 
 
 def pattern_solid(pattern: Pattern, overshoot_mm: float = DEFAULT_OVERSHOOT_MM,
-                  cache: "GeometryCache | None" = None) -> trimesh.Trimesh:
+                  cache: GeometryCache | None = None) -> trimesh.Trimesh:
     """The engraving solid: the pattern region extruded from ``-depth_mm`` to ``+overshoot_mm``.
 
     Parameters
@@ -124,7 +126,7 @@ def pattern_mask(pattern: Pattern, mm_per_px: float, shape_hw: tuple[int, int],
 
 
 def pattern_point_cloud_mm(pattern: Pattern, edge_mm: float = 0.1, voxel_mm: float = 0.05,
-                           cache: "GeometryCache | None" = None) -> np.ndarray:
+                           cache: GeometryCache | None = None) -> np.ndarray:
     """Registration point cloud of the pattern surface, as in the paper (§III-B).
 
     The recess surface (the pattern solid from ``z = -depth_mm`` to ``z = 0``: bottom, walls and
@@ -236,6 +238,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs are ordinary files
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -1,0 +1,364 @@
+"""Augmenting a build job: lease patterns, carve every part in parallel, write the job outputs.
+
+Outputs in the job's output folder (every file written atomically)::
+
+    stl/p<pattern:04d>_<part>.stl   each augmented part (the paper's label: pattern number + part)
+    job_catalog.parquet              one row per part, the columns of CATALOG_SCHEMA (below)
+    job.3mf                          all augmented parts, laid out in the MJF build volume
+    report.json, report.md           parts done, parts failed and why
+
+Job catalog columns (read by the sort-and-pack run):
+
+=====================  ==============  ===========================================================
+column                 type            meaning
+=====================  ==============  ===========================================================
+job                    string          job id from the manifest
+part                   string          part instance id (unique in the job)
+line                   string          manifest entry id the part comes from
+order                  string          order / customer reference
+destination            string          shadow box the part must reach
+source_stl             string          absolute path of the source STL
+source_sha256          string          SHA-256 of the source STL file (null: unreadable)
+pattern_id             int64           leased pattern (null: none)
+library_version        string          pattern library version the pattern comes from
+face                   string          outward side of the carved face: +x -x +y -y +z -z
+facet                  int64           index of the planar facet in the source mesh (see part.py)
+T_part_pattern         list<float64>   16 floats, row-major 4x4, mm: pattern frame -> part frame
+status                 string          "augmented" or "failed"
+reason                 string          why the part failed (null when augmented)
+output_stl             string          augmented STL, relative to the output folder
+output_sha256          string          SHA-256 of the augmented STL
+removed_volume_mm3     float64         volume the carve removed (checked: area x depth +- 1%)
+expected_volume_mm3    float64         pattern area x depth
+augmented_at           string          UTC time of the carve, ISO 8601
+=====================  ==============  ===========================================================
+
+Re-running a job into the same folder is idempotent: a part whose row says augmented, whose
+source STL is unchanged and whose output STL is intact is not redone, and a part that already
+holds a lease keeps its pattern. A part that fails gives its lease back.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import trimesh
+
+from tacpat.augment.leases import LeaseStore
+from tacpat.augment.manifest import JobManifest, PartInstance
+from tacpat.augment.part import (
+    BUILD_VOLUME_MM,
+    CarveSettings,
+    carve,
+    find_placement,
+    load_part_mesh_cached,
+    sha256_file,
+    write_stl,
+)
+from tacpat.errors import TacpatError
+from tacpat.geometry import atomic_write_bytes
+from tacpat.pattern import Pattern
+from tacpat.progress import progress_bar
+
+CATALOG_NAME = "job_catalog.parquet"
+CATALOG_SCHEMA = pa.schema([
+    ("job", pa.string()), ("part", pa.string()), ("line", pa.string()), ("order", pa.string()),
+    ("destination", pa.string()), ("source_stl", pa.string()), ("source_sha256", pa.string()),
+    ("pattern_id", pa.int64()), ("library_version", pa.string()), ("face", pa.string()),
+    ("facet", pa.int64()), ("T_part_pattern", pa.list_(pa.float64(), 16)), ("status", pa.string()),
+    ("reason", pa.string()), ("output_stl", pa.string()), ("output_sha256", pa.string()),
+    ("removed_volume_mm3", pa.float64()), ("expected_volume_mm3", pa.float64()),
+    ("augmented_at", pa.string()),
+])
+_LAYOUT_GAP_MM = 5.0
+
+
+@dataclass
+class JobReport:
+    job: str
+    out_dir: Path
+    rows: list[dict]
+    reused: int = 0
+    wall_s: float = 0.0
+    workers: int = 1
+    layout_note: str | None = None
+    files: dict = field(default_factory=dict)
+
+    @property
+    def done(self) -> list[dict]:
+        return [r for r in self.rows if r["status"] == "augmented"]
+
+    @property
+    def failed(self) -> list[dict]:
+        return [r for r in self.rows if r["status"] == "failed"]
+
+    def summary(self) -> dict:
+        return {"job": self.job, "out_dir": str(self.out_dir), "parts": len(self.rows),
+                "augmented": len(self.done), "failed": len(self.failed), "reused": self.reused,
+                "workers": self.workers, "wall_s": round(self.wall_s, 3),
+                "failures": [{"part": r["part"], "reason": r["reason"]} for r in self.failed],
+                "layout_note": self.layout_note, "files": {k: str(v) for k, v in self.files.items()}}
+
+
+def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[Pattern],
+                library_version: str, leases: LeaseStore, settings: CarveSettings | None = None,
+                workers: int = 2, show_progress: bool = True, write_3mf: bool = True) -> JobReport:
+    """Augment every part of a job (see the module docstring for the outputs).
+
+    Parameters
+    ----------
+    manifest : JobManifest
+        From :func:`tacpat.augment.manifest.load_manifest`.
+    out_dir : path
+        The job's output folder (created); a folder may hold only one job.
+    patterns : sequence of Pattern
+        The pattern library; leases are taken from its ids.
+    library_version : str
+        Recorded with each lease and catalog row.
+    leases : LeaseStore
+        Where leases live (``augment.lease_db``).
+    workers : int
+        Parts carved in parallel (processes); 1 runs in this process.
+    """
+    t0 = time.perf_counter()
+    settings = settings or CarveSettings()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    by_id = {int(p.pattern_id): p for p in patterns}
+    previous = _read_previous(out_dir, manifest.job)
+    job = manifest.job
+    rows: dict[str, dict] = {}
+    todo: list[tuple[PartInstance, str]] = []
+    sha_cache: dict[Path, tuple[str | None, str | None]] = {}
+    reused = 0
+    for inst in manifest.parts:
+        base = _row(job, inst)
+        if inst.error:
+            rows[inst.part] = {**base, "status": "failed", "reason": inst.error}
+            continue
+        if inst.stl_path not in sha_cache:
+            sha_cache[inst.stl_path] = _hash_source(inst.stl_path)
+        sha, reason = sha_cache[inst.stl_path]
+        if sha is None:
+            rows[inst.part] = {**base, "status": "failed", "reason": reason}
+            continue
+        base["source_sha256"] = sha
+        prev = previous.get(inst.part)
+        if prev is not None and _still_valid(prev, sha, out_dir):
+            rows[inst.part] = prev
+            reused += 1
+            continue
+        rows[inst.part] = base
+        todo.append((inst, sha))
+
+    # One transaction for the whole job: concurrent jobs never share a pattern.
+    leased = leases.lease(job, [inst.part for inst, _ in todo], by_id.keys(), library_version)
+    tasks = []
+    n_leased = len(leases.active())
+    for inst, sha in todo:
+        pid = leased[inst.part]
+        if pid is None:
+            rows[inst.part].update(status="failed", reason=(
+                f"library exhausted: all {len(by_id)} patterns are leased by parts in flight "
+                f"({n_leased} leases); release packed parts (tacpat augment release) or expand "
+                f"the library"))
+            continue
+        if pid not in by_id:
+            rows[inst.part].update(status="failed", pattern_id=pid, reason=(
+                f"holds a lease on pattern {pid}, which is not in library {library_version}; "
+                f"release it (tacpat augment release --job {job} --part {inst.part})"))
+            continue
+        out_rel = f"stl/p{pid:04d}_{inst.part}.stl"
+        rows[inst.part].update(pattern_id=pid, library_version=library_version)
+        tasks.append((inst.part, str(inst.stl_path), sha, by_id[pid], inst.choice, settings,
+                      str(out_dir / out_rel), out_rel))
+
+    with progress_bar(f"augment {job}", len(tasks), enabled=show_progress) as advance:
+        for part, result in _run(tasks, workers, advance):
+            rows[part].update(result)
+
+    failed_leased = [p for p, r in rows.items() if r["status"] == "failed"
+                     and r.get("pattern_id") is not None and leased.get(p) == r["pattern_id"]]
+    if failed_leased:
+        leases.release(job, failed_leased, reason="augmentation failed")
+        for p in failed_leased:
+            rows[p]["pattern_id"] = None
+
+    ordered = [rows[inst.part] for inst in manifest.parts]
+    report = JobReport(job, out_dir, ordered, reused=reused, workers=workers)
+    _write_catalog(out_dir / CATALOG_NAME, ordered)
+    report.files["catalog"] = out_dir / CATALOG_NAME
+    if write_3mf:
+        report.layout_note = _write_3mf(out_dir / "job.3mf", out_dir, report.done)
+        if report.done:
+            report.files["3mf"] = out_dir / "job.3mf"
+    report.wall_s = time.perf_counter() - t0
+    _write_report(out_dir, report)
+    report.files["report"] = out_dir / "report.md"
+    return report
+
+
+def read_catalog(path: str | Path) -> list[dict]:
+    """Rows of a job catalog (see CATALOG_SCHEMA)."""
+    path = Path(path)
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise TacpatError(f"{path}: unreadable job catalog ({exc}); re-run the augmentation") from None
+    missing = [n for n in CATALOG_SCHEMA.names if n not in table.column_names]
+    if missing:
+        raise TacpatError(f"{path}: not a job catalog, missing columns {missing}")
+    return table.select(CATALOG_SCHEMA.names).to_pylist()
+
+
+# --- internals ---------------------------------------------------------------------------------
+
+
+def _row(job: str, inst: PartInstance) -> dict:
+    row = {name: None for name in CATALOG_SCHEMA.names}
+    row.update(job=job, part=inst.part, line=inst.line, order=inst.order,
+               destination=inst.destination,
+               source_stl=str(inst.stl_path) if inst.stl_path else None)
+    return row
+
+
+def _augment_one(task) -> tuple[str, dict]:
+    """Carve one part (runs in a worker). Never raises: a failure is a row with its reason."""
+    part, stl, sha, pattern, choice, settings, out_path, out_rel = task
+    try:
+        mesh = load_part_mesh_cached(stl, sha)
+        placement = find_placement(mesh, pattern, settings, choice)
+        result = carve(mesh, pattern, placement, settings.overshoot_mm)
+        out_sha = write_stl(result.mesh, out_path)
+    except TacpatError as exc:
+        return part, {"status": "failed", "reason": str(exc)}
+    except Exception as exc:  # noqa: BLE001 - one bad part must never stop the job
+        return part, {"status": "failed", "reason": f"internal error {type(exc).__name__}: {exc}"}
+    return part, {
+        "status": "augmented", "reason": None, "face": placement.face,
+        "facet": int(placement.facet_index),
+        "T_part_pattern": [float(x) for x in placement.T_part_pattern.ravel()],
+        "output_stl": out_rel, "output_sha256": out_sha,
+        "removed_volume_mm3": result.removed_volume_mm3,
+        "expected_volume_mm3": result.expected_volume_mm3,
+        "augmented_at": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+
+
+def _run(tasks: list, workers: int, advance):
+    if workers <= 1 or len(tasks) <= 1:
+        for task in tasks:
+            yield _augment_one(task)
+            advance()
+        return
+    # Tasks that share an STL go to the same worker when possible (its mesh is cached there):
+    # submitting in manifest order with chunks does that without any bookkeeping.
+    with ProcessPoolExecutor(max_workers=min(workers, len(tasks))) as pool:
+        futures = [pool.submit(_augment_one, t) for t in tasks]
+        for fut in as_completed(futures):
+            yield fut.result()
+            advance()
+
+
+def _hash_source(path: Path) -> tuple[str | None, str | None]:
+    try:
+        return sha256_file(path), None
+    except FileNotFoundError:
+        return None, f"{path}: no such STL file; check the path in the job manifest"
+    except OSError as exc:
+        return None, f"{path}: unreadable STL file ({exc}); check its permissions"
+
+
+def _still_valid(prev: dict, sha: str, out_dir: Path) -> bool:
+    if prev.get("status") != "augmented" or prev.get("source_sha256") != sha:
+        return False
+    out = prev.get("output_stl")
+    if not out or not (out_dir / out).is_file():
+        return False
+    try:
+        return sha256_file(out_dir / out) == prev.get("output_sha256")
+    except OSError:
+        return False
+
+
+def _read_previous(out_dir: Path, job: str) -> dict[str, dict]:
+    path = out_dir / CATALOG_NAME
+    if not path.is_file():
+        return {}
+    rows = read_catalog(path)
+    jobs = {r["job"] for r in rows}
+    if jobs and jobs != {job}:
+        raise TacpatError(f"{out_dir}: holds job {min(jobs)!r}, not {job!r}; use a new --out "
+                          f"folder for each job")
+    return {r["part"]: r for r in rows}
+
+
+def _write_catalog(path: Path, rows: list[dict]) -> None:
+    table = pa.Table.from_pylist(rows, schema=CATALOG_SCHEMA)
+    buf = io.BytesIO()
+    pq.write_table(table, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _write_3mf(path: Path, out_dir: Path, done: list[dict]) -> str | None:
+    """All augmented parts in one 3MF, shelf-packed into the build volume (no rotation)."""
+    scene = trimesh.Scene()
+    x = y = z = 0.0
+    row_depth = layer_height = 0.0
+    beyond = 0
+    bx, by, bz = BUILD_VOLUME_MM
+    for r in sorted(done, key=lambda r: r["part"]):
+        mesh = trimesh.load_mesh(out_dir / r["output_stl"], file_type="stl")
+        lo, hi = mesh.bounds
+        w, d, h = hi - lo
+        if x > 0 and x + w > bx:
+            x, y, row_depth = 0.0, y + row_depth + _LAYOUT_GAP_MM, 0.0
+        if y > 0 and y + d > by:
+            x, y, row_depth = 0.0, 0.0, 0.0
+            z, layer_height = z + layer_height + _LAYOUT_GAP_MM, 0.0
+        if z + h > bz or w > bx or d > by:
+            beyond += 1
+        T = np.eye(4)
+        T[:3, 3] = np.array([x, y, z]) - lo
+        name = Path(r["output_stl"]).stem
+        scene.add_geometry(mesh, node_name=name, geom_name=name, transform=T)
+        x += w + _LAYOUT_GAP_MM
+        row_depth, layer_height = max(row_depth, d), max(layer_height, h)
+    if not done:
+        path.unlink(missing_ok=True)  # a stale 3MF from an earlier run would mislead
+        return "no augmented parts: no 3MF written"
+    atomic_write_bytes(path, scene.export(file_type="3mf"))
+    if beyond:
+        return (f"{beyond} parts lie outside one {bx:.0f} x {by:.0f} x {bz:.0f} mm build volume "
+                f"in job.3mf: the job needs more than one build (or the build software's nesting)")
+    return None
+
+
+def _write_report(out_dir: Path, report: JobReport) -> None:
+    s = report.summary()
+    atomic_write_bytes(out_dir / "report.json", json.dumps(s, indent=2).encode())
+    lines = [f"# Augmentation report: job {report.job}", "",
+             (f"- parts: {s['parts']}, augmented: {s['augmented']} (reused from an earlier run: "
+             f"{s['reused']}), failed: {s['failed']}"),
+             f"- workers: {s['workers']}, wall time: {s['wall_s']} s"]
+    if report.layout_note:
+        lines.append(f"- 3MF layout: {report.layout_note}")
+    lines += ["", "| part | pattern | face | destination | status | reason |",
+              "|---|---|---|---|---|---|"]
+    for r in report.rows:
+        reason = (r["reason"] or "").replace("|", "/").replace("\n", " ")
+        pid = "" if r["pattern_id"] is None else r["pattern_id"]
+        lines.append(f"| {r['part']} | {pid} | {r['face'] or ''} | {r['destination'] or ''} | "
+                     f"{r['status']} | {reason} |")
+    atomic_write_bytes(out_dir / "report.md", ("\n".join(lines) + "\n").encode())
+
