@@ -1,0 +1,448 @@
+"""Identification by IoU loss against library masks, with precise alignment (paper §III-A).
+
+The paper's loss is L = min_j (1 - |I n P_j| / |I u P_j|) between the imprint mask I and each library
+mask P_j, the library masks dilated by an elliptical structuring element (the gel rounds the
+corners). Two patterns of the library can overlap ~90 % when only their centroids are aligned, so
+the alignment before the IoU must be precise: here the pattern is placed by the centroid (the
+paper's step), turned by the angle that best correlates the two polar profiles, then refined by a
+sub-pixel pattern search in (x, y, theta) on the exact IoU.
+
+Speed for large libraries comes from a :class:`LibraryIndex` precomputed once per library version and
+pixel pitch (and cached on disk): every pattern's dilated mask is summarised by a rotation-invariant
+descriptor (magnitudes of the angular Fourier series of its polar profile around the centroid,
+projected on the library's principal components). A frame is compared with all descriptors in one
+matrix product; only the ``shortlist`` nearest patterns get the exact, aligned IoU.
+
+The open-set decision uses the library's own separability: ``nn_loss[j]``, the best-aligned IoU loss
+between pattern j's ideal mask and its closest other pattern, computed with the same code (see
+:func:`LibraryIndex.separability` and :mod:`tacpat.perception.pipeline`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tacpat.errors import TacpatError
+from tacpat.frames import mm_from_px, rotation_2d
+from tacpat.pattern import Pattern, rasterize_mask
+
+CACHE_FORMAT = 3  # bump when the cached arrays change meaning
+
+
+@dataclass(frozen=True)
+class IndexParams:
+    """How library masks are drawn and summarised (part of the cache key).
+
+    Attributes
+    ----------
+    dilate_mm : float
+        Radius of the elliptical (here circular) structuring element that dilates library masks.
+    ring_mm : float
+        Radial step of the polar profile.
+    n_rings : int
+        Number of rings (ring_mm * n_rings must cover the pattern plus dilation).
+    n_angles : int
+        Angular samples per ring.
+    n_components : int
+        Principal components kept of the descriptor.
+    """
+
+    dilate_mm: float = 0.0
+    ring_mm: float = 0.25
+    n_rings: int = 22
+    n_angles: int = 64
+    n_components: int = 40
+
+    def dilate_px(self, mm_per_px: float) -> int:
+        return round(self.dilate_mm / mm_per_px)
+
+
+def structuring_element(radius_px: int) -> np.ndarray | None:
+    """OpenCV elliptical structuring element of the given radius (None for radius 0)."""
+    if radius_px <= 0:
+        return None
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
+
+
+def library_mask(triangles_mm: np.ndarray, mm_per_px: float, shape_hw: tuple[int, int],
+                 x_mm: float, y_mm: float, theta_deg: float, kernel: np.ndarray | None) -> np.ndarray:
+    """Dilated library mask (H, W) bool of a pattern at a pose (ROI-centred sensor convention)."""
+    m = rasterize_mask(triangles_mm, mm_per_px, shape_hw, x_mm, y_mm, theta_deg)
+    if kernel is None:
+        return m
+    return cv2.dilate(m.view(np.uint8), kernel).view(bool)
+
+
+def polar_profile(mask: np.ndarray, centre_uv: np.ndarray, mm_per_px: float,
+                  params: IndexParams) -> np.ndarray:
+    """(n_rings, n_angles) float32: the mask, smoothed, sampled on rings around ``centre_uv`` (px).
+
+    Angle a_k = 2 pi k / n_angles measured from +x towards +y, as in :func:`tacpat.frames.rotation_2d`,
+    so a pattern turned by theta shifts its profile by theta along the angle axis.
+    """
+    sigma_px = max(0.5, 0.5 * params.ring_mm / mm_per_px)
+    soft = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), sigma_px)
+    r_px = (np.arange(params.n_rings) + 0.5) * params.ring_mm / mm_per_px
+    a = 2 * np.pi * np.arange(params.n_angles) / params.n_angles
+    map_u = (centre_uv[0] + r_px[:, None] * np.cos(a)[None, :]).astype(np.float32)
+    map_v = (centre_uv[1] + r_px[:, None] * np.sin(a)[None, :]).astype(np.float32)
+    return cv2.remap(soft, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _raw_descriptor(profile: np.ndarray) -> np.ndarray:
+    """Rotation-invariant: magnitudes of the angular Fourier series of each ring."""
+    return np.abs(np.fft.rfft(profile, axis=1)).ravel().astype(np.float32) / profile.shape[1]
+
+
+def mask_centroid_uv(mask: np.ndarray) -> np.ndarray:
+    m = cv2.moments(mask.view(np.uint8) if mask.dtype == bool else mask, binaryImage=True)
+    if m["m00"] == 0:
+        raise TacpatError("empty mask has no centroid")
+    return np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
+
+
+@dataclass
+class LibraryIndex:
+    """Per (library version, mm_per_px, params): what identification needs, precomputed.
+
+    Attributes
+    ----------
+    pattern_ids : (P,) int64
+    triangles_mm : list of (N, 3, 2) float arrays, in the order of ``pattern_ids``
+    area_px : (P,) float32, area of each dilated mask, px
+    centroid_mm : (P, 2) float32, centroid of each dilated mask in the pattern frame, mm
+    radius_mm : float, largest distance of a vertex from a pattern origin
+    descriptors : (P, n_components) float32, projected rotation-invariant descriptors
+    pca_mean, pca_basis : the projection (raw descriptor - mean) @ basis
+    profiles_fft : not stored (recomputed for the shortlist)
+    nn_loss, nn_id : (P,) separability, NaN until :meth:`separability` ran
+    """
+
+    pattern_ids: np.ndarray
+    triangles_mm: list
+    area_px: np.ndarray
+    centroid_mm: np.ndarray
+    radius_mm: float
+    descriptors: np.ndarray
+    pca_mean: np.ndarray
+    pca_basis: np.ndarray
+    mm_per_px: float
+    params: IndexParams
+    version: str
+    nn_loss: np.ndarray = field(default=None)  # type: ignore[assignment]
+    nn_id: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        n = len(self.pattern_ids)
+        if self.nn_loss is None:
+            self.nn_loss = np.full(n, np.nan, np.float32)
+        if self.nn_id is None:
+            self.nn_id = np.full(n, -1, np.int64)
+        self._row = {int(p): i for i, p in enumerate(self.pattern_ids)}
+        self.kernel = structuring_element(self.params.dilate_px(self.mm_per_px))
+
+    def __len__(self) -> int:
+        return len(self.pattern_ids)
+
+    def rows(self, ids) -> np.ndarray:
+        """Row numbers of pattern ids; unknown ids are a TacpatError."""
+        missing = [int(i) for i in ids if int(i) not in self._row]
+        if missing:
+            raise TacpatError(f"candidate pattern id(s) {missing[:10]} are not in library "
+                              f"{self.version}; pass ids from the library (tacpat library ...)")
+        return np.array([self._row[int(i)] for i in ids], dtype=np.int64)
+
+    def describe(self, profile: np.ndarray) -> np.ndarray:
+        return (_raw_descriptor(profile) - self.pca_mean) @ self.pca_basis
+
+    @property
+    def has_separability(self) -> bool:
+        return bool(np.isfinite(self.nn_loss).all())
+
+    # ----------------------------------------------------------------------------- separability
+    def separability(self, progress=None, rows: np.ndarray | None = None,
+                     rank: RankParams | None = None) -> None:
+        """Fill ``nn_loss``/``nn_id``: each pattern's best-aligned IoU loss to its closest other pattern.
+
+        The ideal (dilated) mask of pattern j, drawn at a sub-pixel pose in a frame-sized image, is
+        identified against the library with the same shortlist and alignment as a real frame.
+        """
+        rows = np.arange(len(self)) if rows is None else rows
+        rng = np.random.default_rng(0)
+        for j in rows:
+            size = int(np.ceil(2 * (self.radius_mm + 1.0) / self.mm_per_px)) + 8
+            # A random sub-pixel pose: the separation must not depend on a lucky pixel grid.
+            x, y = rng.uniform(-0.5, 0.5, 2) * self.mm_per_px
+            mask = library_mask(self.triangles_mm[j], self.mm_per_px, (size, size), x, y, 0.0, self.kernel)
+            ranked = rank_candidates(self, mask, np.ones_like(mask), None, rank or RankParams(), exclude_row=j)
+            self.nn_loss[j] = ranked[0].loss if ranked else 1.0
+            self.nn_id[j] = self.pattern_ids[ranked[0].row] if ranked else -1
+            if progress is not None:
+                progress()
+
+
+def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
+                params: IndexParams = IndexParams()) -> LibraryIndex:
+    """Rasterise, dilate and describe every pattern (no separability yet)."""
+    if not patterns:
+        raise TacpatError("the pattern library is empty; build it first (tacpat library build)")
+    radius_mm = max(float(np.linalg.norm(p.triangles_mm.reshape(-1, 2), axis=1).max()) for p in patterns)
+    if params.n_rings * params.ring_mm < radius_mm + params.dilate_mm:
+        raise TacpatError(f"perception descriptor covers {params.n_rings * params.ring_mm} mm but patterns "
+                          f"reach {radius_mm:.2f} mm; raise perception.n_rings")
+    kernel = structuring_element(params.dilate_px(mm_per_px))
+    size = int(np.ceil(2 * (radius_mm + params.dilate_mm + params.ring_mm) / mm_per_px)) + 6
+    n = len(patterns)
+    raw = np.empty((n, params.n_rings * (params.n_angles // 2 + 1)), np.float32)
+    area = np.empty(n, np.float32)
+    cent = np.empty((n, 2), np.float32)
+    for i, p in enumerate(patterns):
+        m = library_mask(p.triangles_mm, mm_per_px, (size, size), 0.0, 0.0, 0.0, kernel)
+        c_uv = mask_centroid_uv(m)
+        area[i] = m.sum()
+        cent[i] = mm_from_px(c_uv, (size, size), mm_per_px)
+        raw[i] = _raw_descriptor(polar_profile(m, c_uv, mm_per_px, params))
+    mean = raw.mean(axis=0)
+    k = min(params.n_components, n, raw.shape[1])
+    # Principal axes of the library's descriptors: the projection keeps the distances that matter.
+    _, _, vt = np.linalg.svd(raw - mean, full_matrices=False)
+    basis = vt[:k].T.astype(np.float32)
+    return LibraryIndex(np.array([p.pattern_id for p in patterns], np.int64),
+                        [np.asarray(p.triangles_mm, float) for p in patterns], area, cent, radius_mm,
+                        ((raw - mean) @ basis).astype(np.float32), mean, basis, float(mm_per_px), params,
+                        version)
+
+
+# --------------------------------------------------------------------------------------- cache
+def cache_key(version: str, mm_per_px: float, params: IndexParams) -> str:
+    text = f"{CACHE_FORMAT}|{version}|{mm_per_px:.7f}|{params}"
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def save_index(index: LibraryIndex, path: Path) -> Path:
+    """Write the index atomically as .npz."""
+    tris = np.concatenate(index.triangles_mm).astype(np.float32)
+    counts = np.array([len(t) for t in index.triangles_mm], np.int64)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, pattern_ids=index.pattern_ids, tris=tris, counts=counts, area_px=index.area_px,
+                     centroid_mm=index.centroid_mm, radius_mm=index.radius_mm,
+                     descriptors=index.descriptors, pca_mean=index.pca_mean, pca_basis=index.pca_basis,
+                     mm_per_px=index.mm_per_px, version=np.str_(index.version),
+                     nn_loss=index.nn_loss, nn_id=index.nn_id, key=np.str_(cache_key(
+                         index.version, index.mm_per_px, index.params)))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_index(path: Path, version: str, mm_per_px: float, params: IndexParams) -> LibraryIndex | None:
+    """The cached index if it matches (version, pitch, params), else None (a stale cache is ignored)."""
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            if str(d["key"]) != cache_key(version, mm_per_px, params):
+                return None
+            counts = d["counts"]
+            tris = np.split(d["tris"].astype(float), np.cumsum(counts)[:-1])
+            return LibraryIndex(d["pattern_ids"], tris, d["area_px"], d["centroid_mm"], float(d["radius_mm"]),
+                                d["descriptors"], d["pca_mean"], d["pca_basis"], float(d["mm_per_px"]),
+                                params, str(d["version"]), d["nn_loss"].copy(), d["nn_id"].copy())
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+# ------------------------------------------------------------------------------ scoring a frame
+@dataclass
+class Candidate:
+    """One library pattern aligned to the imprint."""
+
+    row: int
+    loss: float
+    x_mm: float
+    y_mm: float
+    theta_deg: float
+    refined: bool = False
+
+
+class _Scorer:
+    """IoU loss of the imprint against a library pattern at a pose, on a crop around the imprint."""
+
+    def __init__(self, index: LibraryIndex, mask: np.ndarray, window: np.ndarray):
+        self.index = index
+        self.mm_per_px = index.mm_per_px
+        h, w = mask.shape
+        c_uv = mask_centroid_uv(mask)
+        half = int(np.ceil((index.radius_mm + index.params.dilate_mm + 0.6) / self.mm_per_px)) + 3
+        u0, v0 = round(c_uv[0]) - half, round(c_uv[1]) - half
+        size = 2 * half + 1
+        self.shape = (size, size)
+        crop = np.zeros((size, size), bool)
+        win = np.zeros((size, size), bool)
+        us, vs = max(u0, 0), max(v0, 0)
+        ue, ve = min(u0 + size, w), min(v0 + size, h)
+        crop[vs - v0:ve - v0, us - u0:ue - u0] = mask[vs:ve, us:ue]
+        win[vs - v0:ve - v0, us - u0:ue - u0] = window[vs:ve, us:ue]
+        self.crop, self.win = crop, win
+        self.all_window = bool(win.all())
+        self.n_outside = int(mask.sum() - crop.sum())  # imprint pixels beyond the crop count as union
+        self.n_mask = int(mask.sum())
+        # Sensor-frame mm of the crop's centre: rasterize_mask centres its image there.
+        self.centre_mm = mm_from_px(np.array([u0 + half, v0 + half], float), (h, w), self.mm_per_px)
+        self.centroid_mm = mm_from_px(c_uv, (h, w), self.mm_per_px)
+        self.centroid_uv_crop = c_uv - np.array([u0, v0])
+        self.evals = 0
+
+    def loss(self, row: int, x_mm: float, y_mm: float, theta_deg: float) -> float:
+        self.evals += 1
+        p = library_mask(self.index.triangles_mm[row], self.mm_per_px, self.shape, x_mm - self.centre_mm[0],
+                         y_mm - self.centre_mm[1], theta_deg, self.index.kernel)
+        if not self.all_window:
+            p = p & self.win  # pattern pixels the sensor could not see are not counted against it
+        inter = np.count_nonzero(p & self.crop)
+        union = np.count_nonzero(p | self.crop) + self.n_outside
+        return 1.0 - inter / union if union else 1.0
+
+    def initial_pose(self, row: int, theta_deg: float) -> tuple[float, float]:
+        """Pattern origin that puts the dilated mask's centroid on the imprint's centroid."""
+        off = rotation_2d(theta_deg) @ self.index.centroid_mm[row]
+        return float(self.centroid_mm[0] - off[0]), float(self.centroid_mm[1] - off[1])
+
+    def clipped_centroid_pose(self, row: int, theta_deg: float, x_mm: float, y_mm: float,
+                              iterations: int = 4) -> tuple[float, float]:
+        """Pattern origin whose dilated mask, clipped to the window, has the imprint's centroid.
+
+        For a pattern partly outside the view the imprint's centroid is that of the visible part;
+        a fixed-point iteration moves the pattern until its visible part has the same centroid.
+        """
+        for _ in range(iterations):
+            p = library_mask(self.index.triangles_mm[row], self.mm_per_px, self.shape,
+                             x_mm - self.centre_mm[0], y_mm - self.centre_mm[1], theta_deg, self.index.kernel)
+            p &= self.win
+            if not p.any():
+                break
+            d_px = self.centroid_uv_crop - mask_centroid_uv(p)
+            x_mm, y_mm = x_mm + d_px[0] * self.mm_per_px, y_mm + d_px[1] * self.mm_per_px
+            if np.hypot(*d_px) < 0.05:
+                break
+        return x_mm, y_mm
+
+    def refine(self, cand: Candidate, step_px: float = 0.5, step_deg: float = 0.5,
+               levels: int = 3) -> Candidate:
+        """Pattern search on the exact IoU loss in (x, y, theta), halving the steps each level."""
+        x, y, t, best = cand.x_mm, cand.y_mm, cand.theta_deg, cand.loss
+        s_mm, s_deg = step_px * self.mm_per_px, step_deg
+        for _ in range(levels):
+            for _ in range(8):
+                moves = ((s_mm, 0, 0), (-s_mm, 0, 0), (0, s_mm, 0), (0, -s_mm, 0), (0, 0, s_deg), (0, 0, -s_deg))
+                trials = [(self.loss(cand.row, x + dx, y + dy, t + dt), dx, dy, dt) for dx, dy, dt in moves]
+                l_new, dx, dy, dt = min(trials)
+                if l_new >= best:
+                    break
+                best, x, y, t = l_new, x + dx, y + dy, t + dt
+            s_mm, s_deg = s_mm / 2, s_deg / 2
+        return Candidate(cand.row, best, x, y, t, refined=True)
+
+
+def _best_rotation_deg(profile_a: np.ndarray, profile_b: np.ndarray, max_theta_deg: float) -> float:
+    """Angle theta (deg) that turns profile_b onto profile_a, within +-max_theta_deg (circular xcorr)."""
+    fa, fb = np.fft.rfft(profile_a, axis=1), np.fft.rfft(profile_b, axis=1)
+    corr = np.fft.irfft((fa * np.conj(fb)).sum(axis=0), n=profile_a.shape[1])
+    n = corr.size
+    step = 360.0 / n
+    lags = np.arange(n)
+    lag_deg = np.where(lags > n // 2, lags - n, lags) * step
+    allowed = np.abs(lag_deg) <= max_theta_deg + step
+    k = int(np.argmax(np.where(allowed, corr, -np.inf)))
+    c0, cm, cp = corr[k], corr[(k - 1) % n], corr[(k + 1) % n]
+    denom = cm - 2 * c0 + cp
+    frac = 0.5 * (cm - cp) / denom if denom < 0 else 0.0  # parabola through the peak
+    return float(np.clip(lag_deg[k] + frac * step, -max_theta_deg, max_theta_deg))
+
+
+@dataclass(frozen=True)
+class RankParams:
+    """How many candidates get which treatment (see :func:`rank_candidates`).
+
+    shortlist : nearest patterns by descriptor that get an aligned IoU
+    max_theta_deg : in-plane rotations searched (the gripper aligns the part to its fingers)
+    refine_slack : a coarse loss can drop by up to this much with refinement (measured: see
+        docs/perception.md), so every candidate whose coarse loss is within ``refine_slack`` +
+        ``margin`` of the best refined loss is refined too, and the second-best loss is exact
+    margin : the decision margin (the refinement must cover the competitors inside it)
+    full_search_below : candidate sets this small skip the descriptor shortlist
+    """
+
+    shortlist: int = 24
+    max_theta_deg: float = 10.0
+    refine_slack: float = 0.12
+    margin: float = 0.05
+    full_search_below: int = 64
+
+
+def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, rows: np.ndarray | None,
+                    params: RankParams = RankParams(), exclude_row: int | None = None,
+                    stats: dict | None = None, incomplete: bool = False) -> list[Candidate]:
+    """Candidates sorted by aligned IoU loss, best first (the refined ones are exact).
+
+    Parameters
+    ----------
+    index : the library index at the mask's pixel pitch
+    mask : (H, W) bool imprint
+    window : (H, W) bool, where the pattern could be seen
+    rows : candidate rows of the index (None: the whole library)
+    exclude_row : a row never returned (used for the library's own separability)
+    incomplete : the imprint touches the edge of the view: its centroid and descriptor are those
+        of the visible part, so every candidate is tried (no shortlist) and placed by the clipped
+        centroid; the IoU counts only what the sensor could see
+    stats : if given, receives ``shortlist_rows`` and ``evals``
+    """
+    scorer = _Scorer(index, mask, window)
+    profile = polar_profile(scorer.crop, scorer.centroid_uv_crop, index.mm_per_px, index.params)
+    pool = np.arange(len(index)) if rows is None else np.asarray(rows, np.int64)
+    if exclude_row is not None:
+        pool = pool[pool != exclude_row]
+    if pool.size == 0:
+        return []
+    if pool.size > max(params.shortlist, params.full_search_below) and not incomplete:
+        d = index.describe(profile)
+        dist = ((index.descriptors[pool] - d) ** 2).sum(axis=1)
+        keep = np.argpartition(dist, params.shortlist)[:params.shortlist]
+        short = pool[keep[np.argsort(dist[keep])]]
+    else:
+        short = pool
+    size = scorer.shape
+    coarse = []
+    for row in short:
+        m0 = library_mask(index.triangles_mm[row], index.mm_per_px, size, 0.0, 0.0, 0.0, index.kernel)
+        c0 = mask_centroid_uv(m0)
+        theta = _best_rotation_deg(profile, polar_profile(m0, c0, index.mm_per_px, index.params),
+                                   params.max_theta_deg)
+        x, y = scorer.initial_pose(row, theta)
+        if incomplete:
+            x, y = scorer.clipped_centroid_pose(int(row), theta, x, y)
+        coarse.append(Candidate(int(row), scorer.loss(int(row), x, y, theta), x, y, theta))
+    coarse.sort(key=lambda c: c.loss)
+    # Refine the best; then every candidate that could still come within the margin after refining.
+    done: list[Candidate] = []
+    for c in coarse:
+        best = min((r.loss for r in done), default=np.inf)
+        if done and len(done) >= 2 and c.loss - params.refine_slack > best + params.margin:
+            break
+        done.append(scorer.refine(c))
+    rest = [c for c in coarse[len(done):]]
+    ranked = sorted(done, key=lambda c: c.loss) + rest
+    if stats is not None:
+        stats["shortlist_rows"] = short
+        stats["evals"] = scorer.evals
+    return ranked

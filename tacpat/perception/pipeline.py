@@ -1,0 +1,296 @@
+"""One call from a tactile frame to "which pattern, where" or an honest "cannot tell".
+
+:func:`identify_frame` runs segment -> identify by aligned IoU -> open-set decision -> register, and
+returns an :class:`Identification`. The decision rule (thresholds in ``perception:`` of
+line_config.yaml, derivation in docs/perception.md):
+
+identified  iff  L1 <= min(max_loss, accept_fraction * nn_loss[best])  and  L2 - L1 >= min_margin
+
+with L1, L2 the best and second-best aligned IoU losses among the candidates and ``nn_loss[j]`` the
+best-aligned loss between pattern j and its closest other library pattern (the library's own
+separability). Jaccard distance (the IoU loss) is a metric, so an imprint within half of its
+pattern's separation is closer to that pattern than to any other: a wrong identification needs a
+segmentation error of at least half the separation of the patterns involved.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from tacpat.config import LineConfig, PerceptionConfig, load_line_config
+from tacpat.errors import TacpatError
+from tacpat.frame import TactileFrame
+from tacpat.frames import px_from_mm
+from tacpat.perception.classify import (
+    IndexParams,
+    LibraryIndex,
+    RankParams,
+    build_index,
+    cache_key,
+    load_index,
+    rank_candidates,
+    save_index,
+)
+from tacpat.perception.register import Registration, pattern_outline_mm, register, register_contour
+from tacpat.perception.segment import (
+    ClassicalSegmenter,
+    Segmentation,
+    Segmenter,
+    imprint_contour_mm,
+    make_segmenter,
+)
+from tacpat.progress import progress_bar
+
+JSON_FIELDS = ("status", "reason", "pattern_id", "iou_loss", "margin", "x_mm", "y_mm", "theta_deg",
+               "fitness", "rmse_mm", "y_ref_mm", "second_id", "incomplete", "timings_ms")
+
+
+@dataclass(frozen=True)
+class Identification:
+    """The answer for one frame.
+
+    Attributes
+    ----------
+    status : "identified" or "rejected"
+    reason : why rejected (None when identified): "no contact", "no pattern in the contact",
+        "pattern incomplete", "ambiguous", "no match", "unusable frame"; details follow a colon
+    pattern_id : the identified pattern (None when rejected; see ``best_id`` for the best guess)
+    iou_loss : best aligned IoU loss L1
+    margin : L2 - L1, second-best loss minus best loss
+    x_mm, y_mm, theta_deg : pose of the pattern in the sensor frame (registered)
+    fitness, rmse_mm : quality of the registration
+    y_ref_mm : the paper's Y-refinement: the pattern's offset from the sensor centre along the
+        finger axis (sensor y), mm; the cell moves the part by it (with its own mounting sign)
+    best_id, second_id : best and second-best candidates, also when rejected
+    incomplete : the imprint touches the edge of the view
+    timings_ms : per stage ("segment", "classify", "register", "total")
+    """
+
+    status: str
+    reason: str | None
+    pattern_id: int | None
+    iou_loss: float | None
+    margin: float | None
+    x_mm: float | None = None
+    y_mm: float | None = None
+    theta_deg: float | None = None
+    fitness: float | None = None
+    rmse_mm: float | None = None
+    y_ref_mm: float | None = None
+    best_id: int | None = None
+    second_id: int | None = None
+    incomplete: bool = False
+    shortlist_rank: int | None = None
+    iou_pose: tuple | None = None
+    timings_ms: dict = field(default_factory=dict)
+    segmentation: Segmentation | None = field(default=None, compare=False, repr=False)
+
+    @property
+    def identified(self) -> bool:
+        return self.status == "identified"
+
+    def to_json_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in JSON_FIELDS}
+        d["best_id"] = self.best_id
+        return {k: _plain(v) for k, v in d.items()}
+
+
+def _plain(v):
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (np.floating, float)):
+        return None if not np.isfinite(v) else round(float(v), 6)
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+# ------------------------------------------------------------------------------ library index
+_INDEX_MEMORY: dict[str, LibraryIndex] = {}
+
+
+def index_params(cfg: PerceptionConfig) -> IndexParams:
+    return IndexParams(dilate_mm=cfg.dilate_mm)
+
+
+def rank_params(cfg: PerceptionConfig) -> RankParams:
+    return RankParams(shortlist=cfg.shortlist, max_theta_deg=cfg.max_theta_deg, margin=cfg.min_margin)
+
+
+def get_index(library, mm_per_px: float, cfg: PerceptionConfig, cache_dir: Path | None = None,
+              separability: bool = True, show_progress: bool = True) -> LibraryIndex:
+    """The library's index at ``mm_per_px``: from memory, the disk cache, or built (then cached).
+
+    ``library`` is a :class:`tacpat.library.PatternLibrary` (``patterns``, ``version``). The cache
+    file is ``<cache_dir>/perception-<key>.npz`` with the key hashing the library version, the pixel
+    pitch and the index parameters, so a new library version or pitch never reuses stale data.
+    """
+    params = index_params(cfg)
+    key = cache_key(str(library.version), mm_per_px, params)
+    idx = _INDEX_MEMORY.get(key)
+    path = Path(cache_dir) / f"perception-{key}.npz" if cache_dir is not None else None
+    if idx is None and path is not None and path.is_file():
+        idx = load_index(path, str(library.version), mm_per_px, params)
+    if idx is None:
+        idx = build_index(list(library.patterns), str(library.version), mm_per_px, params)
+        if path is not None and not separability:
+            save_index(idx, path)
+    if separability and not idx.has_separability:
+        todo = np.nonzero(~np.isfinite(idx.nn_loss))[0]
+        with progress_bar(f"library separability at {mm_per_px} mm/px", len(todo), show_progress) as adv:
+            idx.separability(progress=adv, rows=todo, rank=rank_params(cfg))
+        if path is not None:
+            save_index(idx, path)
+    _INDEX_MEMORY[key] = idx
+    return idx
+
+
+# ---------------------------------------------------------------------------------- pipeline
+class _PointClouds:
+    """Pattern point clouds for registration (tacpat.geometry), cached per library version."""
+
+    _memory: ClassVar[dict] = {}
+
+    @classmethod
+    def get(cls, pattern, version: str, cache_dir: Path | None) -> np.ndarray:
+        from tacpat.geometry import GeometryCache, pattern_point_cloud_mm
+
+        k = (version, int(pattern.pattern_id))
+        if k not in cls._memory:
+            cache = GeometryCache(Path(cache_dir) / "geometry", str(version)) if cache_dir else None
+            cls._memory[k] = pattern_point_cloud_mm(pattern, edge_mm=0.1, voxel_mm=0.05, cache=cache)
+        return cls._memory[k]
+
+
+def _segmenter(cfg: PerceptionConfig) -> Segmenter:
+    if cfg.segmenter == "classical":
+        return ClassicalSegmenter(contact_min_depth_mm=cfg.contact_min_depth_mm,
+                                  min_face_depth_mm=cfg.min_face_depth_mm, edge_fraction=cfg.edge_fraction)
+    return make_segmenter(cfg.segmenter, cfg.fastsam_weights)
+
+
+def identify_frame(frame: TactileFrame, library, candidates=None, config: LineConfig | None = None,
+                   index: LibraryIndex | None = None, register_method: str | None = None) -> Identification:
+    """Identify the pattern in one frame and register its pose.
+
+    Parameters
+    ----------
+    frame : TactileFrame
+        Any frame in the documented format (any resolution; the library index is built or loaded
+        for its ``mm_per_px``).
+    library : PatternLibrary
+        The pattern library (``patterns``, ``by_id``, ``version``).
+    candidates : iterable of int or None
+        Pattern ids leased to the current job (faster, safer); None: the whole library.
+    config : LineConfig
+        The line configuration (default: line_config.yaml); its ``perception`` section is used.
+    index : LibraryIndex or None
+        A precomputed index (else :func:`get_index`).
+    register_method : override of ``perception.registration``.
+    """
+    t_start = time.perf_counter()
+    config = config or load_line_config()
+    cfg = config.perception
+    timings: dict[str, float] = {}
+    if not frame.usable:
+        return _rejected(f"unusable frame: {frame.unusable_reason}", timings, t_start)
+    t0 = time.perf_counter()
+    seg = _segmenter(cfg).segment(frame)
+    timings["segment"] = 1000 * (time.perf_counter() - t0)
+    if seg.reason is not None:
+        return _rejected(seg.reason, timings, t_start, seg=seg)
+    if seg.incomplete and not cfg.identify_incomplete:
+        return _rejected("pattern incomplete: the imprint touches the edge of the view", timings, t_start,
+                         seg=seg, incomplete=True)
+    t0 = time.perf_counter()
+    if index is None:
+        index = get_index(library, frame.mm_per_px, cfg, config.resolve(cfg.cache_dir))
+    timings["index"] = 1000 * (time.perf_counter() - t0)
+    rows = None if candidates is None else index.rows(list(candidates))
+    n_cand = len(index) if rows is None else len(rows)
+    if seg.incomplete and n_cand > cfg.incomplete_max_candidates:
+        return _rejected(f"pattern incomplete: the imprint touches the edge of the view and {n_cand} "
+                         f"candidates exceed perception.incomplete_max_candidates; pass the job's "
+                         f"candidates", timings, t_start, seg=seg, incomplete=True)
+    t0 = time.perf_counter()
+    stats: dict = {}
+    ranked = rank_candidates(index, seg.mask, seg.window, rows, rank_params(cfg), stats=stats,
+                             incomplete=seg.incomplete)
+    timings["classify"] = 1000 * (time.perf_counter() - t0)
+    best = ranked[0]
+    l1 = best.loss
+    l2 = ranked[1].loss if len(ranked) > 1 else 1.0
+    best_id = int(index.pattern_ids[best.row])
+    second_id = int(index.pattern_ids[ranked[1].row]) if len(ranked) > 1 else None
+    truth_rank = None
+    if frame.truth is not None and frame.truth.pattern_id in index._row:
+        short = list(stats.get("shortlist_rows", []))
+        r = index._row[frame.truth.pattern_id]
+        truth_rank = short.index(r) if r in short else -1
+    nn = float(index.nn_loss[best.row])
+    accept = min(cfg.max_loss, cfg.accept_fraction * nn) if np.isfinite(nn) else cfg.max_loss
+    common = {"iou_loss": l1, "margin": l2 - l1, "best_id": best_id, "second_id": second_id, "incomplete": seg.incomplete,
+                  "shortlist_rank": truth_rank, "iou_pose": (best.x_mm, best.y_mm, best.theta_deg), "seg": seg}
+    if l1 > accept:
+        why = "pattern incomplete" if seg.incomplete else "no match"
+        return _rejected(f"{why}: best IoU loss {l1:.3f} (pattern {best_id}) above the acceptance "
+                         f"{accept:.3f}", timings, t_start, **common)
+    if l2 - l1 < cfg.min_margin:
+        return _rejected(f"ambiguous: pattern {best_id} (loss {l1:.3f}) and {second_id} (loss {l2:.3f}) "
+                         f"differ by less than the margin {cfg.min_margin}", timings, t_start, **common)
+    t0 = time.perf_counter()
+    reg = _register(frame, seg, library.by_id(best_id), library.version, (best.x_mm, best.y_mm, best.theta_deg),
+                    register_method or cfg.registration, cfg.voxel_mm, config.resolve(cfg.cache_dir),
+                    cfg.edge_fraction)
+    timings["register"] = 1000 * (time.perf_counter() - t0)
+    timings["total"] = 1000 * (time.perf_counter() - t_start)
+    return Identification("identified", None, best_id, l1, l2 - l1, reg.x_mm, reg.y_mm, reg.theta_deg,
+                          reg.fitness, reg.rmse_mm, y_ref_mm=reg.y_mm, best_id=best_id, second_id=second_id,
+                          incomplete=seg.incomplete, shortlist_rank=truth_rank,
+                          iou_pose=(best.x_mm, best.y_mm, best.theta_deg),
+                          timings_ms={k: round(v, 3) for k, v in timings.items()}, segmentation=seg)
+
+
+def _register(frame: TactileFrame, seg: Segmentation, pattern, version, init_pose, method: str, voxel_mm: float,
+              cache_dir: Path | None, edge_fraction: float = 0.97) -> Registration:
+    h, w = frame.shape_hw
+    window = seg.window
+
+    def visible(xy_mm: np.ndarray) -> np.ndarray:
+        uv = np.round(px_from_mm(xy_mm, (h, w), frame.mm_per_px)).astype(int)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        out = np.zeros(len(xy_mm), bool)
+        out[inside] = window[uv[inside, 1], uv[inside, 0]]
+        return out
+
+    vis = None if not seg.incomplete else visible
+    if method == "contour":
+        outline = pattern_outline_mm(pattern.triangles_mm)
+        return register_contour(outline, imprint_contour_mm(frame, seg, edge_fraction), init_pose, visible=vis)
+    source = _PointClouds.get(pattern, str(version), cache_dir)
+    target = frame.point_cloud_mm(seg.mask)
+    return register(source, target, init_pose, method=method, voxel_mm=voxel_mm, visible=vis)
+
+
+def _rejected(reason: str, timings: dict, t_start: float, seg: Segmentation | None = None,
+              iou_loss=None, margin=None, best_id=None, second_id=None, incomplete=False,
+              shortlist_rank=None, iou_pose=None) -> Identification:
+    timings["total"] = 1000 * (time.perf_counter() - t_start)
+    return Identification("rejected", reason, None, iou_loss, margin, best_id=best_id, second_id=second_id,
+                          incomplete=incomplete, shortlist_rank=shortlist_rank, iou_pose=iou_pose,
+                          timings_ms={k: round(v, 3) for k, v in timings.items()}, segmentation=seg)
+
+
+def require_library(path: str | Path | None, config: LineConfig):
+    """Load the pattern library (the configured catalog by default) with a clear error."""
+    from tacpat.library import load_library
+
+    path = Path(path) if path is not None else config.resolve(config.library.catalog)
+    if not Path(path).exists():
+        raise TacpatError(f"{path}: no pattern library there; build it (tacpat library build) or pass --library")
+    return load_library(path)

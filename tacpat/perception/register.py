@@ -1,0 +1,217 @@
+"""Registration: the pattern's pose in the sensor frame from the imprint point cloud (paper §III-A).
+
+Source: the identified pattern's point cloud from the library (pattern frame, mm). Target: the
+frame's indentation point cloud cropped by the imprint mask (sensor frame, mm). The transform that
+moves the source onto the target is ``T_sensor_pattern``; its in-plane part is the pose
+(x_mm, y_mm, theta_deg) of the pattern in the sensor frame.
+
+Both clouds are projected on the gel plane (z = 0) before registering: the gel inside the recess
+does not reach the recess floor (that is why the pattern shows), so the depths of source and target
+do not correspond, while their outlines do. The in-plane pose is what the cell needs. Both are
+thinned on a ``voxel_mm`` grid so every method sees the same, evenly spread points.
+
+Methods: ``filterreg`` (probreg's FilterReg, the paper's choice, point-to-point), ``icp_point``
+(Open3D point-to-point ICP) and ``icp_generalized`` (Open3D generalized ICP). Open3D's point-to-plane
+ICP is not offered: in the projected clouds every normal is +z, which constrains nothing in-plane.
+Fitness and RMSE are computed the same way for every method (see :func:`fit_quality`).
+
+``contour`` (ours, not in the paper) registers outlines instead of filled regions: the pattern's
+outline (triangle edges not shared by two triangles, sampled every 0.02 mm) against the imprint's
+sub-pixel outline (marching squares on the depth map at the segmentation level), by 2D ICP with
+closed-form (Kabsch) steps. Interior points carry no information about the pose; the outline does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from tacpat.errors import TacpatError
+from tacpat.frames import T_from_pose_2d
+
+METHODS = ("filterreg", "icp_point", "icp_generalized", "contour")
+
+
+@dataclass(frozen=True)
+class Registration:
+    """A registered pose of the pattern in the sensor frame.
+
+    Attributes
+    ----------
+    T_sensor_pattern : (4, 4) float, mm
+    x_mm, y_mm, theta_deg : the in-plane pose (pattern origin and rotation)
+    fitness : share of (visible) source points with a target point within ``inlier_mm``
+    rmse_mm : RMS distance of those inliers
+    method : which method produced it
+    """
+
+    T_sensor_pattern: np.ndarray
+    x_mm: float
+    y_mm: float
+    theta_deg: float
+    fitness: float
+    rmse_mm: float
+    method: str
+
+
+def thin_planar(points_mm: np.ndarray, voxel_mm: float) -> np.ndarray:
+    """(M, 3) points projected on z = 0 and thinned to one mean point per ``voxel_mm`` square cell."""
+    xy = np.asarray(points_mm, float)[:, :2]
+    if len(xy) == 0:
+        return np.zeros((0, 3))
+    cells = np.floor(xy / voxel_mm).astype(np.int64)
+    _, inv, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    sums = np.zeros((counts.size, 2))
+    np.add.at(sums, inv, xy)
+    return np.column_stack([sums / counts[:, None], np.zeros(counts.size)])
+
+
+def pose_from_T(T: np.ndarray) -> tuple[float, float, float]:
+    """(x_mm, y_mm, theta_deg) of a 4x4 transform that is (close to) a rotation about z."""
+    return float(T[0, 3]), float(T[1, 3]), float(np.degrees(np.arctan2(T[1, 0], T[0, 0])))
+
+
+def fit_quality(source_sensor_mm: np.ndarray, target_mm: np.ndarray, inlier_mm: float) -> tuple[float, float]:
+    """(fitness, rmse_mm): share of source points within ``inlier_mm`` of the target, and their RMS."""
+    if len(source_sensor_mm) == 0 or len(target_mm) == 0:
+        return 0.0, float("nan")
+    d, _ = cKDTree(target_mm[:, :2]).query(source_sensor_mm[:, :2], distance_upper_bound=inlier_mm)
+    ok = np.isfinite(d)
+    if not ok.any():
+        return 0.0, float("nan")
+    return float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2)))
+
+
+def register(source_pattern_mm: np.ndarray, target_sensor_mm: np.ndarray, init_pose: tuple[float, float, float],
+             method: str = "filterreg", voxel_mm: float = 0.1, visible=None,
+             max_iterations: int = 50) -> Registration:
+    """Register the pattern's point cloud onto the imprint point cloud.
+
+    Parameters
+    ----------
+    source_pattern_mm : (M, 3) pattern point cloud in the pattern frame, mm
+    target_sensor_mm : (K, 3) imprint point cloud in the sensor frame, mm
+    init_pose : (x_mm, y_mm, theta_deg) initial pose of the pattern in the sensor frame
+    method : one of :data:`METHODS`
+    voxel_mm : thinning grid (and scale of the FilterReg kernel / ICP search radius)
+    visible : optional callable (N, 2) sensor mm -> (N,) bool; source points the sensor could not
+        see (outside the image or the contact) are left out, so a pattern partly outside the view
+        is not pulled towards the visible part
+    max_iterations : iteration cap of every method
+    """
+    if method not in METHODS:
+        raise TacpatError(f"unknown registration method {method!r}; choose from {list(METHODS)}")
+    T_init = T_from_pose_2d(*init_pose)
+    src = thin_planar(source_pattern_mm, voxel_mm)
+    tgt = thin_planar(target_sensor_mm, voxel_mm)
+    if len(tgt) < 3 or len(src) < 3:
+        raise TacpatError("registration needs at least 3 points in the imprint and the pattern cloud")
+    src_s = src @ T_init[:3, :3].T + T_init[:3, 3]
+    if visible is not None:
+        keep = visible(src_s[:, :2])
+        if keep.sum() >= 3:
+            src_s = src_s[keep]
+    if method == "filterreg":
+        T_delta = _filterreg(src_s, tgt, voxel_mm, max_iterations)
+    else:
+        T_delta = _icp(src_s, tgt, voxel_mm, method, max_iterations)
+    # Keep the motion in the plane: projected clouds can only drift out of it numerically.
+    x, y, theta = pose_from_T(T_delta @ T_init)
+    T = T_from_pose_2d(x, y, theta)
+    posed = src_s @ T_delta[:3, :3].T + T_delta[:3, 3]
+    fitness, rmse = fit_quality(posed, tgt, 1.5 * voxel_mm)
+    return Registration(T, x, y, theta, fitness, rmse, method)
+
+
+def _filterreg(src: np.ndarray, tgt: np.ndarray, voxel_mm: float, max_iterations: int) -> np.ndarray:
+    from probreg import filterreg
+
+    # sigma^2 of the Gaussian filter: start at a few voxels (the IoU alignment is already close),
+    # let EM shrink it, floor at a quarter voxel so the lattice never degenerates.
+    res = filterreg.registration_filterreg(src, tgt, sigma2=(2.0 * voxel_mm) ** 2, update_sigma2=True,
+                                           maxiter=max_iterations, tol=1e-5,
+                                           min_sigma2=(0.25 * voxel_mm) ** 2)
+    T = np.eye(4)
+    T[:3, :3] = res.transformation.rot
+    T[:3, 3] = res.transformation.t
+    return T
+
+
+def _icp(src: np.ndarray, tgt: np.ndarray, voxel_mm: float, method: str, max_iterations: int) -> np.ndarray:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    ps, pt = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
+    ps.points, pt.points = o3d.utility.Vector3dVector(src), o3d.utility.Vector3dVector(tgt)
+    criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=max_iterations)
+    if method == "icp_point":
+        est = reg.TransformationEstimationPointToPoint()
+    else:
+        est = reg.TransformationEstimationForGeneralizedICP()
+    res = (reg.registration_icp if method == "icp_point" else reg.registration_generalized_icp)(
+        ps, pt, 3.0 * voxel_mm, np.eye(4), est, criteria)
+    return np.asarray(res.transformation)
+
+
+def pattern_outline_mm(triangles_mm: np.ndarray, step_mm: float = 0.02) -> np.ndarray:
+    """(M, 2) points along the outline of a union of edge-to-edge triangles, pattern frame, mm.
+
+    An edge shared by two triangles is interior; the others form the outline (the library's
+    triangles come from one triangulation, so shared edges coincide exactly).
+    """
+    tris = np.asarray(triangles_mm, float)
+    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    a, b = np.round(edges[:, 0], 6), np.round(edges[:, 1], 6)
+    swap = (a[:, 0] > b[:, 0]) | ((a[:, 0] == b[:, 0]) & (a[:, 1] > b[:, 1]))
+    key = np.where(swap[:, None], np.hstack([b, a]), np.hstack([a, b]))  # endpoint order fixed
+    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    outer = edges[counts[inv.ravel()] == 1]
+    pts = []
+    for a, b in outer:
+        n = max(2, int(np.ceil(np.linalg.norm(b - a) / step_mm)) + 1)
+        t = np.linspace(0.0, 1.0, n)[:-1, None]
+        pts.append(a + t * (b - a))
+    return np.concatenate(pts)
+
+
+def register_contour(outline_pattern_mm: np.ndarray, contour_sensor_mm: np.ndarray,
+                     init_pose: tuple[float, float, float], visible=None, max_iterations: int = 30,
+                     max_distance_mm: float = 0.3, trim: float = 1.0) -> Registration:
+    """2D ICP of the pattern outline onto the imprint's sub-pixel outline (see the module docstring)."""
+    src = np.asarray(outline_pattern_mm, float)
+    tgt = np.asarray(contour_sensor_mm, float)
+    if len(src) < 3 or len(tgt) < 3:
+        raise TacpatError("contour registration needs at least 3 outline points")
+    tree = cKDTree(tgt)
+    x, y, theta = init_pose
+    for it in range(max_iterations):
+        R = np.array([[np.cos(np.radians(theta)), -np.sin(np.radians(theta))],
+                      [np.sin(np.radians(theta)), np.cos(np.radians(theta))]])
+        posed = src @ R.T + (x, y)
+        keep = np.ones(len(src), bool) if visible is None else visible(posed)
+        d, j = tree.query(posed, distance_upper_bound=max_distance_mm)
+        ok = keep & np.isfinite(d)
+        if ok.sum() < 3:
+            break
+        if trim < 1.0:  # trimmed ICP: faint outline parts (small recesses the gel barely enters) drop out
+            ok &= d <= np.quantile(d[ok], trim)
+        p, q = posed[ok], tgt[j[ok]]
+        pc, qc = p.mean(axis=0), q.mean(axis=0)
+        h = (p - pc).T @ (q - qc)
+        dth = np.arctan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])  # optimal 2D rotation (Kabsch)
+        c, s = np.cos(dth), np.sin(dth)
+        Rd = np.array([[c, -s], [s, c]])
+        t_new = qc - Rd @ pc + Rd @ np.array([x, y])
+        x, y, theta = float(t_new[0]), float(t_new[1]), float(theta + np.degrees(dth))
+        if abs(dth) < 1e-6 and np.hypot(*(qc - Rd @ pc)) < 1e-6:
+            break
+    R = np.array([[np.cos(np.radians(theta)), -np.sin(np.radians(theta))],
+                  [np.sin(np.radians(theta)), np.cos(np.radians(theta))]])
+    posed = src @ R.T + (x, y)
+    if visible is not None:
+        posed = posed[visible(posed)]
+    fitness, rmse = fit_quality(posed, tgt, 0.1)
+    return Registration(T_from_pose_2d(x, y, theta), x, y, theta, fitness, rmse, "contour")
