@@ -43,7 +43,7 @@ perception:                   # docs/perception.md
   segmenter: classical        # classical | fastsam (needs local weights: fastsam_weights)
   contact_min_depth_mm: 0.02  # deeper than this touches the part
   min_face_depth_mm: 0.08     # the face must press this deep for the pattern to show
-  edge_fraction: 0.5          # pattern pixels: depth < edge_fraction x face depth
+  edge_fraction: 0.97         # pattern pixels: depth < edge_fraction x face depth
   dilate_mm: 0.0              # elliptical dilation of library masks
   shortlist: 24               # descriptor-nearest patterns that get the aligned IoU
   max_theta_deg: 10.0         # in-plane rotations searched
@@ -52,7 +52,7 @@ perception:                   # docs/perception.md
   min_margin: 0.05            # ... and second-best loss - best loss >= min_margin
   identify_incomplete: true   # try patterns partly outside the view (window-aware IoU)
   incomplete_max_candidates: 2000
-  registration: filterreg     # filterreg | icp_point | icp_generalized
+  registration: contour       # contour (most accurate, measured) | filterreg (paper) | icp_point | icp_generalized
   voxel_mm: 0.1
   cache_dir: catalogs/cache   # precomputed library index, per library version and mm_per_px
 

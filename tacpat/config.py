@@ -89,7 +89,7 @@ class PerceptionConfig(_Section):
     fastsam_weights: Path | None = None          # local FastSAM .pt file (optional segmenter)
     contact_min_depth_mm: float = Field(0.02, gt=0)
     min_face_depth_mm: float = Field(0.08, gt=0)
-    edge_fraction: float = Field(0.5, gt=0, lt=1)  # pattern: depth < edge_fraction x face depth
+    edge_fraction: float = Field(0.97, gt=0, lt=1)  # pattern: depth < edge_fraction x face depth
     dilate_mm: float = Field(0.0, ge=0)          # elliptical dilation of library masks
     shortlist: int = Field(24, ge=2)             # descriptor-nearest patterns given an aligned IoU
     max_theta_deg: float = Field(10.0, gt=0, le=180)
@@ -98,7 +98,7 @@ class PerceptionConfig(_Section):
     min_margin: float = Field(0.05, ge=0, lt=1)
     identify_incomplete: bool = True             # try patterns partly outside the view
     incomplete_max_candidates: int = Field(2000, ge=1)
-    registration: Literal["filterreg", "icp_point", "icp_generalized"] = "filterreg"
+    registration: Literal["contour", "filterreg", "icp_point", "icp_generalized"] = "contour"
     voxel_mm: float = Field(0.1, gt=0)
     cache_dir: Path = Path("catalogs/cache")
 
