@@ -190,51 +190,52 @@ def list_cmd(as_json: bool = typer.Option(False, "--json", help="JSON on stdout"
 @app.command("capture")
 def capture_cmd(
     out: Annotated[
-        Path, typer.Option("--out", help="frame file to write (.npz, tacpat frame format)")
+        Path,
+        typer.Option("--out", help="frame file to write (.npz); with --count N, F_000.npz ..."),
     ],
+    count: Annotated[int, typer.Option("--count", min=1, help="frames to record")] = 1,
     config: Annotated[str | None, typer.Option("--config", help="path to line_config.yaml")] = None,
     no_depth: Annotated[
         bool,
         typer.Option(
             "--no-depth",
-            help="record without a calibration (the frame is flagged unusable: no depth)",
+            help="record colour only, no calibration needed (frames are flagged: no depth); "
+            "such frames of ball presses can be calibrated from",
         ),
     ] = False,
     as_json: Annotated[
         bool, typer.Option("--json", help="print a summary as JSON on stdout")
     ] = False,
 ) -> None:
-    """Capture one frame from the real GelSight Mini (background taken at start) to an .npz."""
+    """Capture frames from the real GelSight Mini (background taken at start) to .npz files."""
     from tacpat.config import load_line_config
     from tacpat.frame import save_frame
+    from tacpat.progress import track
     from tacpat.sensor.gelsight_mini import GelSightMini
 
     cfg = load_line_config(config)
-    gs = cfg.sensor.gelsight_mini
-    calibration = None
-    if gs.calibration is not None and not no_depth:
-        from tacpat.sensor.calibration import load_calibration
-
-        calibration = load_calibration(cfg.resolve(gs.calibration))
-    elif gs.calibration is None and not no_depth:
-        raise TacpatError(
-            "sensor.gelsight_mini.calibration is not set; run `tacpat sensor "
-            "calibrate` and set it, or pass --no-depth to record colour only"
-        )
-    with GelSightMini(cfg.sensor, calibration, allow_uncalibrated=no_depth) as sensor:
-        frame = sensor.capture()
-    save_frame(frame, out)
-    summary = {
-        "out": str(out),
-        "sensor_id": frame.sensor_id,
-        "usable": frame.usable,
-        "unusable_reason": frame.unusable_reason,
-        "max_depth_mm": round(float(frame.depth_mm.max()), 4),
-    }
+    paths = (
+        [out]
+        if count == 1
+        else [out.with_name(f"{out.stem}_{i:03d}{out.suffix or '.npz'}") for i in range(count)]
+    )
+    rows = []
+    with GelSightMini.from_line_config(cfg, use_calibration=not no_depth) as sensor:
+        for path in track(paths, "capturing"):
+            frame = sensor.capture()
+            save_frame(frame, path)
+            rows.append(
+                {
+                    "out": str(path),
+                    "sensor_id": frame.sensor_id,
+                    "usable": frame.usable,
+                    "unusable_reason": frame.unusable_reason,
+                    "max_depth_mm": round(float(frame.depth_mm.max()), 4),
+                }
+            )
     if as_json:
-        typer.echo(json.dumps(summary))
-    else:
-        state = "usable" if frame.usable else f"UNUSABLE: {frame.unusable_reason}"
-        typer.echo(
-            f"{out}: {frame.shape_hw[1]}x{frame.shape_hw[0]} from {frame.sensor_id}, {state}"
-        )
+        typer.echo(json.dumps(rows))
+        return
+    for r in rows:
+        state = "usable" if r["usable"] else f"UNUSABLE: {r['unusable_reason']}"
+        typer.echo(f"{r['out']}: {r['sensor_id']}, max depth {r['max_depth_mm']} mm, {state}")

@@ -255,3 +255,43 @@ def test_uncalibrated_capture_is_flagged_not_silent(tree, presses):
         frame = sensor.capture()
     assert not frame.usable and "no colour calibration" in frame.unusable_reason
     assert frame.depth_mm.max() == 0
+
+
+def test_record_calibrate_measure_end_to_end(tree, presses, tmp_path):
+    """The user's workflow: record ball presses colour-only, calibrate from the frames, measure.
+
+    The sensor is opened from a line_config.yaml whose calibration path is relative to it.
+    """
+    from tacpat.config import load_line_config
+    from tacpat.sensor.calibration import load_ball_presses as load_presses
+    from tacpat.sensor.calibration import save_calibration
+
+    cfg_path = tmp_path / "line_config.yaml"
+    cfg_path.write_text(
+        "sensor:\n  backend: gelsight_mini\n  width_px: 640\n  height_px: 480\n"
+        "  mm_per_px: 0.0295\n  gelsight_mini:\n    crop_fraction: 0.0\n"
+        "    background_frames: 4\n    warmup_frames: 2\n    calibration: cal/mini.npz\n"
+    )
+    cfg = load_line_config(cfg_path)
+    sys_root, dev_root = tree
+    recorded = RecordedCapture(
+        noisy_backgrounds(presses, 7) + [presses.rgb[i][..., ::-1] for i in range(6)]
+    )
+    kw = {"sys_root": sys_root, "dev_root": dev_root}
+    with GelSightMini.from_line_config(
+        cfg, use_calibration=False, **kw, open_capture=lambda p: recorded
+    ) as sensor:
+        for i in range(6):
+            save_frame(sensor.capture(), tmp_path / "presses" / f"press_{i}.npz")
+    folder = load_presses(tmp_path / "presses")
+    assert len(folder) == 6 and folder.centre_px is None
+    report = calibrate(folder, 2.0, MM_PER_PX)
+    assert len(report.used) == 6
+    save_calibration(report.calibration, tmp_path / "cal" / "mini.npz")
+
+    live = RecordedCapture(noisy_backgrounds(presses, 7, seed=3) + [presses.rgb[22][..., ::-1]])
+    with GelSightMini.from_line_config(cfg, **kw, open_capture=lambda p: live) as sensor:
+        frame = sensor.capture()
+    fit = measure_ball_press(frame.depth_mm, MM_PER_PX)
+    assert frame.usable and 1.5 < fit.sphere_radius_mm < 2.6
+    assert np.hypot(*(fit.centre_px - presses.centre_px[22])) < 12

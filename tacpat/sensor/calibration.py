@@ -116,7 +116,8 @@ def load_ball_presses(path: str | Path, background: str | Path | None = None) ->
 
     Folder: every image file (png/jpg/bmp/tif) is one press, in name order, except the background,
     which is ``background`` (or the file named background.*, bg.* or f0.* in the folder).
-    Unreadable images are refused with their name.
+    Unreadable images are refused with their name. A folder of tacpat frame files (``.npz``,
+    e.g. from ``tacpat sensor capture --no-depth``) works too; their ``background_rgb`` is used.
 
     ``.npz``: either tacpat's layout, ``rgb`` (N, H, W, 3) uint8 RGB and ``background_rgb``
     (H, W, 3), optional ``centre_px`` (N, 2) (u, v) and ``radius_px`` (N,); or Taxim's
@@ -159,6 +160,25 @@ def load_ball_presses(path: str | Path, background: str | Path | None = None) ->
     )
 
 
+def _load_frame_folder(frame_files: list[Path]) -> BallPresses:
+    """Frames recorded with ``tacpat sensor capture --no-depth``: each carries its background."""
+    imgs, bg = [], None
+    for p in frame_files:
+        one = load_ball_presses(p)
+        if len(one) != 1:
+            raise TacpatError(f"{p}: holds {len(one)} presses; a folder of frames needs one each")
+        if bg is None:
+            bg = one.background_rgb
+        elif one.background_rgb.shape != bg.shape:
+            raise TacpatError(
+                f"{p}: frame size {one.background_rgb.shape[:2]} differs from "
+                f"{frame_files[0].name}'s {bg.shape[:2]}; use frames of one sensor setting"
+            )
+        imgs.append(one.rgb[0])
+    # The first frame's background: all frames of one capture session share it.
+    return BallPresses(np.stack(imgs), bg, names=tuple(p.name for p in frame_files))
+
+
 def _read_rgb(path: Path) -> np.ndarray:
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
@@ -168,6 +188,9 @@ def _read_rgb(path: Path) -> np.ndarray:
 
 def _load_press_folder(folder: Path, background: str | Path | None) -> BallPresses:
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    frame_files = sorted(folder.glob("*.npz"))
+    if not files and frame_files and background is None:
+        return _load_frame_folder(frame_files)
     if background is None:
         bg_files = [p for p in files if p.stem.lower() in BACKGROUND_STEMS]
         if not bg_files:

@@ -32,7 +32,7 @@ from typing import Self
 import cv2
 import numpy as np
 
-from tacpat.config import GelSightMiniConfig, SensorConfig
+from tacpat.config import GelSightMiniConfig, LineConfig, SensorConfig
 from tacpat.errors import TacpatError
 from tacpat.frame import TactileFrame
 from tacpat.sensor.calibration import ColourCalibration, colour_difference, load_calibration
@@ -206,9 +206,9 @@ class GelSightMini:
     Parameters
     ----------
     config : the ``sensor:`` section (resolution, mm per px, and its ``gelsight_mini`` part).
-    calibration : colour -> gradient calibration; loaded from ``gelsight_mini.calibration`` when
-        None. Without one, frames carry ``depth_mm`` = 0 and ``unusable_reason`` saying so
-        (only if ``allow_uncalibrated``; otherwise opening fails with a clear error).
+    calibration : colour -> gradient calibration (:func:`GelSightMini.from_line_config` loads the
+        configured file). Without one, frames carry ``depth_mm`` = 0 and ``unusable_reason``
+        saying so (only if ``allow_uncalibrated``; otherwise opening fails with a clear error).
     open_capture : ``f(device_path) -> capture``; the capture needs OpenCV's ``read()`` ->
         ``(ok, bgr)``, ``isOpened()`` and ``release()``. Default ``cv2.VideoCapture`` with V4L2.
         Tests inject a recorded source here; every other code path is the real one.
@@ -226,17 +226,11 @@ class GelSightMini:
         sys_root: Path = Path("/sys"),
         dev_root: Path = Path("/dev"),
         clock: Callable[[], float] = time.time,
-        config_dir: Path | None = None,
     ) -> None:
         self.config = config
         gs: GelSightMiniConfig = config.gelsight_mini
         self._gs = gs
         self._clock = clock
-        if calibration is None and gs.calibration is not None:
-            path = Path(gs.calibration)
-            if config_dir is not None and not path.is_absolute():
-                path = config_dir / path
-            calibration = load_calibration(path)
         if calibration is None and not allow_uncalibrated:
             raise TacpatError(
                 "the GelSight Mini has no colour calibration, so it cannot measure "
@@ -264,6 +258,28 @@ class GelSightMini:
         except BaseException:
             self._cap.release()
             raise
+
+    @classmethod
+    def from_line_config(
+        cls, line_config: LineConfig, use_calibration: bool = True, **kwargs
+    ) -> GelSightMini:
+        """Open the sensor configured in ``line_config.yaml`` (``sensor.gelsight_mini``).
+
+        The calibration file is resolved against the config file's folder. With
+        ``use_calibration=False`` the sensor records colour only (frames flagged: no depth).
+        """
+        gs = line_config.sensor.gelsight_mini
+        calibration = None
+        if use_calibration:
+            if gs.calibration is None:
+                raise TacpatError(
+                    "sensor.gelsight_mini.calibration is not set; run `tacpat sensor calibrate` "
+                    "and set it (or record colour only, e.g. `tacpat sensor capture --no-depth`)"
+                )
+            calibration = load_calibration(line_config.resolve(gs.calibration))
+        return cls(
+            line_config.sensor, calibration, allow_uncalibrated=not use_calibration, **kwargs
+        )
 
     def _check_calibration_fits(self) -> None:
         cal = self.calibration
