@@ -295,3 +295,20 @@ def test_record_calibrate_measure_end_to_end(tree, presses, tmp_path):
     fit = measure_ball_press(frame.depth_mm, MM_PER_PX)
     assert frame.usable and 1.5 < fit.sphere_radius_mm < 2.6
     assert np.hypot(*(fit.centre_px - presses.centre_px[22])) < 12
+
+
+def test_default_border_crop_through_the_driver(tree, presses, calibration):
+    """With the default 1/7 crop, a raw frame's centre 5/7 becomes the frame (no other change)."""
+
+    def raw(img_rgb):
+        h, w = img_rgb.shape[:2]
+        big = np.zeros((h * 7 // 5, w * 7 // 5, 3), np.uint8)
+        big[h // 5 : h // 5 + h, w // 5 : w // 5 + w] = img_rgb[..., ::-1]
+        return big
+
+    stream = RecordedCapture(
+        [raw(f[..., ::-1]) for f in noisy_backgrounds(presses, 7)] + [raw(presses.rgb[9])]
+    )
+    with open_sensor(tree, stream, calibration, gs={"crop_fraction": 1 / 7}) as sensor:
+        frame = sensor.capture()
+    assert np.array_equal(frame.rgb, presses.rgb[9]) and frame.usable
