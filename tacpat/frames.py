@@ -9,10 +9,15 @@ Sensor frame (the tactile image)
         u = (W - 1) / 2 + x_mm / mm_per_px,     v = (H - 1) / 2 + y_mm / mm_per_px.
 
 Pattern frame
-    Origin at the area centroid of the pattern on the part face, x/y in the face plane, z out of
-    the face. A pattern at pose (x_mm, y_mm, theta_deg) in the sensor frame maps a pattern-frame
-    point p to  R(theta) @ p + (x_mm, y_mm)  with R the usual 2D rotation (x towards y, which on
-    the image with v downwards looks clockwise).
+    Origin at the area centroid of the pattern on the part face, x/y in the face plane, z INTO the
+    part (the direction the sensor looks when it touches the face), so the engraved recess occupies
+    0 < z <= depth_mm. Seen from outside the part, x is to the right and y downwards: a sensor
+    touching the face at pose (0, 0, 0) has its frame equal to the pattern frame, which is what
+    makes the image convention below physical (an outward z would show every pattern mirrored).
+    A pattern at pose (x_mm, y_mm, theta_deg) in the sensor frame maps a pattern-frame point p to
+    R(theta) @ p + (x_mm, y_mm)  with R the usual 2D rotation (x towards y, which on the image with
+    v downwards looks clockwise); in 3D, T_sensor_pattern = T_from_pose_2d(x, y, theta) with the
+    face at the sensor's z = -press depth.
 
 Transforms are named ``T_<to>_<from>`` (4x4, millimetres) so that ``T_part_pattern @ p_pattern``
 gives a point in the part frame.
