@@ -562,7 +562,10 @@ def evaluate_on_presses(cal: ColourCalibration, presses: BallPresses) -> list[Pr
     results = []
     for i, name in enumerate(presses.names):
         depth = cal.depth_mm(presses.rgb[i], presses.background_rgb)
-        fit = measure_ball_press(depth, cal.mm_per_px)
+        try:
+            fit = measure_ball_press(depth, cal.mm_per_px)
+        except TacpatError as exc:
+            raise TacpatError(f"{name}: {exc}; leave this press out (--select)") from exc
         results.append(
             PressResult(
                 name,
