@@ -58,6 +58,9 @@ _FILL_SHIFT_BITS = 8
 # Surface farther than this behind the gel's rest surface cannot touch it; clipping keeps the
 # supersampling average finite where rays miss the part.
 _FAR_Z_MM = 5.0
+# Indentation below this (0.1 um) is reported as 0: "nothing touches" far from the contact, where
+# only the Gaussian tails of the elastic spread remain.
+_MIN_INDENTATION_MM = 1e-4
 # Marker dots on a GelSight gel are printed dark; they keep this share of the light at their centre.
 _MARKER_TRANSMISSION = 0.35
 
@@ -245,19 +248,20 @@ def _face_z_mm(grid: RenderGrid, x0_mm: float, y0_mm: float, tilt_x_deg: float,
     return (-(n[0] * (x - x0_mm) + n[1] * (y - y0_mm)) / n[2]).astype(np.float32)
 
 
-def surface_z_from_pattern(pattern: Pattern, x_mm: float, y_mm: float, theta_deg: float,
-                           grid: RenderGrid, supersample: int, tilt_x_deg: float = 0.0,
-                           tilt_y_deg: float = 0.0) -> np.ndarray:
-    """z (mm) of a flat part face with the pattern engraved, before pressing (face through z = 0).
+def surface_from_pattern(pattern: Pattern, x_mm: float, y_mm: float, theta_deg: float,
+                         grid: RenderGrid, supersample: int, tilt_x_deg: float = 0.0,
+                         tilt_y_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """A flat part face with the pattern engraved, before pressing (face through z = 0).
 
-    The recess is ``pattern.depth_mm`` deep along z with vertical walls; pixels on its edge get the
-    covered share of the depth (anti-aliasing by ``supersample``). Tilt foreshortening of the
-    pattern outline (cos(tilt), < 1.5 % below 10 deg) is neglected.
+    Returns the face's z (mm, padded grid) and the share of each pixel over the recess (0..1, from
+    ``supersample`` x ``supersample`` sub-pixels); the recess is ``pattern.depth_mm`` deeper along z
+    with vertical walls. Tilt foreshortening of the outline (cos(tilt), < 1.5 % below 10 deg) is
+    neglected.
     """
     face = _face_z_mm(grid, x_mm, y_mm, tilt_x_deg, tilt_y_deg)
     cover = _coverage(pattern.triangles_mm, (x_mm, y_mm, theta_deg), grid.padded_hw, grid.mm_per_px,
                       supersample)
-    return face + np.float32(pattern.depth_mm) * cover
+    return face, cover
 
 
 def surface_z_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[int, int],
@@ -339,34 +343,59 @@ def _blur_exact(a: np.ndarray, sigma_px: float) -> np.ndarray:
 
 def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
                        calibration: GelSightMiniCalibration | None = None,
-                       exact_blur: bool = False) -> np.ndarray:
+                       exact_blur: bool = False, recess_fraction: np.ndarray | None = None,
+                       recess_depth_mm: float = 0.0) -> np.ndarray:
     """Indentation of the gel (mm, >= 0) under a part surface, Taxim's elastic model.
 
     Parameters
     ----------
     surface_z_mm : (H, W) float32
-        z of the part surface in the sensor frame (< 0 where it intrudes into the gel).
+        z of the part surface in the sensor frame (< 0 where it intrudes into the gel). With
+        ``recess_fraction``, z of the face around an engraving.
     mm_per_px : float
         Grid pitch; Taxim's sigmas are converted from the calibration's pixels to mm to this grid.
     exact_blur : bool
         Blur at full resolution even for wide sigmas (slower; for checking the fast path).
+    recess_fraction : (H, W) float32 in [0, 1], optional
+        Share of each pixel over an engraving ``recess_depth_mm`` deeper than the face. The held
+        contact then covers fractions of pixels, so the engraving's edges keep sub-pixel positions
+        (a hard per-pixel hold would snap them to the pixel grid).
     """
     blur = _blur_exact if exact_blur else _blur
     cal = calibration or load_gelsight_mini_calibration()
     intrusion = -np.asarray(surface_z_mm, np.float32)        # > 0 where the part is in the gel
-    gel = np.maximum(intrusion, np.float32(0.0))             # the gel conforms to the part ...
-    press_mm = float(gel.max())
-    if press_mm <= 0.0:
-        return np.zeros_like(gel)
-    hold = intrusion > cal.contact_scale * press_mm           # ... and is held where pressed firmly
-    out = gel
+    zero = np.float32(0.0)
+    if recess_fraction is None:
+        lower = np.maximum(intrusion, zero)                   # the gel conforms to the part ...
+        press_mm = float(lower.max())
+        if press_mm <= 0.0:
+            return np.zeros_like(lower)
+        hold = intrusion > cal.contact_scale * press_mm       # ... and is held where pressed firmly
+        held, free = None, None
+    else:
+        f = np.asarray(recess_fraction, np.float32)
+        deeper = intrusion - np.float32(recess_depth_mm)
+        face_share = np.float32(1.0) - f
+        lower = face_share * np.maximum(intrusion, zero) + f * np.maximum(deeper, zero)
+        press_mm = float(intrusion.max())
+        if press_mm <= 0.0:
+            return np.zeros_like(lower)
+        thr = np.float32(cal.contact_scale * press_mm)
+        face_held = face_share * (intrusion > thr)
+        recess_held = f * (deeper > thr)
+        held = face_held * intrusion + recess_held * deeper   # held parts keep the part's shape
+        free = np.float32(1.0) - face_held - recess_held      # the rest follows the elastic spread
+        hold = None
+    out = lower
     for sigma_mm in cal.elastic_sigmas_mm:                    # elastic spread, contact held
         out = blur(out, sigma_mm / mm_per_px)
-        np.copyto(out, gel, where=hold)
+        if hold is not None:
+            np.copyto(out, lower, where=hold)
+        else:
+            out = held + free * out
     out = blur(out, cal.final_sigma_mm / mm_per_px)
     # The gel cannot pass through the part (the last blur would otherwise lift sharp edges).
-    np.maximum(out, intrusion, out=out)
-    np.maximum(out, np.float32(0.0), out=out)
+    np.maximum(out, lower, out=out)
     return out
 
 
@@ -428,7 +457,7 @@ def _optics(shape_hw: tuple[int, int], mm_per_px: float, lookup_reference: str,
 
 
 def shading_rgb(indentation_mm: np.ndarray, mm_per_px: float, optics: _Optics,
-                margin_px: int = 0) -> np.ndarray:
+                margin_px: int = 0, all_pixels: bool = False) -> np.ndarray:
     """Colour change (H, W, 3) float32, 0..255 units, of the gel's slopes via the lookup table.
 
     ``indentation_mm`` may carry ``margin_px`` extra pixels on each side (the slopes at the output's
@@ -449,8 +478,8 @@ def shading_rgb(indentation_mm: np.ndarray, mm_per_px: float, optics: _Optics,
     slope2 = (dz_dv * dz_dv + dz_du * dz_du) * inv_step * inv_step
     colour = np.zeros((h * w, 3), np.float32)
     # With the "flat" reference the zero-tilt bins are 0: only pixels with some slope need the table.
-    pick = (np.flatnonzero(slope2 >= np.float32(np.tan(tilt_bin_rad) ** 2)) if optics.zero_tilt_is_zero
-            else np.arange(h * w))
+    pick = (np.flatnonzero(slope2 >= np.float32(np.tan(tilt_bin_rad) ** 2))
+            if optics.zero_tilt_is_zero and not all_pixels else np.arange(h * w))
     if pick.size:
         tilt = np.arctan(np.sqrt(slope2[pick]))                           # [0, pi/2)
         direction = np.arctan2(dz_dv[pick], dz_du[pick])                  # [-pi, pi]
@@ -469,14 +498,18 @@ def shading_rgb(indentation_mm: np.ndarray, mm_per_px: float, optics: _Optics,
 def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | np.random.Generator | None = 0,
                    press_depth_mm: float | None = None, noise_scale: float = 1.0,
                    lighting_drift: float | None = None, margin_px: int | None = None,
-                   timestamp_s: float = 0.0, truth: GroundTruth | None = None) -> TactileFrame:
+                   timestamp_s: float = 0.0, truth: GroundTruth | None = None,
+                   recess_fraction: np.ndarray | None = None, recess_depth_mm: float = 0.0,
+                   reference_impl: bool = False) -> TactileFrame:
     """Render a frame from a part surface map (sensor frame, padded by ``margin_px`` per side).
 
     Parameters
     ----------
     surface_z_mm : (H + 2m, W + 2m) float32
         z (mm) of the part surface in the sensor frame, on the output grid plus ``margin_px`` (m)
-        pixels per side (default: the simulator's margin for ``params``).
+        pixels per side (default: the simulator's margin for ``params``). With ``recess_fraction``:
+        z of the face around an engraving ``recess_depth_mm`` deep that covers that share of each
+        pixel (see :func:`gel_indentation_mm`; :func:`surface_from_pattern` gives both).
     press_depth_mm : float or None
         If given, the surface is shifted along z so that its deepest point intrudes this far into
         the gel (Taxim's convention); None uses the surface as it is.
@@ -484,6 +517,9 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
         Randomness of the sensor noise.
     noise_scale, lighting_drift : float
         Multiplier of the sensor noise; brightness change (None: from ``params``).
+    reference_impl : bool
+        Use the plain implementation (every blur at full resolution, the lookup at every pixel), the
+        baseline the fast path is tested and benchmarked against.
     """
     grid = render_grid(params)
     if margin_px is not None:
@@ -500,10 +536,15 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
         # the deepest point within the view intrudes press_depth_mm
         z = z - (grid.crop(z).min() + np.float32(press_depth_mm))
     cal = load_gelsight_mini_calibration()
-    indentation = gel_indentation_mm(z, params.mm_per_px, cal)
+    if recess_fraction is not None and np.shape(recess_fraction) != z.shape:
+        raise TacpatError(f"recess_fraction shape {np.shape(recess_fraction)} does not match the "
+                          f"surface map {z.shape}")
+    indentation = gel_indentation_mm(z, params.mm_per_px, cal, exact_blur=reference_impl,
+                                     recess_fraction=recess_fraction, recess_depth_mm=recess_depth_mm)
     optics = _optics(params.shape_hw, params.mm_per_px, params.lookup_reference,
                      params.marker_pitch_mm, params.marker_radius_mm)
-    colour = optics.background + shading_rgb(indentation, params.mm_per_px, optics, grid.margin_px)
+    colour = optics.background + shading_rgb(indentation, params.mm_per_px, optics, grid.margin_px,
+                                             all_pixels=reference_impl)
     if optics.marker_gain is not None:
         colour *= optics.marker_gain
     drift = params.lighting_drift if lighting_drift is None else lighting_drift
@@ -515,7 +556,8 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         std = np.asarray(params.noise_std_rgb, np.float32) * np.float32(noise_scale)
         colour += rng.standard_normal(colour.shape, dtype=np.float32) * std
-    depth = np.ascontiguousarray(grid.crop(indentation), dtype=np.float32)
+    depth = np.array(grid.crop(indentation), dtype=np.float32)
+    depth[depth < _MIN_INDENTATION_MM] = 0.0  # the Gaussian tails far from any contact
     return TactileFrame(rgb=_to_uint8(colour), depth_mm=depth, mm_per_px=float(params.mm_per_px),
                         timestamp_s=float(timestamp_s), sensor_id=params.sensor_id,
                         background_rgb=optics.background_rgb.copy(),
@@ -564,11 +606,12 @@ def render_pattern_press(pattern: Pattern, x_mm: float = 0.0, y_mm: float = 0.0,
     params = params or default_params()
     grid = render_grid(params)
     depth = params.press_depth_mm if press_depth_mm is None else float(press_depth_mm)
-    z = surface_z_from_pattern(pattern, x_mm, y_mm, theta_deg, grid, params.supersample,
-                               tilt_x_deg, tilt_y_deg)
+    face_z, cover = surface_from_pattern(pattern, x_mm, y_mm, theta_deg, grid, params.supersample,
+                                         tilt_x_deg, tilt_y_deg)
     truth = GroundTruth(int(pattern.pattern_id), float(x_mm), float(y_mm), float(theta_deg))
-    return render_surface(z, params=params, seed=seed, press_depth_mm=depth, noise_scale=noise_scale,
-                          lighting_drift=lighting_drift, timestamp_s=timestamp_s, truth=truth)
+    return render_surface(face_z, params=params, seed=seed, press_depth_mm=depth, noise_scale=noise_scale,
+                          lighting_drift=lighting_drift, timestamp_s=timestamp_s, truth=truth,
+                          recess_fraction=cover, recess_depth_mm=float(pattern.depth_mm))
 
 
 @lru_cache(maxsize=1)
