@@ -140,8 +140,16 @@ class DispersionIndex:
         return self.min_d(h, hits) > self.alpha and self.min_d(h, recent) > self.alpha
 
     def min_d_brute(self, h: np.ndarray) -> float:
-        """Exact min d against every pattern by a full vectorised scan (reference)."""
-        return self.min_d(h, np.arange(self.n))
+        """Exact min d against every pattern by a full vectorised numpy scan (reference)."""
+        if self.n == 0:
+            return np.inf
+        diff = self.H - h                       # one (n, 7) temporary, reused in place
+        np.abs(diff, out=diff)
+        d = diff @ (1.0 / np.abs(h))
+        if self.symmetric:
+            diff /= np.abs(self.H)
+            d = np.minimum(d, diff.sum(axis=1))
+        return float(d.min())
 
 
 @dataclass

@@ -47,6 +47,10 @@ STATUSES = ("available", "leased", "retired")
 HU_COLS = [f"hu_{m}" for m in range(1, 8)]
 HU_LOG_COLS = [f"hu_log_{m}" for m in range(1, 8)]
 
+# Per-pattern metadata copied into Pattern.meta (plus triangle_index, created_at, hu_log).
+_META_COLS = ("status", "n_triangles", "target_connectivity", "achieved_connectivity", "grid_kind",
+              "grid_rows", "grid_cols", "pattern_size_mm", "seed")
+
 SCHEMA = pa.schema([
     ("pattern_id", pa.int64()),
     ("status", pa.string()),
@@ -103,13 +107,17 @@ class PatternLibrary:
 
     @cached_property
     def hu(self) -> np.ndarray:
-        """(n, 7) exact Hu moments."""
-        return self.table[HU_COLS].to_numpy(dtype=float).reshape(-1, 7)
+        """(n, 7) exact Hu moments (read-only)."""
+        out = self.table[HU_COLS].to_numpy(dtype=float).reshape(-1, 7)
+        out.setflags(write=False)
+        return out
 
     @cached_property
     def hu_log(self) -> np.ndarray:
-        """(n, 7) log-transformed Hu moments (see tacpat.library.hu.log_hu)."""
-        return self.table[HU_LOG_COLS].to_numpy(dtype=float).reshape(-1, 7)
+        """(n, 7) log-transformed Hu moments (see tacpat.library.hu.log_hu), read-only."""
+        out = self.table[HU_LOG_COLS].to_numpy(dtype=float).reshape(-1, 7)
+        out.setflags(write=False)
+        return out
 
     @cached_property
     def status(self) -> np.ndarray:
@@ -132,8 +140,25 @@ class PatternLibrary:
 
     @cached_property
     def patterns(self) -> list[Pattern]:
-        """All patterns, ascending id."""
-        return [self._pattern_at(r) for r in range(len(self))]
+        """All patterns, ascending id (built column-wise: ~1 s for 100k patterns)."""
+        t = self.table
+        meta_cols = {k: t[k].tolist() for k in _META_COLS}
+        tris = t["triangles_mm"].tolist()
+        idx = t["triangle_index"].tolist()
+        created = t["created_at"].tolist()
+        hu_log = self.hu_log
+        ids = self.ids.tolist()
+        depth = t["depth_mm"].tolist()
+        out = []
+        for r in range(len(t)):
+            tri = np.asarray(tris[r], dtype=float).reshape(-1, 3, 2)
+            tri.setflags(write=False)
+            meta = {k: meta_cols[k][r] for k in _META_COLS}
+            meta["triangle_index"] = np.asarray(idx[r], dtype=np.int64)
+            meta["created_at"] = created[r]
+            meta["hu_log"] = hu_log[r]
+            out.append(Pattern(ids[r], tri, depth[r], meta))
+        return out
 
     def by_id(self, pattern_id: int) -> Pattern:
         """The pattern with this id; TacpatError if the library has no such id."""
@@ -150,12 +175,10 @@ class PatternLibrary:
         r = self.table.iloc[row]
         tri = np.asarray(r["triangles_mm"], dtype=float).reshape(-1, 3, 2)
         tri.setflags(write=False)
-        meta = {k: (r[k].item() if hasattr(r[k], "item") else r[k])
-                for k in ("status", "n_triangles", "target_connectivity", "achieved_connectivity",
-                          "grid_kind", "grid_rows", "grid_cols", "pattern_size_mm", "seed")}
+        meta = {k: (r[k].item() if hasattr(r[k], "item") else r[k]) for k in _META_COLS}
         meta["triangle_index"] = np.asarray(r["triangle_index"], dtype=np.int64)
         meta["created_at"] = r["created_at"]
-        meta["hu_log"] = np.asarray([r[c] for c in HU_LOG_COLS], dtype=float)
+        meta["hu_log"] = self.hu_log[row]
         return Pattern(int(r["pattern_id"]), tri, float(r["depth_mm"]), meta)
 
     def with_status(self, pattern_ids, status: str) -> PatternLibrary:

@@ -1,0 +1,178 @@
+"""Library figures: build 1095, expand to 10k and 100k, cost of the incremental delta(S) check.
+
+Run with ``.venv/bin/python -m tacpat.bench library`` (part of ``make bench``).
+
+* Build time of the default library (and that it reproduces the committed catalog's version).
+* Expansion 1095 -> 10,000 -> 100,000 (seed BENCH_SEED), with the acceptance rate along the way:
+  where acceptance collapses, if it does. The libraries are cached as
+  ``out/bench/library_10000.parquet`` and ``out/bench/library_100000.parquet`` for other
+  benchmarks (``bench_library(size)``).
+* Cost per candidate of the incremental check at 1k, 10k, 100k patterns, for the same fresh
+  candidates, three ways: a plain per-pattern Python loop (baseline), a vectorised numpy scan
+  over the whole library, and the k-d-tree-pruned exact check the build uses (per candidate, and
+  batched as in the build). All three must agree on every decision.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tacpat.library import (
+    DispersionIndex,
+    PatternLibrary,
+    build_library,
+    expand_library,
+    load_library,
+    save_library,
+)
+from tacpat.library.anneal import anneal_candidates
+from tacpat.library.build import candidate_seeds
+from tacpat.library.hu import hu_from_raw, log_hu, triangle_raw_moments
+
+BENCH_SEED = 2026
+CACHE_DIR = Path(__file__).resolve().parents[2] / "out" / "bench"
+SIZES = (1_000, 10_000, 100_000)
+
+
+def _cache_path(size: int, cache_dir: Path = CACHE_DIR) -> Path:
+    return Path(cache_dir) / f"library_{size}.parquet"
+
+
+def bench_library(size: int, cache_dir: Path = CACHE_DIR, progress: bool = True) -> PatternLibrary:
+    """A library of ``size`` patterns: the committed default library expanded with BENCH_SEED.
+
+    Loaded from ``out/bench/library_<size>.parquet`` when cached there, else built (10k and 100k
+    are built in steps 1095 -> 10,000 -> 100,000 so they share their first patterns) and cached.
+    """
+    path = _cache_path(size, cache_dir)
+    if path.is_file():
+        lib = load_library(path)
+        if len(lib) == size:
+            return lib
+    base = load_library()
+    if size <= len(base):
+        return PatternLibrary(base.table.iloc[:size], base.spec)
+    start = bench_library(10_000, cache_dir, progress) if size > 10_000 else base
+    lib = expand_library(start, size - len(start), seed=BENCH_SEED, progress=progress)
+    save_library(lib, path)
+    return lib
+
+
+def _fresh_candidates(lib: PatternLibrary, count: int) -> np.ndarray:
+    """Log-Hu moments of ``count`` annealed candidates not drawn by any build (own stream)."""
+    grid = lib.grid
+    seeds = candidate_seeds(BENCH_SEED, 10**9, 0, count)
+    res = anneal_candidates(grid, seeds, lib.spec["n_triangles_min"], lib.spec["n_triangles_max"])
+    raw = res.selected.astype(float) @ triangle_raw_moments(grid.triangles_mm)
+    return log_hu(hu_from_raw(raw))
+
+
+def _python_loop_accepts(H_list: list, h: np.ndarray, alpha: float) -> bool:
+    """Baseline: one pattern at a time in plain Python, both directions of d."""
+    h = [float(v) for v in h]
+    inv_h = [1.0 / abs(v) for v in h]
+    for Hj in H_list:
+        d_new = 0.0
+        d_old = 0.0
+        for m in range(7):
+            diff = abs(Hj[m] - h[m])
+            d_new += diff * inv_h[m]
+            d_old += diff / abs(Hj[m])
+        if d_new <= alpha or d_old <= alpha:
+            return False
+    return True
+
+
+def _per_candidate_ms(fn, items) -> float:
+    t0 = time.perf_counter()
+    for it in items:
+        fn(it)
+    return (time.perf_counter() - t0) / len(items) * 1e3
+
+
+def check_cost(lib: PatternLibrary, n: int, cand: np.ndarray, n_loop: int) -> dict:
+    """ms per candidate of the three checks against the first ``n`` patterns of ``lib``."""
+    alpha = lib.spec["alpha"]
+    H = np.ascontiguousarray(lib.hu_log[:n])
+    index = DispersionIndex(H, alpha, symmetric=True)
+    H_list = H.tolist()
+    decisions = {
+        "tree": [index.accepts(h) for h in cand],
+        "vectorised": [index.min_d_brute(h) > alpha for h in cand],
+        "python_loop": [_python_loop_accepts(H_list, h, alpha) for h in cand[:n_loop]],
+    }
+    agree = (decisions["tree"] == decisions["vectorised"]
+             and decisions["python_loop"] == decisions["tree"][:n_loop])
+    ms_loop = _per_candidate_ms(lambda h: _python_loop_accepts(H_list, h, alpha), cand[:n_loop])
+    ms_vec = _per_candidate_ms(index.min_d_brute, cand)
+    ms_tree = _per_candidate_ms(index.accepts, cand)
+    t0 = time.perf_counter()
+    hits, n_indexed = index.tree_hits(cand)
+    for h, js in zip(cand, hits):
+        index.accepts(h, js, n_indexed)
+    ms_batched = (time.perf_counter() - t0) / len(cand) * 1e3
+    return {"library_size": n, "candidates": len(cand), "python_loop_candidates": n_loop,
+            "python_loop_ms": round(ms_loop, 4), "vectorised_scan_ms": round(ms_vec, 4),
+            "kdtree_ms": round(ms_tree, 4), "kdtree_batched_ms": round(ms_batched, 4),
+            "speedup_vectorised_vs_loop": round(ms_loop / ms_vec, 1),
+            "speedup_kdtree_vs_loop": round(ms_loop / ms_tree, 1),
+            "speedup_kdtree_vs_vectorised": round(ms_vec / ms_tree, 1),
+            "accept_rate": round(float(np.mean(decisions["tree"])), 4),
+            "all_methods_agree": bool(agree)}
+
+
+def run(out_dir: Path) -> dict:
+    out_dir = Path(out_dir)
+    figures: dict = {}
+    # 1. build the default library
+    base = load_library()
+    t0 = time.perf_counter()
+    built = build_library(len(base), seed=base.spec["seed"], progress=False)
+    figures["build_1095_s"] = round(time.perf_counter() - t0, 2)
+    figures["build_reproduces_committed_catalog"] = built.version == base.version
+    figures["build_1095_candidates"] = built.spec["history"][0]["candidates"]
+    # 2. expand to 10k and 100k (measured every run; the results refresh the cache)
+    t0 = time.perf_counter()
+    lib10k = expand_library(built, 10_000 - len(built), seed=BENCH_SEED, progress=False)
+    figures["expand_to_10000_s"] = round(time.perf_counter() - t0, 1)
+    save_library(lib10k, _cache_path(10_000, out_dir))
+    t0 = time.perf_counter()
+    lib100k = expand_library(lib10k, 90_000, seed=BENCH_SEED, progress=False)
+    figures["expand_10000_to_100000_s"] = round(time.perf_counter() - t0, 1)
+    save_library(lib100k, _cache_path(100_000, out_dir))
+    curve = [pt for h in lib100k.spec["history"] for pt in h["acceptance_curve"]]
+    figures["acceptance_curve"] = curve
+    figures["expansions"] = [{k: v for k, v in h.items() if k != "acceptance_curve"}
+                             for h in lib100k.spec["history"]]
+    # 3. cost per candidate of the incremental check
+    cand = _fresh_candidates(lib100k, 400)
+    figures["check_cost"] = [check_cost(lib100k, n, cand, n_loop=max(20, 40_000 // n))
+                             for n in SIZES]
+    c = {r["library_size"]: r for r in figures["check_cost"]}
+    for key in ("python_loop_ms", "vectorised_scan_ms", "kdtree_ms"):
+        figures[f"{key}_growth_100k_over_10k"] = round(c[100_000][key] / c[10_000][key], 2)
+
+    print(f"build {len(base)} patterns: {figures['build_1095_s']} s "
+          f"({figures['build_1095_candidates']} candidates), reproduces committed catalog: "
+          f"{figures['build_reproduces_committed_catalog']}")
+    print(f"expand 1095 -> 10,000: {figures['expand_to_10000_s']} s;  "
+          f"10,000 -> 100,000: {figures['expand_10000_to_100000_s']} s")
+    print("acceptance rate vs library size:")
+    shown = curve[::max(1, len(curve) // 12)]
+    for size, rate in shown + ([curve[-1]] if curve and shown[-1] != curve[-1] else []):
+        print(f"  {size:>7}  {rate:.3f}")
+    print("incremental delta(S) check, ms per candidate (same candidates, both directions of d):")
+    print(f"  {'library':>8} {'py loop':>10} {'numpy scan':>11} {'k-d tree':>9} {'batched':>8}"
+          f" {'loop/numpy':>11} {'loop/tree':>10} {'agree':>6}")
+    for r in figures["check_cost"]:
+        print(f"  {r['library_size']:>8} {r['python_loop_ms']:>10.3f} {r['vectorised_scan_ms']:>11.3f}"
+              f" {r['kdtree_ms']:>9.3f} {r['kdtree_batched_ms']:>8.3f}"
+              f" {r['speedup_vectorised_vs_loop']:>11.1f} {r['speedup_kdtree_vs_loop']:>10.1f}"
+              f" {r['all_methods_agree']!s:>6}")
+    print("growth 10k -> 100k (10x patterns): " + ", ".join(
+        f"{k.split('_ms')[0]} x{figures[f'{k}_growth_100k_over_10k']}"
+        for k in ("python_loop_ms", "vectorised_scan_ms", "kdtree_ms")))
+    return figures
