@@ -58,6 +58,8 @@ _FILL_SHIFT_BITS = 8
 # Surface farther than this behind the gel's rest surface cannot touch it; clipping keeps the
 # supersampling average finite where rays miss the part.
 _FAR_Z_MM = 5.0
+# A pixel whose 3 x 3 neighbourhood spans more than this in z gets sub-pixel rays (mesh contacts).
+_EDGE_STEP_MM = 0.05
 # Indentation below this (0.1 um) is reported as 0: "nothing touches" far from the contact, where
 # only the Gaussian tails of the elastic spread remain.
 _MIN_INDENTATION_MM = 1e-4
@@ -295,17 +297,30 @@ def surface_z_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[in
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(v_sensor.astype(np.float32)),
                         o3d.core.Tensor(faces.astype(np.uint32)))
-    s = int(supersample)
-    fine_hw = (shape_hw[0] * s, shape_hw[1] * s)
-    x, y = grid_xy_mm(fine_hw, mm_per_px / s)
     z0 = float(v_sensor[:, 2].min()) - 1.0  # start every ray in front of the whole part
+
+    def cast(x_mm: np.ndarray, y_mm: np.ndarray) -> np.ndarray:
+        rays = np.zeros(x_mm.shape + (6,), np.float32)
+        rays[..., 0], rays[..., 1], rays[..., 2], rays[..., 5] = x_mm, y_mm, z0, 1.0
+        t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        return np.minimum(z0 + t_hit, _FAR_Z_MM).astype(np.float32)  # misses (inf) -> far
+
+    x, y = grid_xy_mm(shape_hw, mm_per_px)
     xx, yy = np.broadcast_arrays(x, y)
-    rays = np.zeros(fine_hw + (6,), np.float32)
-    rays[..., 0], rays[..., 1], rays[..., 2], rays[..., 5] = xx, yy, z0, 1.0
-    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    z = np.minimum(z0 + t_hit, _FAR_Z_MM).astype(np.float32)  # misses (inf) -> far
+    z = cast(xx, yy)
+    s = int(supersample)
     if s > 1:
-        z = cv2.resize(z, (shape_hw[1], shape_hw[0]), interpolation=cv2.INTER_AREA)
+        # Sub-pixel rays only where the surface steps within a pixel's neighbourhood (engraving
+        # walls, part edges): elsewhere the pixel centre's z is the pixel's mean to < 1 um.
+        kernel = np.ones((3, 3), np.uint8)
+        edge = (cv2.dilate(z, kernel) - cv2.erode(z, kernel)) > _EDGE_STEP_MM
+        v_i, u_i = np.nonzero(edge)
+        if v_i.size:
+            offsets = ((np.arange(s) + 0.5) / s - 0.5) * mm_per_px  # sub-pixel centres
+            ox, oy = np.meshgrid(offsets, offsets)
+            sub = cast(xx[v_i, u_i][:, None] + ox.ravel()[None, :],
+                       yy[v_i, u_i][:, None] + oy.ravel()[None, :])
+            z[v_i, u_i] = sub.mean(axis=1)
     return z
 
 
