@@ -64,7 +64,7 @@ augment:                      # build-job augmentation, docs/augment.md
   sensor_side: auto           # auto (gripper closes across the narrowest side, sensor at -) | +x | -x | +y | -y
   max_face_tilt_deg: 10.0
   workers: 2                  # parts carved in parallel
-  cache_dir: cache/geometry
+  cache_dir: catalogs/cache/geometry
 
 cell:
   backend: sim                # sim | real (UR5e + Hand-E via ur-rtde)

@@ -10,6 +10,9 @@ from typer.core import TyperGroup
 
 from tacpat.errors import TacpatError
 
+# typer declares options as parameter defaults.
+# ruff: noqa: B008
+
 
 class _DefaultRun(TyperGroup):
     """``tacpat augment JOB --out DIR`` means ``tacpat augment run JOB --out DIR``."""
@@ -54,7 +57,8 @@ def run(manifest: Path = typer.Argument(..., help="job manifest (.yaml or .csv)"
     store = LeaseStore(cfg.resolve(cfg.augment.lease_db))
     report = augment_job(job, out, usable, lib.version, store,
                          CarveSettings.from_config(cfg.augment),
-                         workers=workers or cfg.augment.workers, write_3mf=not no_3mf)
+                         workers=workers or cfg.augment.workers, write_3mf=not no_3mf,
+                         cache_dir=cfg.resolve(cfg.augment.cache_dir))
     summary = report.summary()
     if as_json:
         typer.echo(json.dumps(summary, indent=2))

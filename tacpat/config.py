@@ -113,7 +113,7 @@ class AugmentConfig(_Section):
     sensor_side: Literal["auto", "+x", "-x", "+y", "-y"] = "auto"  # face the tactile finger touches
     max_face_tilt_deg: float = Field(10.0, ge=0, lt=90)  # side face normal vs the sensor side
     workers: int = Field(2, ge=1, le=64)            # parts carved in parallel (processes)
-    cache_dir: Path = Path("cache/geometry")        # derived pattern artefacts per library version
+    cache_dir: Path = Path("catalogs/cache/geometry")  # derived pattern artefacts per library version
 
 
 class CellConfig(_Section):

@@ -118,7 +118,10 @@ def test_rerun_is_idempotent_and_a_failed_part_is_retried(job_dir):
     store = LeaseStore(job_dir / "leases.sqlite")
     manifest = load_manifest(job_dir / "job.yaml")
     out = job_dir / "out"
-    first = augment_job(manifest, out, grid_patterns(20), VERSION, store, workers=1, show_progress=False)
+    first = augment_job(manifest, out, grid_patterns(20), VERSION, store, workers=1,
+                        show_progress=False, cache_dir=job_dir / "cache")
+    # Pattern solids went to the geometry cache, one per carved pattern, under the version.
+    assert len(list((job_dir / "cache" / VERSION).rglob("solid-*.npz"))) == len(first.done)
     stamps = {p: p.stat().st_mtime_ns for p in (out / "stl").iterdir()}
     leases_before = store.active()
 
@@ -236,14 +239,14 @@ def test_cli_augments_the_job_and_releases(job_dir):
     tacpat = [str(Path(sys.executable).parent / "tacpat")]
     run = subprocess.run(tacpat + ["augment", str(job_dir / "job.yaml"), "--out", str(job_dir / "out"),
                                    "--config", str(cfg), "--json", "--no-3mf"],
-                         capture_output=True, text=True, timeout=300)
+                         check=False, capture_output=True, text=True, timeout=300)
     assert run.returncode == 1, run.stderr  # some parts of this job fail on purpose
     summary = json.loads(run.stdout)
     assert summary["augmented"] == 4 and summary["failed"] == 6
     assert read_catalog(job_dir / "out" / "job_catalog.parquet")[0]["part"] == "cube-1"
     rel = subprocess.run(tacpat + ["augment", "release", "--job", "J-1", "--part", "cube-1",
-                                   "--config", str(cfg), "--json"], capture_output=True, text=True)
+                                   "--config", str(cfg), "--json"], check=False, capture_output=True, text=True)
     assert rel.returncode == 0 and [r["part"] for r in json.loads(rel.stdout)] == ["cube-1"]
     bad = subprocess.run(tacpat + ["augment", str(job_dir / "missing.yaml"), "--out", "x",
-                                   "--config", str(cfg)], capture_output=True, text=True)
+                                   "--config", str(cfg)], check=False, capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.startswith("error: ") and "no such job manifest" in bad.stderr

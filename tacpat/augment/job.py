@@ -44,7 +44,7 @@ import io
 import json
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -66,7 +66,7 @@ from tacpat.augment.part import (
     write_stl,
 )
 from tacpat.errors import TacpatError
-from tacpat.geometry import atomic_write_bytes
+from tacpat.geometry import GeometryCache, atomic_write_bytes
 from tacpat.pattern import Pattern
 from tacpat.progress import progress_bar
 
@@ -93,6 +93,7 @@ class JobReport:
     workers: int = 1
     layout_note: str | None = None
     files: dict = field(default_factory=dict)
+    phase_s: dict = field(default_factory=dict)  # prepare (hash + lease), carve, outputs
 
     @property
     def done(self) -> list[dict]:
@@ -107,12 +108,14 @@ class JobReport:
                 "augmented": len(self.done), "failed": len(self.failed), "reused": self.reused,
                 "workers": self.workers, "wall_s": round(self.wall_s, 3),
                 "failures": [{"part": r["part"], "reason": r["reason"]} for r in self.failed],
-                "layout_note": self.layout_note, "files": {k: str(v) for k, v in self.files.items()}}
+                "layout_note": self.layout_note, "files": {k: str(v) for k, v in self.files.items()},
+                "phase_s": {k: round(v, 3) for k, v in self.phase_s.items()}}
 
 
 def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[Pattern],
                 library_version: str, leases: LeaseStore, settings: CarveSettings | None = None,
-                workers: int = 2, show_progress: bool = True, write_3mf: bool = True) -> JobReport:
+                workers: int = 2, show_progress: bool = True, write_3mf: bool = True,
+                cache_dir: str | Path | None = None) -> JobReport:
     """Augment every part of a job (see the module docstring for the outputs).
 
     Parameters
@@ -129,6 +132,8 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
         Where leases live (``augment.lease_db``).
     workers : int
         Parts carved in parallel (processes); 1 runs in this process.
+    cache_dir : path, optional
+        Geometry cache root (``augment.cache_dir``): pattern solids are reused across parts/jobs.
     """
     t0 = time.perf_counter()
     settings = settings or CarveSettings()
@@ -181,11 +186,14 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
         out_rel = f"stl/p{pid:04d}_{inst.part}.stl"
         rows[inst.part].update(pattern_id=pid, library_version=library_version)
         tasks.append((inst.part, str(inst.stl_path), sha, by_id[pid], inst.choice, settings,
-                      str(out_dir / out_rel), out_rel))
+                      str(out_dir / out_rel), out_rel,
+                      (str(cache_dir), library_version) if cache_dir is not None else None))
 
+    t_carve = time.perf_counter()
     with progress_bar(f"augment {job}", len(tasks), enabled=show_progress) as advance:
         for part, result in _run(tasks, workers, advance):
             rows[part].update(result)
+    t_outputs = time.perf_counter()
 
     failed_leased = [p for p, r in rows.items() if r["status"] == "failed"
                      and r.get("pattern_id") is not None and leased.get(p) == r["pattern_id"]]
@@ -203,6 +211,8 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
         if report.done:
             report.files["3mf"] = out_dir / "job.3mf"
     report.wall_s = time.perf_counter() - t0
+    report.phase_s = {"prepare": t_carve - t0, "carve": t_outputs - t_carve,
+                      "outputs": report.wall_s - (t_outputs - t0)}
     _write_report(out_dir, report)
     report.files["report"] = out_dir / "report.md"
     return report
@@ -234,11 +244,12 @@ def _row(job: str, inst: PartInstance) -> dict:
 
 def _augment_one(task) -> tuple[str, dict]:
     """Carve one part (runs in a worker). Never raises: a failure is a row with its reason."""
-    part, stl, sha, pattern, choice, settings, out_path, out_rel = task
+    part, stl, sha, pattern, choice, settings, out_path, out_rel, cache_key = task
     try:
+        cache = _worker_cache(cache_key)
         mesh = load_part_mesh_cached(stl, sha)
         placement = find_placement(mesh, pattern, settings, choice)
-        result = carve(mesh, pattern, placement, settings.overshoot_mm)
+        result = carve(mesh, pattern, placement, settings.overshoot_mm, cache)
         out_sha = write_stl(result.mesh, out_path)
     except TacpatError as exc:
         return part, {"status": "failed", "reason": str(exc)}
@@ -255,18 +266,33 @@ def _augment_one(task) -> tuple[str, dict]:
     }
 
 
+_CACHES: dict[tuple[str, str], GeometryCache] = {}
+
+
+def _worker_cache(key: tuple[str, str] | None) -> GeometryCache | None:
+    """One geometry cache per process and (root, library version)."""
+    if key is None:
+        return None
+    if key not in _CACHES:
+        _CACHES[key] = GeometryCache(Path(key[0]), key[1])
+    return _CACHES[key]
+
+
 def _run(tasks: list, workers: int, advance):
     if workers <= 1 or len(tasks) <= 1:
         for task in tasks:
             yield _augment_one(task)
             advance()
         return
-    # Tasks that share an STL go to the same worker when possible (its mesh is cached there):
-    # submitting in manifest order with chunks does that without any bookkeeping.
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks))) as pool:
-        futures = [pool.submit(_augment_one, t) for t in tasks]
-        for fut in as_completed(futures):
-            yield fut.result()
+    import pymeshlab  # noqa: F401 - imported once here, inherited by forked workers
+
+    workers = min(workers, len(tasks))
+    # Chunks cut the per-task round trips; in manifest order, copies of one STL mostly land in
+    # the same worker, which has its mesh cached.
+    chunk = max(1, min(16, len(tasks) // (4 * workers)))
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for result in pool.map(_augment_one, tasks, chunksize=chunk):
+            yield result
             advance()
 
 

@@ -28,7 +28,7 @@ import numpy as np
 import trimesh
 
 from tacpat.errors import TacpatError
-from tacpat.geometry import atomic_write_bytes, pattern_region, pattern_solid
+from tacpat.geometry import GeometryCache, atomic_write_bytes, pattern_region, pattern_solid
 from tacpat.pattern import Pattern
 
 SIDES = {"+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0),
@@ -157,13 +157,13 @@ def find_placement(mesh: trimesh.Trimesh, pattern: Pattern, settings: CarveSetti
         No planar face in the wanted direction holds the pattern plus ``margin_mm``.
     """
     sides = [choice.face] if choice.face else _default_sides(mesh, settings.sensor_side)
-    facets = _facets(mesh)
     footprint = pattern_region(pattern)
     if choice.rotation_deg:
         footprint = footprint.rotate(choice.rotation_deg)
     fp_min, fp_max = _bounds(footprint)
     need_w, need_h = fp_max - fp_min + 2 * settings.margin_mm
     cos_tilt = np.cos(np.deg2rad(settings.max_face_tilt_deg))
+    facets = _facets(mesh, [np.array(SIDES[s]) for s in sides], cos_tilt, footprint.area())
     attempts: list[str] = []
     for side in sides:
         direction = np.array(SIDES[side])
@@ -204,8 +204,10 @@ def find_placement(mesh: trimesh.Trimesh, pattern: Pattern, settings: CarveSetti
 
 
 def carve(mesh: trimesh.Trimesh, pattern: Pattern, placement: Placement,
-          overshoot_mm: float = 0.2) -> CarveResult:
+          overshoot_mm: float = 0.2, cache: GeometryCache | None = None) -> CarveResult:
     """Subtract the pattern solid at ``placement`` (manifold3d, float64) and verify the result.
+
+    ``cache`` (optional) serves the pattern solid from the per-library-version geometry cache.
 
     Raises
     ------
@@ -213,7 +215,7 @@ def carve(mesh: trimesh.Trimesh, pattern: Pattern, placement: Placement,
         The result is not watertight, or the removed volume is not pattern area x depth within 1%
         (e.g. the wall is thinner than the depth, or something stands above the face).
     """
-    cutter = pattern_solid(pattern, overshoot_mm).apply_transform(placement.T_part_pattern)
+    cutter = pattern_solid(pattern, overshoot_mm, cache).apply_transform(placement.T_part_pattern)
     result = _to_manifold(mesh) - _to_manifold(cutter)
     out = result.to_mesh64()
     carved = trimesh.Trimesh(np.asarray(out.vert_properties[:, :3], dtype=float),
@@ -271,26 +273,43 @@ class _Facet:
         return T
 
 
-def _facets(mesh: trimesh.Trimesh) -> list[_Facet]:
+def _facets(mesh: trimesh.Trimesh, directions: list[np.ndarray], cos_tilt: float,
+            min_area_mm2: float) -> list[_Facet]:
+    """Planar facets facing one of ``directions`` (within the tilt) with at least the area.
+
+    Computed with whole-array numpy: a tessellated freeform part has tens of thousands of
+    two-triangle facets, and only the few large flat ones matter.
+    """
     groups = list(mesh.facets)
+    face_normals, face_areas = mesh.face_normals, mesh.area_faces
     in_facet = np.zeros(len(mesh.faces), bool)
     for g in groups:
         in_facet[g] = True
-    # Single triangles are planar faces too (e.g. a big triangle); keep those that could matter.
-    singles = np.nonzero(~in_facet & (mesh.area_faces > 1.0))[0]
-    groups += [np.array([i]) for i in singles]
+    # Single triangles are planar faces too (e.g. one big triangle); keep those that could matter.
+    groups += [np.array([i]) for i in np.nonzero(~in_facet & (face_areas >= min_area_mm2))[0]]
+    if not groups:
+        return []
+    members = np.concatenate(groups)
+    owner = np.repeat(np.arange(len(groups)), [len(g) for g in groups])
+    areas = np.bincount(owner, weights=face_areas[members], minlength=len(groups))
+    normals = np.zeros((len(groups), 3))
+    np.add.at(normals, owner, face_normals[members] * face_areas[members][:, None])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+    facing = np.zeros(len(groups), bool)
+    for d in directions:
+        facing |= normals @ d >= cos_tilt
+    keep = np.nonzero(facing & (areas >= min_area_mm2))[0]
+    vertices, faces = mesh.vertices, mesh.faces
     out = []
-    for i, g in enumerate(groups):
-        area = float(mesh.area_faces[g].sum())
-        n = (mesh.face_normals[g] * mesh.area_faces[g][:, None]).sum(axis=0)
-        n = n / np.linalg.norm(n)
+    for i in keep:
+        n = normals[i]
         up = np.array([0.0, 0.0, 1.0]) - n[2] * n
         if np.linalg.norm(up) < 1e-6:  # the face looks up or down: "up" is part +y
             up = np.array([0.0, 1.0, 0.0]) - n[1] * n
         y_axis = up / np.linalg.norm(up)
         x_axis = np.cross(y_axis, n)
-        origin = mesh.vertices[mesh.faces[g[0], 0]]
-        out.append(_Facet(i, g, n, area, mesh, origin, x_axis, y_axis))
+        g = groups[i]
+        out.append(_Facet(int(i), g, n, float(areas[i]), mesh, vertices[faces[g[0], 0]], x_axis, y_axis))
     return out
 
 
