@@ -1,0 +1,138 @@
+"""Simulated GelSight Mini: speed, realism against the 24 real ball presses, resampling check.
+
+Run: ``.venv/bin/python -m tacpat.bench sensor_sim`` (part of ``make bench``).
+
+- Speed: frames per second of :func:`render_pattern_press` (library patterns at random poses, tilt
+  and noise) at 320 x 240 (0.0634 mm/px) and 640 x 480 (0.0295 mm/px), against the plain
+  implementation (every blur at full resolution, the lookup at every pixel) on the same frames in
+  the same command, and against the real sensor's 25 fps.
+- Realism: :func:`tacpat.sensor.validate_sim.validate` on all 24 presses, both lookup references,
+  with the unshaded background as the baseline.
+- Resampling: rendering directly on a coarse grid against rendering at the calibration's pitch and
+  area-downsampling, same field of view (640 x 480 at 0.0295 -> 320 x 240 at 0.059 mm/px).
+- Recess contrast: the gel's indentation over the engraving relative to the press depth.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tacpat.library.catalog import load_library
+from tacpat.pattern import rasterize_mask
+from tacpat.sensor.sim import (
+    SimParams,
+    render_grid,
+    render_pattern_press,
+    render_surface,
+    surface_from_pattern,
+)
+from tacpat.sensor.validate_sim import validate
+
+REAL_SENSOR_FPS = 25.0
+
+
+def _poses(n: int, seed: int) -> list[tuple[float, float, float, float, float]]:
+    rng = np.random.default_rng(seed)
+    return [(float(rng.uniform(-2.5, 2.5)), float(rng.uniform(-2.5, 2.5)), float(rng.uniform(-180, 180)),
+             float(rng.uniform(-1, 1)), float(rng.uniform(-1, 1))) for _ in range(n)]
+
+
+def _time_frames(params: SimParams, patterns, poses, reference: bool) -> np.ndarray:
+    """Seconds per frame for each (pattern, pose), fast path or plain implementation."""
+    grid = render_grid(params)
+    times = []
+    for i, (pattern, (x, y, th, tx, ty)) in enumerate(zip(patterns, poses)):
+        t0 = time.perf_counter()
+        if reference:
+            face, cover = surface_from_pattern(pattern, x, y, th, grid, params.supersample, tx, ty)
+            render_surface(face, params=params, seed=i, press_depth_mm=params.press_depth_mm,
+                           recess_fraction=cover, recess_depth_mm=pattern.depth_mm, reference_impl=True)
+        else:
+            render_pattern_press(pattern, x, y, th, params=params, seed=i, tilt_x_deg=tx, tilt_y_deg=ty)
+        times.append(time.perf_counter() - t0)
+    return np.asarray(times)
+
+
+def _speed(patterns) -> dict:
+    out = {}
+    for label, params, n in (("320x240", SimParams(), 200), ("640x480", SimParams.calibration_grid(), 40)):
+        poses = _poses(n, seed=1)
+        pats = [patterns[i % len(patterns)] for i in range(n)]
+        _time_frames(params, pats[:3], poses[:3], reference=False)  # warm caches
+        _time_frames(params, pats[:3], poses[:3], reference=True)
+        fast = _time_frames(params, pats, poses, reference=False)
+        plain = _time_frames(params, pats[: max(10, n // 4)], poses[: max(10, n // 4)], reference=True)
+        out[label] = {
+            "frames": n, "median_ms": round(1e3 * float(np.median(fast)), 2),
+            "p95_ms": round(1e3 * float(np.percentile(fast, 95)), 2),
+            "fps": round(1.0 / float(np.median(fast)), 1),
+            "plain_median_ms": round(1e3 * float(np.median(plain)), 2),
+            "speedup_vs_plain": round(float(np.median(plain) / np.median(fast)), 2),
+            "ratio_vs_real_sensor_25fps": round(1.0 / float(np.median(fast)) / REAL_SENSOR_FPS, 1),
+        }
+    return out
+
+
+def _resampling(patterns) -> dict:
+    """Direct render at 0.059 mm/px against 0.0295 mm/px rendered and area-downsampled by 2."""
+    fine = SimParams.calibration_grid()
+    coarse = SimParams(width_px=320, height_px=240, mm_per_px=2 * fine.mm_per_px)
+    rgb_err, depth_err = [], []
+    for pattern, (x, y, th, tx, ty) in zip(patterns[:10], _poses(10, seed=2)):
+        a = render_pattern_press(pattern, x, y, th, params=fine, noise_scale=0.0, tilt_x_deg=tx, tilt_y_deg=ty)
+        b = render_pattern_press(pattern, x, y, th, params=coarse, noise_scale=0.0, tilt_x_deg=tx, tilt_y_deg=ty)
+        a_rgb = cv2.resize(a.rgb.astype(np.float32), (320, 240), interpolation=cv2.INTER_AREA)
+        a_depth = cv2.resize(a.depth_mm, (320, 240), interpolation=cv2.INTER_AREA)
+        rgb_err.append(np.abs(a_rgb - b.rgb).mean(axis=(0, 1)))
+        depth_err.append(np.abs(a_depth - b.depth_mm).mean())
+    return {"rgb_mae": np.mean(rgb_err, axis=0).round(3).tolist(),
+            "depth_mae_mm": round(float(np.mean(depth_err)), 5)}
+
+
+def _recess_contrast(patterns) -> dict:
+    params = SimParams()
+    ratios, mins = [], []
+    for pattern in patterns[:20]:
+        f = render_pattern_press(pattern, params=params, noise_scale=0.0)
+        mask = rasterize_mask(pattern.triangles_mm, params.mm_per_px, params.shape_hw)
+        ratios.append(f.depth_mm[mask].mean() / params.press_depth_mm)
+        mins.append(f.depth_mm[mask].min() / params.press_depth_mm)
+    return {"press_depth_mm": params.press_depth_mm,
+            "mean_recess_indentation_over_press": round(float(np.mean(ratios)), 3),
+            "min_recess_indentation_over_press": round(float(np.min(mins)), 3)}
+
+
+def run(out_dir: Path) -> dict:
+    lib = load_library()
+    patterns = lib.patterns[:50]
+    speed = _speed(patterns)
+    print(f"{'grid':10s} {'median ms':>10s} {'p95 ms':>8s} {'fps':>7s} {'plain ms':>9s} {'speedup':>8s} "
+          f"{'x real 25 fps':>14s}")
+    for label, s in speed.items():
+        print(f"{label:10s} {s['median_ms']:10.2f} {s['p95_ms']:8.2f} {s['fps']:7.1f} {s['plain_median_ms']:9.2f} "
+              f"{s['speedup_vs_plain']:8.2f} {s['ratio_vs_real_sensor_25fps']:14.1f}")
+    realism = {ref: validate(ref) for ref in ("flat", "taxim")}
+    print("\nrealism on the 24 real ball presses (MAE 0..255 per channel R,G,B; SSIM)")
+    for ref, r in realism.items():
+        for kind in ("sim", "background"):
+            m = r[kind]
+            print(f"  {ref:6s} {kind:10s} frame MAE {m['mae_rgb']}  contact MAE {m['mae_contact_rgb']}  "
+                  f"SSIM {m['ssim']:.4f}  contact SSIM {m['ssim_contact']:.4f}")
+    resampling = _resampling(patterns)
+    print(f"\ndirect 320x240 render vs 640x480 render area-downsampled: RGB MAE {resampling['rgb_mae']}, "
+          f"depth MAE {resampling['depth_mae_mm']} mm")
+    contrast = _recess_contrast(patterns)
+    print(f"recess indentation / press depth ({contrast['press_depth_mm']} mm): mean "
+          f"{contrast['mean_recess_indentation_over_press']}, min {contrast['min_recess_indentation_over_press']}")
+    example = render_pattern_press(patterns[0], 0.8, -0.4, 25.0, params=SimParams(), seed=0)
+    cv2.imwrite(str(out_dir / "sensor_sim_example.png"), np.concatenate(
+        [example.rgb, cv2.cvtColor((255 * example.depth_mm / max(1e-6, example.depth_mm.max())).astype(np.uint8),
+                                   cv2.COLOR_GRAY2RGB)], axis=1)[..., ::-1])
+    return {"speed": speed,
+            "realism": {ref: {k: r[k] for k in ("sim", "background", "n_presses", "ball_diameter_mm")}
+                        for ref, r in realism.items()},
+            "resampling": resampling, "recess_contrast": contrast}
