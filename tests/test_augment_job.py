@@ -250,3 +250,18 @@ def test_cli_augments_the_job_and_releases(job_dir):
     bad = subprocess.run(tacpat + ["augment", str(job_dir / "missing.yaml"), "--out", "x",
                                    "--config", str(cfg)], check=False, capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.startswith("error: ") and "no such job manifest" in bad.stderr
+
+
+def test_parallel_and_serial_runs_give_the_same_parts(tmp_path):
+    folder = _parts(tmp_path / "parts")
+    (tmp_path / "j.yaml").write_text(
+        f"job: P\nparts:\n  - {{id: c, stl: {folder}/cube.stl, quantity: 4, order: o, destination: d}}\n"
+        f"  - {{id: s, stl: {folder}/stairs.stl, quantity: 2, order: o, destination: d}}\n")
+    results = []
+    for workers in (1, 2):
+        report = augment_job(load_manifest(tmp_path / "j.yaml"), tmp_path / f"out{workers}",
+                             grid_patterns(10), VERSION, LeaseStore(tmp_path / f"l{workers}.sqlite"),
+                             workers=workers, show_progress=False, write_3mf=False)
+        results.append([(r["part"], r["pattern_id"], r["output_sha256"], r["T_part_pattern"])
+                        for r in report.rows])
+    assert results[0] == results[1] and len(results[0]) == 6

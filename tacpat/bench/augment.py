@@ -66,7 +66,8 @@ def _pymeshlab_carve_s(mesh, pattern, placement, overshoot_mm: float, repeats: i
 def run(out_dir: Path) -> dict:
     lib = load_library()
     settings = CarveSettings()
-    figures: dict = {"library": lib.version, "cpu_count": os.cpu_count()}
+    figures: dict = {"library": lib.version, "cpu_count": os.cpu_count(),
+                     "load_average_1min_at_start": os.getloadavg()[0]}
     with tempfile.TemporaryDirectory(prefix="bench-augment-") as tmp:
         tmp = Path(tmp)
         parts = write_sample_parts(tmp / "parts")
@@ -101,7 +102,8 @@ def run(out_dir: Path) -> dict:
         figures["job_300_speedup_2_workers"] = job[1]["wall_s"] / job[2]["wall_s"]
         figures["job_300_carve_phase_speedup_2_workers"] = job[1]["carve_s"] / job[2]["carve_s"]
 
-    print(f"library {lib.version}, {os.cpu_count()} cores (shared)")
+    print(f"library {lib.version}, {os.cpu_count()} cores, load average at start "
+          f"{figures['load_average_1min_at_start']:.1f} (other work on the machine slows both runs)")
     print(f"{'part':<6} {'faces':>7} {'load+check':>11} {'place':>8} {'carve+verify':>13} "
           f"{'write':>8} {'total':>8}")
     for name, r in per_part.items():
