@@ -123,6 +123,7 @@ def test_rerun_is_idempotent_and_a_failed_part_is_retried(job_dir):
     # Pattern solids went to the geometry cache, one per carved pattern, under the version.
     assert len(list((job_dir / "cache" / VERSION).rglob("solid-*.npz"))) == len(first.done)
     stamps = {p: p.stat().st_mtime_ns for p in (out / "stl").iterdir()}
+    stamps[out / "job.3mf"] = (out / "job.3mf").stat().st_mtime_ns
     leases_before = store.active()
 
     # Fix the part that had no room: the re-run carves only it, with one new lease.
@@ -130,7 +131,9 @@ def test_rerun_is_idempotent_and_a_failed_part_is_retried(job_dir):
     second = augment_job(load_manifest(job_dir / "job.yaml"), out, grid_patterns(20), VERSION,
                          store, workers=2, show_progress=False)
     assert second.reused == len(first.done)
-    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert {p: p.stat().st_mtime_ns for p in stamps if p.suffix == ".stl"} == {
+        p: t for p, t in stamps.items() if p.suffix == ".stl"}
+    assert len(trimesh.load(out / "job.3mf").geometry) == len(first.done) + 1  # rewritten: new part
     assert {r["part"] for r in second.done} == {r["part"] for r in first.done} | {"tiny"}
     after = store.active()
     assert [lease for lease in after if lease.part != "tiny"] == leases_before
@@ -138,6 +141,10 @@ def test_rerun_is_idempotent_and_a_failed_part_is_retried(job_dir):
     again = augment_job(load_manifest(job_dir / "job.yaml"), out, grid_patterns(20), VERSION,
                         store, workers=2, show_progress=False)
     assert again.reused == len(second.done) and store.active() == after
+    third_stamp = (out / "job.3mf").stat().st_mtime_ns
+    augment_job(load_manifest(job_dir / "job.yaml"), out, grid_patterns(20), VERSION, store,
+                workers=1, show_progress=False)
+    assert (out / "job.3mf").stat().st_mtime_ns == third_stamp  # nothing changed: not rewritten
     with pytest.raises(TacpatError, match="holds job 'J-1'"):
         (job_dir / "other.yaml").write_text(MANIFEST.format(job="J-2"))
         augment_job(load_manifest(job_dir / "other.yaml"), out, grid_patterns(20), VERSION, store)

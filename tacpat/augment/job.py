@@ -40,11 +40,13 @@ holds a lease keeps its pattern. A part that fails gives its lease back.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
+import os
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -94,6 +96,7 @@ class JobReport:
     layout_note: str | None = None
     files: dict = field(default_factory=dict)
     phase_s: dict = field(default_factory=dict)  # prepare (hash + lease), carve, outputs
+    threemf_key: str | None = None  # hash of the parts in job.3mf: unchanged -> not rewritten
 
     @property
     def done(self) -> list[dict]:
@@ -109,7 +112,8 @@ class JobReport:
                 "workers": self.workers, "wall_s": round(self.wall_s, 3),
                 "failures": [{"part": r["part"], "reason": r["reason"]} for r in self.failed],
                 "layout_note": self.layout_note, "files": {k: str(v) for k, v in self.files.items()},
-                "phase_s": {k: round(v, 3) for k, v in self.phase_s.items()}}
+                "phase_s": {k: round(v, 3) for k, v in self.phase_s.items()},
+                "threemf_key": self.threemf_key}
 
 
 def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[Pattern],
@@ -207,7 +211,13 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
     _write_catalog(out_dir / CATALOG_NAME, ordered)
     report.files["catalog"] = out_dir / CATALOG_NAME
     if write_3mf:
-        report.layout_note = _write_3mf(out_dir / "job.3mf", out_dir, report.done)
+        report.threemf_key = _threemf_key(report.done)
+        prev = _read_json(out_dir / "report.json")
+        if (report.done and prev.get("threemf_key") == report.threemf_key
+                and (out_dir / "job.3mf").is_file()):
+            report.layout_note = prev.get("layout_note")  # same parts: the 3MF is still right
+        else:
+            report.layout_note = _write_3mf(out_dir / "job.3mf", out_dir, report.done)
         if report.done:
             report.files["3mf"] = out_dir / "job.3mf"
     report.wall_s = time.perf_counter() - t0
@@ -287,13 +297,20 @@ def _run(tasks: list, workers: int, advance):
     import pymeshlab  # noqa: F401 - imported once here, inherited by forked workers
 
     workers = min(workers, len(tasks))
-    # Chunks cut the per-task round trips; in manifest order, copies of one STL mostly land in
-    # the same worker, which has its mesh cached.
-    chunk = max(1, min(16, len(tasks) // (4 * workers)))
+    # Largest source files first (longest-processing-time-first scheduling), one task at a time:
+    # a few big freeform parts must not end up queued behind each other in one worker.
+    order = sorted(tasks, key=lambda t: -_file_size(t[1]))
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        for result in pool.map(_augment_one, tasks, chunksize=chunk):
-            yield result
+        for fut in as_completed([pool.submit(_augment_one, t) for t in order]):
+            yield fut.result()
             advance()
+
+
+def _file_size(path: str) -> int:
+    try:
+        return os.path.getsize(path)
+    except OSError:
+        return 0
 
 
 def _hash_source(path: Path) -> tuple[str | None, str | None]:
@@ -334,6 +351,21 @@ def _write_catalog(path: Path, rows: list[dict]) -> None:
     buf = io.BytesIO()
     pq.write_table(table, buf)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def _threemf_key(done: list[dict]) -> str:
+    h = hashlib.sha256(f"layout-v1|{_LAYOUT_GAP_MM}".encode())
+    for r in sorted(done, key=lambda r: r["part"]):
+        h.update(f"{r['part']}|{r['output_stl']}|{r['output_sha256']}\n".encode())
+    return h.hexdigest()
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return value if isinstance(value, dict) else {}
 
 
 def _write_3mf(path: Path, out_dir: Path, done: list[dict]) -> str | None:
