@@ -180,3 +180,25 @@ def test_pattern_region_bridges_corner_contacts():
     p = pattern_5mm()
     region = pattern_region(p)
     assert region.area() == pytest.approx(p.area_mm2, rel=1e-3)
+
+
+def test_recess_bottom_is_the_pattern_not_its_mirror_image():
+    from tacpat.pattern import rasterize_mask
+
+    p = pattern_5mm(11)
+    mesh = sample_parts.cube()
+    placement = find_placement(mesh, p, SETTINGS)
+    carved = carve(mesh, p, placement).mesh
+    T = placement.T_part_pattern
+    # Recess bottom: faces 1 mm inside the -y face, looking out (-y). Back into the pattern frame.
+    centres = carved.triangles_center
+    bottom = (np.abs(centres[:, 1] - (-15.1 + p.depth_mm)) < 1e-6) & (carved.face_normals[:, 1] < -0.99)
+    tri_part = carved.triangles[bottom]
+    tri_pattern = (np.concatenate([tri_part, np.ones(tri_part.shape[:2] + (1,))], axis=2)
+                   @ np.linalg.inv(T).T)[..., :2]
+    got = rasterize_mask(tri_pattern, 0.02, (400, 400))
+    want = rasterize_mask(p.triangles_mm, 0.02, (400, 400))
+    mirror = rasterize_mask(p.triangles_mm * (-1.0, 1.0), 0.02, (400, 400))
+    iou = (got & want).sum() / (got | want).sum()
+    assert iou > 0.97
+    assert (got & mirror).sum() / (got | mirror).sum() < iou - 0.1
