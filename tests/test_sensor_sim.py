@@ -288,3 +288,17 @@ def test_simulated_sensor_implements_the_interface():
     sensor.close()
     with pytest.raises(TacpatError, match="closed"):
         sensor.capture()
+
+
+def test_sub_pixel_poses_move_the_imprint_without_snapping_to_pixels():
+    # the imprint's deficit-weighted centroid follows the pose to 0.2 px (13 um), also for
+    # shifts below one pixel (0.0634 mm)
+    def centroid(f):
+        w = np.clip(PRESS_MM - f.depth_mm, 0, None)
+        v, u = np.mgrid[:240, :320]
+        return np.array([(w * u).sum(), (w * v).sum()]) / w.sum()
+
+    base = centroid(_frame())
+    for dx, dy in [(0.02, 0.0), (0.0, 0.03), (0.5, -0.25), (1.7, 0.9)]:
+        moved = centroid(_frame(x=dx, y=dy)) - base
+        assert np.allclose(moved, np.array([dx, dy]) / PARAMS.mm_per_px, atol=0.2), (dx, dy, moved)

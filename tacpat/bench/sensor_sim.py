@@ -8,6 +8,7 @@ Run: ``.venv/bin/python -m tacpat.bench sensor_sim`` (part of ``make bench``).
   the same command, and against the real sensor's 25 fps.
 - Realism: :func:`tacpat.sensor.validate_sim.validate` on all 24 presses, both lookup references,
   with the unshaded background as the baseline.
+- Slope-scale check: the same presses with every slope scaled by k (k = 1 should fit best).
 - Resampling: rendering directly on a coarse grid against rendering at the calibration's pitch and
   area-downsampling, same field of view (640 x 480 at 0.0295 -> 320 x 240 at 0.059 mm/px).
 - Recess contrast: the gel's indentation over the engraving relative to the press depth.
@@ -30,7 +31,7 @@ from tacpat.sensor.sim import (
     render_surface,
     surface_from_pattern,
 )
-from tacpat.sensor.validate_sim import validate
+from tacpat.sensor.validate_sim import slope_scale_sensitivity, validate
 
 REAL_SENSOR_FPS = 25.0
 
@@ -122,6 +123,9 @@ def run(out_dir: Path) -> dict:
             m = r[kind]
             print(f"  {ref:6s} {kind:10s} frame MAE {m['mae_rgb']}  contact MAE {m['mae_contact_rgb']}  "
                   f"SSIM {m['ssim']:.4f}  contact SSIM {m['ssim_contact']:.4f}")
+    slopes = slope_scale_sensitivity()
+    print("slope-scale check (all slopes x k; k = 1 should fit best): " + ", ".join(
+        f"k={k}: contact MAE {v['mae_contact_rgb']}" for k, v in slopes.items()))
     resampling = _resampling(patterns)
     print(f"\ndirect 320x240 render vs 640x480 render area-downsampled: RGB MAE {resampling['rgb_mae']}, "
           f"depth MAE {resampling['depth_mae_mm']} mm")
@@ -135,4 +139,4 @@ def run(out_dir: Path) -> dict:
     return {"speed": speed,
             "realism": {ref: {k: r[k] for k in ("sim", "background", "n_presses", "ball_diameter_mm")}
                         for ref, r in realism.items()},
-            "resampling": resampling, "recess_contrast": contrast}
+            "slope_scale_check": slopes, "resampling": resampling, "recess_contrast": contrast}

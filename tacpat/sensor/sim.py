@@ -107,7 +107,7 @@ class SimParams:
     lighting_drift: float = 0.0
     marker_pitch_mm: float = 0.0
     marker_radius_mm: float = 0.2
-    supersample: int = 4
+    supersample: int = 16
     lookup_reference: Literal["flat", "taxim"] = "flat"
     sensor_id: str = "sim:gelsight_mini"
 
@@ -123,7 +123,7 @@ class SimParams:
              "marker_pitch_mm must be >= 0 and marker_radius_mm > 0"),
             (self.marker_pitch_mm == 0 or self.marker_pitch_mm > 2 * self.marker_radius_mm,
              "marker_pitch_mm must exceed the marker diameter"),
-            (1 <= self.supersample <= 8, "supersample must be 1..8"),
+            (1 <= self.supersample <= 32, "supersample must be 1..32"),
             (self.lookup_reference in ("flat", "taxim"), "lookup_reference must be 'flat' or 'taxim'"),
         ]
         for ok, msg in checks:
@@ -213,16 +213,31 @@ def render_grid(params: SimParams) -> RenderGrid:
 
 def _coverage(triangles_mm: np.ndarray, pose: tuple[float, float, float], shape_hw: tuple[int, int],
               mm_per_px: float, supersample: int) -> np.ndarray:
-    """Share (0..1, float32) of each pixel covered by the triangles at a pose (sensor frame)."""
+    """Share (0..1, float32) of each pixel covered by the triangles at a pose (sensor frame).
+
+    The triangles are filled on a ``supersample`` times finer grid over their bounding box only, and
+    block-averaged. OpenCV's fill takes every sub-pixel an edge touches, so the outline grows by
+    about half a sub-pixel (0.03 px at 16 x); the position error is of the same order.
+    """
     s = int(supersample)
-    fine_hw = (shape_hw[0] * s, shape_hw[1] * s)
-    pts_px = px_from_mm(pose_points_mm(np.asarray(triangles_mm, float), *pose), fine_hw, mm_per_px / s)
-    fixed = np.round(pts_px * (1 << _FILL_SHIFT_BITS)).astype(np.int32)
-    fine = np.zeros(fine_hw, np.uint8)
-    cv2.fillPoly(fine, list(fixed), 255, lineType=cv2.LINE_8, shift=_FILL_SHIFT_BITS)
-    if s > 1:  # block average: the sub-pixel block centred on each pixel (see tacpat.frames)
-        fine = cv2.resize(fine, (shape_hw[1], shape_hw[0]), interpolation=cv2.INTER_AREA)
-    return fine.astype(np.float32) * np.float32(1.0 / 255.0)
+    h, w = shape_hw
+    cover = np.zeros(shape_hw, np.float32)
+    pts_px = px_from_mm(pose_points_mm(np.asarray(triangles_mm, float), *pose), shape_hw, mm_per_px)
+    u0 = max(0, int(np.floor(pts_px[..., 0].min())) - 1)
+    u1 = min(w, int(np.ceil(pts_px[..., 0].max())) + 2)
+    v0 = max(0, int(np.floor(pts_px[..., 1].min())) - 1)
+    v1 = min(h, int(np.ceil(pts_px[..., 1].max())) + 2)
+    if u1 <= u0 or v1 <= v0:
+        return cover  # wholly outside the grid
+    # pixel (u, v) spans u - 0.5 .. u + 0.5; its s sub-pixels have centres at u - 0.5 + (k + 0.5) / s
+    fine_pts = (pts_px - np.array([u0, v0]) + 0.5) * s - 0.5
+    fixed = np.round(fine_pts * (1 << _FILL_SHIFT_BITS)).astype(np.int32)
+    fine = np.zeros(((v1 - v0) * s, (u1 - u0) * s), np.float32)
+    cv2.fillPoly(fine, list(fixed), 1.0, lineType=cv2.LINE_8, shift=_FILL_SHIFT_BITS)
+    if s > 1:
+        fine = cv2.resize(fine, (u1 - u0, v1 - v0), interpolation=cv2.INTER_AREA)
+    cover[v0:v1, u0:u1] = fine
+    return cover
 
 
 @lru_cache(maxsize=8)

@@ -122,3 +122,23 @@ def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = N
                            "sim_ssim_contact": round(r["sim"].ssim_contact, 4),
                            "background_ssim_contact": round(r["background"].ssim_contact, 4)}
                           for r in rows]}
+
+
+def slope_scale_sensitivity(scales=(0.7, 1.0, 1.4, 2.0), presses: list[BallPress] | None = None) -> dict:
+    """Contact-region errors when every slope is scaled by ``k`` (the ball's z map times k).
+
+    A check of the slope convention between our gradients and the lookup table: if the table had
+    been built with slopes in other units, a k other than 1 would fit the real presses better.
+    """
+    presses = load_ball_presses() if presses is None else presses
+    params = SimParams.calibration_grid()
+    out = {}
+    for k in scales:
+        scores = []
+        for press in presses:
+            z, _ = ball_surface_z_mm(press.centre_px, press.radius_px, params)
+            z = np.where(z < _FAR_Z_MM, z * np.float32(k), z)
+            scores.append(score(render_surface(z, params=params, noise_scale=0.0).rgb, press))
+        out[float(k)] = {"mae_contact_rgb": np.mean([s.mae_contact_rgb for s in scores], axis=0).round(3).tolist(),
+                         "ssim_contact": round(float(np.mean([s.ssim_contact for s in scores])), 4)}
+    return out
