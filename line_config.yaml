@@ -11,6 +11,8 @@ library:                      # pattern library, paper §III-B
   n_triangles_max: 20
   alpha: 0.1                  # dispersion threshold: delta(S) > alpha
   symmetric_check: true       # also require d(Pj, Pnew) > alpha (the paper checks d(Pnew, Pj) only)
+  min_iou_loss: 0.0           # > 0: also refuse a candidate whose centroid-aligned mask IoU loss to
+                              # a library pattern is <= this (0 = off, the paper's library)
   seed: 1095
   size: 1095
 
@@ -43,15 +45,17 @@ perception:                   # docs/perception.md
   segmenter: classical        # classical | fastsam (needs local weights: fastsam_weights)
   contact_min_depth_mm: 0.02  # deeper than this touches the part
   min_face_depth_mm: 0.08     # the face must press this deep for the pattern to show
-  edge_fraction: 0.97         # pattern pixels: depth < edge_fraction x face depth
+  edge_fraction: 0.995        # pattern pixels: depth < edge_fraction x face depth
   dilate_mm: 0.0              # elliptical dilation of library masks
   shortlist: 24               # descriptor-nearest patterns that get the aligned IoU
   max_theta_deg: 10.0         # in-plane rotations searched
   accept_fraction: 0.5        # identified only if loss < accept_fraction x the pattern's separation
   max_loss: 0.35              # ... and loss < max_loss
   min_margin: 0.05            # ... and second-best loss - best loss >= min_margin
+  relative_margin: 1.0        # ... and >= relative_margin x best loss (second best twice as far)
   identify_incomplete: true   # try patterns partly outside the view (window-aware IoU)
-  incomplete_max_candidates: 2000
+  full_search_above_loss: 0.06      # best loss from the shortlist above this: compare with every candidate ...
+  full_search_max_candidates: 2000  # ... if there are at most this many (also for incomplete imprints)
   registration: contour       # contour (most accurate, measured) | filterreg (paper) | icp_point | icp_generalized
   voxel_mm: 0.1
   cache_dir: catalogs/cache   # precomputed library index, per library version and mm_per_px

@@ -33,6 +33,7 @@ class LibraryConfig(_Section):
     n_triangles_max: int = Field(20, ge=1)
     alpha: float = Field(0.1, gt=0)
     symmetric_check: bool = True     # also require d(P_j, P_new) > alpha (d is asymmetric)
+    min_iou_loss: float = Field(0.0, ge=0, lt=1)  # > 0: also refuse near-duplicate masks
     seed: int = 1095
     size: int = Field(1095, ge=1)
 
@@ -89,15 +90,17 @@ class PerceptionConfig(_Section):
     fastsam_weights: Path | None = None          # local FastSAM .pt file (optional segmenter)
     contact_min_depth_mm: float = Field(0.02, gt=0)
     min_face_depth_mm: float = Field(0.08, gt=0)
-    edge_fraction: float = Field(0.97, gt=0, lt=1)  # pattern: depth < edge_fraction x face depth
+    edge_fraction: float = Field(0.995, gt=0, lt=1)  # pattern: depth < edge_fraction x face depth
     dilate_mm: float = Field(0.0, ge=0)          # elliptical dilation of library masks
     shortlist: int = Field(24, ge=2)             # descriptor-nearest patterns given an aligned IoU
     max_theta_deg: float = Field(10.0, gt=0, le=180)
     accept_fraction: float = Field(0.5, gt=0, le=0.5)  # loss < accept_fraction x nn separation
     max_loss: float = Field(0.35, gt=0, lt=1)
     min_margin: float = Field(0.05, ge=0, lt=1)
+    relative_margin: float = Field(1.0, ge=0)    # ... and >= relative_margin x best loss
     identify_incomplete: bool = True             # try patterns partly outside the view
-    incomplete_max_candidates: int = Field(2000, ge=1)
+    full_search_above_loss: float = Field(0.06, ge=0, le=1)  # shortlist result this poor -> try all
+    full_search_max_candidates: int = Field(2000, ge=1)   # ... when there are at most this many
     registration: Literal["contour", "filterreg", "icp_point", "icp_generalized"] = "contour"
     voxel_mm: float = Field(0.1, gt=0)
     cache_dir: Path = Path("catalogs/cache")

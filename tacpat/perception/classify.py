@@ -33,7 +33,8 @@ from tacpat.errors import TacpatError
 from tacpat.frames import mm_from_px, rotation_2d
 from tacpat.pattern import Pattern, rasterize_mask
 
-CACHE_FORMAT = 3  # bump when the cached arrays change meaning
+CACHE_FORMAT = 4  # bump when the cached arrays change meaning
+N_PHASE_HARMONICS = 16  # angular harmonics kept with their phase, to estimate the rotation
 
 
 @dataclass(frozen=True)
@@ -121,7 +122,8 @@ class LibraryIndex:
     radius_mm : float, largest distance of a vertex from a pattern origin
     descriptors : (P, n_components) float32, projected rotation-invariant descriptors
     pca_mean, pca_basis : the projection (raw descriptor - mean) @ basis
-    profiles_fft : not stored (recomputed for the shortlist)
+    harmonics : (P, n_rings, N_PHASE_HARMONICS) complex64, angular Fourier coefficients 1..16 of
+        each polar profile (with phase): the rotation is their circular cross-correlation
     nn_loss, nn_id : (P,) separability, NaN until :meth:`separability` ran
     """
 
@@ -133,6 +135,7 @@ class LibraryIndex:
     descriptors: np.ndarray
     pca_mean: np.ndarray
     pca_basis: np.ndarray
+    harmonics: np.ndarray
     mm_per_px: float
     params: IndexParams
     version: str
@@ -201,6 +204,7 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
     size = int(np.ceil(2 * (radius_mm + params.dilate_mm + params.ring_mm) / mm_per_px)) + 6
     n = len(patterns)
     raw = np.empty((n, params.n_rings * (params.n_angles // 2 + 1)), np.float32)
+    harm = np.empty((n, params.n_rings, N_PHASE_HARMONICS), np.complex64)
     area = np.empty(n, np.float32)
     cent = np.empty((n, 2), np.float32)
     for i, p in enumerate(patterns):
@@ -208,7 +212,9 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
         c_uv = mask_centroid_uv(m)
         area[i] = m.sum()
         cent[i] = mm_from_px(c_uv, (size, size), mm_per_px)
-        raw[i] = _raw_descriptor(polar_profile(m, c_uv, mm_per_px, params))
+        prof = polar_profile(m, c_uv, mm_per_px, params)
+        raw[i] = _raw_descriptor(prof)
+        harm[i] = np.fft.rfft(prof, axis=1)[:, 1:N_PHASE_HARMONICS + 1]
     mean = raw.mean(axis=0)
     k = min(params.n_components, n, raw.shape[1])
     # Principal axes of the library's descriptors: the projection keeps the distances that matter.
@@ -216,8 +222,8 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
     basis = vt[:k].T.astype(np.float32)
     return LibraryIndex(np.array([p.pattern_id for p in patterns], np.int64),
                         [np.asarray(p.triangles_mm, float) for p in patterns], area, cent, radius_mm,
-                        ((raw - mean) @ basis).astype(np.float32), mean, basis, float(mm_per_px), params,
-                        version)
+                        ((raw - mean) @ basis).astype(np.float32), mean, basis, harm, float(mm_per_px),
+                        params, version)
 
 
 # --------------------------------------------------------------------------------------- cache
@@ -237,6 +243,7 @@ def save_index(index: LibraryIndex, path: Path) -> Path:
             np.savez(fh, pattern_ids=index.pattern_ids, tris=tris, counts=counts, area_px=index.area_px,
                      centroid_mm=index.centroid_mm, radius_mm=index.radius_mm,
                      descriptors=index.descriptors, pca_mean=index.pca_mean, pca_basis=index.pca_basis,
+                     harmonics=index.harmonics,
                      mm_per_px=index.mm_per_px, version=np.str_(index.version),
                      nn_loss=index.nn_loss, nn_id=index.nn_id, key=np.str_(cache_key(
                          index.version, index.mm_per_px, index.params)))
@@ -256,7 +263,8 @@ def load_index(path: Path, version: str, mm_per_px: float, params: IndexParams) 
             counts = d["counts"]
             tris = np.split(d["tris"].astype(float), np.cumsum(counts)[:-1])
             return LibraryIndex(d["pattern_ids"], tris, d["area_px"], d["centroid_mm"], float(d["radius_mm"]),
-                                d["descriptors"], d["pca_mean"], d["pca_basis"], float(d["mm_per_px"]),
+                                d["descriptors"], d["pca_mean"], d["pca_basis"], d["harmonics"],
+                                float(d["mm_per_px"]),
                                 params, str(d["version"]), d["nn_loss"].copy(), d["nn_id"].copy())
     except (OSError, KeyError, ValueError):
         return None
@@ -278,8 +286,9 @@ class Candidate:
 class _Scorer:
     """IoU loss of the imprint against a library pattern at a pose, on a crop around the imprint."""
 
-    def __init__(self, index: LibraryIndex, mask: np.ndarray, window: np.ndarray):
+    def __init__(self, index: LibraryIndex, mask: np.ndarray, window: np.ndarray, incomplete: bool = False):
         self.index = index
+        self.incomplete = incomplete
         self.mm_per_px = index.mm_per_px
         h, w = mask.shape
         c_uv = mask_centroid_uv(mask)
@@ -337,10 +346,42 @@ class _Scorer:
                 break
         return x_mm, y_mm
 
+    def trimmed_centroid_pose(self, row: int, theta_deg: float, x_mm: float, y_mm: float,
+                              iterations: int = 3, reach_mm: float = 0.3) -> tuple[float, float]:
+        """Centroid alignment that ignores pieces present in only one of the two masks.
+
+        An imprint can lose a faint piece (a small recess the gel hardly enters) or show only part
+        of the pattern; the plain centroid then shifts the pattern off. Here only imprint pixels
+        within ``reach_mm`` of the placed pattern, and pattern pixels within ``reach_mm`` of the
+        imprint (and inside the window), are matched, a few times over.
+        """
+        k = np.ones((2 * int(np.ceil(reach_mm / self.mm_per_px)) + 1,) * 2, np.uint8)
+        near_imprint = cv2.dilate(self.crop.view(np.uint8), k).view(bool)
+        for _ in range(iterations):
+            p = library_mask(self.index.triangles_mm[row], self.mm_per_px, self.shape,
+                             x_mm - self.centre_mm[0], y_mm - self.centre_mm[1], theta_deg, self.index.kernel)
+            p &= self.win
+            p_near = p & near_imprint
+            i_near = self.crop & cv2.dilate(p.view(np.uint8), k).view(bool)
+            if not p_near.any() or not i_near.any():
+                break
+            d_px = mask_centroid_uv(i_near) - mask_centroid_uv(p_near)
+            x_mm, y_mm = x_mm + d_px[0] * self.mm_per_px, y_mm + d_px[1] * self.mm_per_px
+            if np.hypot(*d_px) < 0.05:
+                break
+        return x_mm, y_mm
+
     def refine(self, cand: Candidate, step_px: float = 0.5, step_deg: float = 0.5,
                levels: int = 3) -> Candidate:
         """Pattern search on the exact IoU loss in (x, y, theta), halving the steps each level."""
         x, y, t, best = cand.x_mm, cand.y_mm, cand.theta_deg, cand.loss
+        # The polar correlation can miss the rotation by a few degrees on nearly symmetric
+        # patterns: probe wider turns (re-centred) before the local search.
+        for dt in (-2.0, -1.0, 1.0, 2.0):
+            xi, yi = self.initial_pose(cand.row, t + dt) if not self.incomplete else (x, y)
+            li = self.loss(cand.row, xi, yi, t + dt)
+            if li < best:
+                best, x, y, t = li, xi, yi, t + dt
         s_mm, s_deg = step_px * self.mm_per_px, step_deg
         for _ in range(levels):
             for _ in range(8):
@@ -354,20 +395,23 @@ class _Scorer:
         return Candidate(cand.row, best, x, y, t, refined=True)
 
 
-def _best_rotation_deg(profile_a: np.ndarray, profile_b: np.ndarray, max_theta_deg: float) -> float:
-    """Angle theta (deg) that turns profile_b onto profile_a, within +-max_theta_deg (circular xcorr)."""
-    fa, fb = np.fft.rfft(profile_a, axis=1), np.fft.rfft(profile_b, axis=1)
-    corr = np.fft.irfft((fa * np.conj(fb)).sum(axis=0), n=profile_a.shape[1])
-    n = corr.size
-    step = 360.0 / n
-    lags = np.arange(n)
-    lag_deg = np.where(lags > n // 2, lags - n, lags) * step
-    allowed = np.abs(lag_deg) <= max_theta_deg + step
-    k = int(np.argmax(np.where(allowed, corr, -np.inf)))
-    c0, cm, cp = corr[k], corr[(k - 1) % n], corr[(k + 1) % n]
-    denom = cm - 2 * c0 + cp
-    frac = 0.5 * (cm - cp) / denom if denom < 0 else 0.0  # parabola through the peak
-    return float(np.clip(lag_deg[k] + frac * step, -max_theta_deg, max_theta_deg))
+def _best_rotation_deg(harm_a: np.ndarray, harm_b: np.ndarray, max_theta_deg: float) -> float:
+    """Angle theta (deg) that turns profile b onto profile a, within +-max_theta_deg.
+
+    ``harm_*`` are the angular Fourier coefficients 1..K of the polar profiles (n_rings, K); their
+    circular cross-correlation, evaluated on a 0.25 deg grid inside the allowed range, peaks at theta.
+    """
+    cross = (harm_a * np.conj(harm_b)).sum(axis=0)  # (K,)
+    k = np.arange(1, cross.size + 1)
+    grid_deg = np.arange(-max_theta_deg, max_theta_deg + 1e-9, 0.25)
+    corr = (cross[None, :] * np.exp(1j * np.deg2rad(grid_deg)[:, None] * k[None, :])).real.sum(axis=1)
+    i = int(np.argmax(corr))
+    if 0 < i < len(corr) - 1:
+        cm, c0, cp = corr[i - 1], corr[i], corr[i + 1]
+        denom = cm - 2 * c0 + cp
+        if denom < 0:
+            return float(grid_deg[i] + 0.25 * 0.5 * (cm - cp) / denom)
+    return float(grid_deg[i])
 
 
 @dataclass(frozen=True)
@@ -392,7 +436,8 @@ class RankParams:
 
 def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, rows: np.ndarray | None,
                     params: RankParams = RankParams(), exclude_row: int | None = None,
-                    stats: dict | None = None, incomplete: bool = False) -> list[Candidate]:
+                    stats: dict | None = None, incomplete: bool = False,
+                    robust: bool = False) -> list[Candidate]:
     """Candidates sorted by aligned IoU loss, best first (the refined ones are exact).
 
     Parameters
@@ -405,9 +450,10 @@ def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, r
     incomplete : the imprint touches the edge of the view: its centroid and descriptor are those
         of the visible part, so every candidate is tried (no shortlist) and placed by the clipped
         centroid; the IoU counts only what the sensor could see
+    robust : place candidates by the trimmed centroid too (slower; for imprints that lost pieces)
     stats : if given, receives ``shortlist_rows`` and ``evals``
     """
-    scorer = _Scorer(index, mask, window)
+    scorer = _Scorer(index, mask, window, incomplete)
     profile = polar_profile(scorer.crop, scorer.centroid_uv_crop, index.mm_per_px, index.params)
     pool = np.arange(len(index)) if rows is None else np.asarray(rows, np.int64)
     if exclude_row is not None:
@@ -421,16 +467,15 @@ def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, r
         short = pool[keep[np.argsort(dist[keep])]]
     else:
         short = pool
-    size = scorer.shape
+    harm = np.fft.rfft(profile, axis=1)[:, 1:N_PHASE_HARMONICS + 1]
     coarse = []
     for row in short:
-        m0 = library_mask(index.triangles_mm[row], index.mm_per_px, size, 0.0, 0.0, 0.0, index.kernel)
-        c0 = mask_centroid_uv(m0)
-        theta = _best_rotation_deg(profile, polar_profile(m0, c0, index.mm_per_px, index.params),
-                                   params.max_theta_deg)
+        theta = _best_rotation_deg(harm, index.harmonics[row], params.max_theta_deg)
         x, y = scorer.initial_pose(row, theta)
         if incomplete:
             x, y = scorer.clipped_centroid_pose(int(row), theta, x, y)
+        if incomplete or robust:
+            x, y = scorer.trimmed_centroid_pose(int(row), theta, x, y)
         coarse.append(Candidate(int(row), scorer.loss(int(row), x, y, theta), x, y, theta))
     coarse.sort(key=lambda c: c.loss)
     # Refine the best; then every candidate that could still come within the margin after refining.

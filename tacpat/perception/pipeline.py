@@ -4,7 +4,8 @@
 returns an :class:`Identification`. The decision rule (thresholds in ``perception:`` of
 line_config.yaml, derivation in docs/perception.md):
 
-identified  iff  L1 <= min(max_loss, accept_fraction * nn_loss[best])  and  L2 - L1 >= min_margin
+identified  iff  L1 <= min(max_loss, accept_fraction * nn_loss[best])
+            and  L2 - L1 >= max(min_margin, relative_margin * L1)
 
 with L1, L2 the best and second-best aligned IoU losses among the candidates and ``nn_loss[j]`` the
 best-aligned loss between pattern j and its closest other library pattern (the library's own
@@ -16,7 +17,7 @@ segmentation error of at least half the separation of the patterns involved.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import ClassVar
 
@@ -47,7 +48,7 @@ from tacpat.perception.segment import (
 from tacpat.progress import progress_bar
 
 JSON_FIELDS = ("status", "reason", "pattern_id", "iou_loss", "margin", "x_mm", "y_mm", "theta_deg",
-               "fitness", "rmse_mm", "y_ref_mm", "second_id", "incomplete", "timings_ms")
+               "fitness", "rmse_mm", "y_ref_mm", "second_id", "incomplete", "full_search", "timings_ms")
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,10 @@ class Identification:
         finger axis (sensor y), mm; the cell moves the part by it (with its own mounting sign)
     best_id, second_id : best and second-best candidates, also when rejected
     incomplete : the imprint touches the edge of the view
+    full_search : the descriptor shortlist was not trusted (poor best match or incomplete
+        imprint) and every candidate was compared
+    shortlist_rank : frames with ground truth only: rank of the true pattern in the descriptor
+        shortlist (-1: not in it), to check that the shortlist never drops it
     timings_ms : per stage ("segment", "classify", "register", "total")
     """
 
@@ -85,6 +90,7 @@ class Identification:
     best_id: int | None = None
     second_id: int | None = None
     incomplete: bool = False
+    full_search: bool = False
     shortlist_rank: int | None = None
     iou_pose: tuple | None = None
     timings_ms: dict = field(default_factory=dict)
@@ -213,14 +219,21 @@ def identify_frame(frame: TactileFrame, library, candidates=None, config: LineCo
     timings["index"] = 1000 * (time.perf_counter() - t0)
     rows = None if candidates is None else index.rows(list(candidates))
     n_cand = len(index) if rows is None else len(rows)
-    if seg.incomplete and n_cand > cfg.incomplete_max_candidates:
+    if seg.incomplete and n_cand > cfg.full_search_max_candidates:
         return _rejected(f"pattern incomplete: the imprint touches the edge of the view and {n_cand} "
-                         f"candidates exceed perception.incomplete_max_candidates; pass the job's "
+                         f"candidates exceed perception.full_search_max_candidates; pass the job's "
                          f"candidates", timings, t_start, seg=seg, incomplete=True)
     t0 = time.perf_counter()
     stats: dict = {}
-    ranked = rank_candidates(index, seg.mask, seg.window, rows, rank_params(cfg), stats=stats,
-                             incomplete=seg.incomplete)
+    rp = rank_params(cfg)
+    ranked = rank_candidates(index, seg.mask, seg.window, rows, rp, stats=stats, incomplete=seg.incomplete)
+    full_search = False
+    if (ranked[0].loss > cfg.full_search_above_loss and not seg.incomplete
+            and rp.shortlist < n_cand <= cfg.full_search_max_candidates):
+        # A poor best match may mean the descriptor shortlist missed the pattern (an imprint that
+        # lost faint pieces has a shifted centroid): compare with every candidate.
+        ranked = rank_candidates(index, seg.mask, seg.window, rows, replace(rp, shortlist=n_cand), robust=True)
+        full_search = True
     timings["classify"] = 1000 * (time.perf_counter() - t0)
     best = ranked[0]
     l1 = best.loss
@@ -234,15 +247,17 @@ def identify_frame(frame: TactileFrame, library, candidates=None, config: LineCo
         truth_rank = short.index(r) if r in short else -1
     nn = float(index.nn_loss[best.row])
     accept = min(cfg.max_loss, cfg.accept_fraction * nn) if np.isfinite(nn) else cfg.max_loss
-    common = {"iou_loss": l1, "margin": l2 - l1, "best_id": best_id, "second_id": second_id, "incomplete": seg.incomplete,
+    common = {"iou_loss": l1, "margin": l2 - l1, "best_id": best_id, "second_id": second_id,
+              "incomplete": seg.incomplete, "full_search": full_search or seg.incomplete,
                   "shortlist_rank": truth_rank, "iou_pose": (best.x_mm, best.y_mm, best.theta_deg), "seg": seg}
     if l1 > accept:
         why = "pattern incomplete" if seg.incomplete else "no match"
         return _rejected(f"{why}: best IoU loss {l1:.3f} (pattern {best_id}) above the acceptance "
                          f"{accept:.3f}", timings, t_start, **common)
-    if l2 - l1 < cfg.min_margin:
+    need = max(cfg.min_margin, cfg.relative_margin * l1)
+    if l2 - l1 < need:
         return _rejected(f"ambiguous: pattern {best_id} (loss {l1:.3f}) and {second_id} (loss {l2:.3f}) "
-                         f"differ by less than the margin {cfg.min_margin}", timings, t_start, **common)
+                         f"differ by less than the margin {need:.3f}", timings, t_start, **common)
     t0 = time.perf_counter()
     reg = _register(frame, seg, library.by_id(best_id), library.version, (best.x_mm, best.y_mm, best.theta_deg),
                     register_method or cfg.registration, cfg.voxel_mm, config.resolve(cfg.cache_dir),
@@ -251,13 +266,14 @@ def identify_frame(frame: TactileFrame, library, candidates=None, config: LineCo
     timings["total"] = 1000 * (time.perf_counter() - t_start)
     return Identification("identified", None, best_id, l1, l2 - l1, reg.x_mm, reg.y_mm, reg.theta_deg,
                           reg.fitness, reg.rmse_mm, y_ref_mm=reg.y_mm, best_id=best_id, second_id=second_id,
-                          incomplete=seg.incomplete, shortlist_rank=truth_rank,
+                          incomplete=seg.incomplete, full_search=full_search or seg.incomplete,
+                          shortlist_rank=truth_rank,
                           iou_pose=(best.x_mm, best.y_mm, best.theta_deg),
                           timings_ms={k: round(v, 3) for k, v in timings.items()}, segmentation=seg)
 
 
 def _register(frame: TactileFrame, seg: Segmentation, pattern, version, init_pose, method: str, voxel_mm: float,
-              cache_dir: Path | None, edge_fraction: float = 0.97) -> Registration:
+              cache_dir: Path | None, edge_fraction: float = 0.995) -> Registration:
     h, w = frame.shape_hw
     window = seg.window
 
@@ -279,10 +295,11 @@ def _register(frame: TactileFrame, seg: Segmentation, pattern, version, init_pos
 
 def _rejected(reason: str, timings: dict, t_start: float, seg: Segmentation | None = None,
               iou_loss=None, margin=None, best_id=None, second_id=None, incomplete=False,
-              shortlist_rank=None, iou_pose=None) -> Identification:
+              full_search=False, shortlist_rank=None, iou_pose=None) -> Identification:
     timings["total"] = 1000 * (time.perf_counter() - t_start)
     return Identification("rejected", reason, None, iou_loss, margin, best_id=best_id, second_id=second_id,
-                          incomplete=incomplete, shortlist_rank=shortlist_rank, iou_pose=iou_pose,
+                          incomplete=incomplete, full_search=full_search, shortlist_rank=shortlist_rank,
+                          iou_pose=iou_pose,
                           timings_ms={k: round(v, 3) for k, v in timings.items()}, segmentation=seg)
 
 

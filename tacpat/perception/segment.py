@@ -93,7 +93,7 @@ class ClassicalSegmenter:
     contact_min_depth_mm: float = 0.02
     min_contact_fraction: float = 0.05
     min_face_depth_mm: float = 0.08
-    edge_fraction: float = 0.97
+    edge_fraction: float = 0.995
     min_component_mm2: float = 0.05
     pattern_diameter_mm: float = 7.5
     name: str = "classical"
