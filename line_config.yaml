@@ -27,7 +27,7 @@ sensor:
     lighting_drift: 0.0       # LED brightness change since the background frame (0.05 = +5 %)
     marker_pitch_mm: 0.0      # 0: no marker dots (standard Mini gel)
     marker_radius_mm: 0.2
-    supersample: 16           # sub-pixels per axis when rasterising the engraving outline
+    supersample: 8            # sub-pixels per axis when rasterising the engraving outline
     lookup_reference: flat    # flat | taxim (see docs)
   gelsight_mini:              # the real sensor (backend: gelsight_mini); docs/sensor_real.md
     device_name: GelSight Mini  # matched in /sys/class/video4linux/*/name

@@ -53,7 +53,7 @@ class SimSensorConfig(_Section):
     lighting_drift: float = Field(0.0, gt=-1)
     marker_pitch_mm: float = Field(0.0, ge=0)     # 0: no markers (standard Mini gel)
     marker_radius_mm: float = Field(0.2, gt=0)
-    supersample: int = Field(16, ge=1, le=32)
+    supersample: int = Field(8, ge=1, le=32)
     lookup_reference: Literal["flat", "taxim"] = "flat"
 
 

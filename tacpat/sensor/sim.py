@@ -107,7 +107,7 @@ class SimParams:
     lighting_drift: float = 0.0
     marker_pitch_mm: float = 0.0
     marker_radius_mm: float = 0.2
-    supersample: int = 16
+    supersample: int = 8
     lookup_reference: Literal["flat", "taxim"] = "flat"
     sensor_id: str = "sim:gelsight_mini"
 
