@@ -81,3 +81,25 @@ def test_mesh_edge_of_the_part_in_view(carved_box):
     mm1 = int(1.0 / PARAMS.mm_per_px)
     assert (np.diff(beyond) <= 1e-6).all() and beyond[0] < 0.9 * PRESS_MM and beyond[mm1] < 0.4 * PRESS_MM
     assert (row[u > edge_u + 5.0 / PARAMS.mm_per_px] == 0).all()
+
+
+def test_face_on_gel_pose_places_a_carved_part_at_a_pattern_pose():
+    # a cube carved on its +x face, the pattern frame placed there by a rotation: pressed face-on
+    # at a pose, the imprint is the y-mirrored pattern at that pose (a face seen from outside)
+    from tacpat.sensor.sim import T_sensor_part_face_on_gel
+
+    box = trimesh.creation.box((40.0, 40.0, 40.0))
+    T_part_pattern = np.array([[0.0, 0.0, 1.0, 20.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0],
+                               [0.0, 0.0, 0.0, 1.0]])  # pattern x = part y, y = part z, z = part x
+    cutter = pattern_solid(L).apply_transform(T_part_pattern)
+    part = trimesh.boolean.difference([box, cutter], engine="manifold")
+    pose = (1.2, -0.7, 35.0)
+    sensor = SimulatedGelSight(PARAMS, seed=0)
+    sensor.set_contact(Contact(pattern=L, x_mm=pose[0], y_mm=pose[1], theta_deg=pose[2], part_mesh=part,
+                               T_sensor_part=T_sensor_part_face_on_gel(T_part_pattern, *pose),
+                               press_depth_mm=PRESS_MM))
+    f = sensor.capture()
+    mirrored = Pattern(L.pattern_id, L.triangles_mm * np.array([1.0, -1.0]), L.depth_mm)
+    as_seen = render_pattern_press(mirrored, *pose, params=PARAMS, noise_scale=0.0)
+    assert _iou(_recess(as_seen), _recess(f)) > 0.85
+    assert np.abs(as_seen.depth_mm - f.depth_mm).mean() < 0.003
