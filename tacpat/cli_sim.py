@@ -10,6 +10,9 @@ import typer
 
 from tacpat.errors import TacpatError
 
+# The GelSight Mini's two usual outputs: the official software's 320 x 240 and the calibration's grid.
+RESOLUTIONS = {"320x240": (320, 240, 0.0634), "640x480": (640, 480, 0.0295)}
+
 app = typer.Typer(help="Simulated GelSight Mini: render tactile frames, check realism.",
                   no_args_is_help=True)
 
@@ -31,6 +34,8 @@ def frame_cmd(
     seed: Annotated[int, typer.Option("--seed", help="noise seed")] = 0,
     catalog: Annotated[Path | None, typer.Option(
         "--catalog", help="pattern catalog (default: library.catalog in line_config.yaml)")] = None,
+    resolution: Annotated[str | None, typer.Option(
+        "--resolution", help="320x240 (0.0634 mm/px) or 640x480 (0.0295 mm/px); default: sensor in the config")] = None,
     png: Annotated[Path | None, typer.Option("--png", help="also write the RGB image as PNG")] = None,
     config: Annotated[Path | None, typer.Option("--config", help="path to line_config.yaml")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary on stdout")] = False,
@@ -46,7 +51,13 @@ def frame_cmd(
     pattern = lib.by_id(pattern_id)
     if out.suffix != ".npz":
         raise TacpatError(f"--out {out}: a frame file must end in .npz")
-    params = SimParams.from_config(cfg.sensor)
+    sensor_cfg = cfg.sensor
+    if resolution is not None:
+        if resolution not in RESOLUTIONS:
+            raise TacpatError(f"--resolution {resolution!r}: choose one of {', '.join(RESOLUTIONS)}")
+        w, h, pitch = RESOLUTIONS[resolution]
+        sensor_cfg = sensor_cfg.model_copy(update={"width_px": w, "height_px": h, "mm_per_px": pitch})
+    params = SimParams.from_config(sensor_cfg)
     frame = render_pattern_press(pattern, x_mm, y_mm, theta_deg, params=params, seed=seed,
                                  tilt_x_deg=tilt_x_deg, tilt_y_deg=tilt_y_deg,
                                  press_depth_mm=press_depth_mm, noise_scale=noise_scale,

@@ -81,6 +81,11 @@ def test_cli_renders_a_library_pattern_to_a_frame_file(tmp_path):
     f = load_frame(out)
     assert f.truth.pattern_id == 3 and f.truth.x_mm == 1.5 and f.truth.theta_deg == 30.0
     assert f.rgb.shape == (240, 320, 3) and (tmp_path / "f.png").stat().st_size > 1000
+    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--resolution", "640x480",
+                              "--out", str(tmp_path / "g.npz")])
+    assert res.exit_code == 0, res.output
+    g = load_frame(tmp_path / "g.npz")
+    assert g.rgb.shape == (480, 640, 3) and g.mm_per_px == 0.0295
 
 
 def test_cli_bad_input_is_a_clear_error_and_writes_nothing(tmp_path):
@@ -89,4 +94,6 @@ def test_cli_bad_input_is_a_clear_error_and_writes_nothing(tmp_path):
     assert res.exit_code != 0 and "not in library" in str(res.exception)
     res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--out", str(tmp_path / "f.txt")])
     assert res.exit_code != 0 and ".npz" in str(res.exception)
+    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--resolution", "1x1", "--out", str(out)])
+    assert res.exit_code != 0 and "--resolution" in str(res.exception)
     assert list(tmp_path.iterdir()) == []
