@@ -194,8 +194,12 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
                       (str(cache_dir), library_version) if cache_dir is not None else None))
 
     t_carve = time.perf_counter()
+    carved: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # part -> (vertices, faces) for the 3MF
     with progress_bar(f"augment {job}", len(tasks), enabled=show_progress) as advance:
         for part, result in _run(tasks, workers, advance):
+            mesh = result.pop("_mesh", None)
+            if mesh is not None:
+                carved[part] = mesh
             rows[part].update(result)
     t_outputs = time.perf_counter()
 
@@ -217,7 +221,7 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
                 and (out_dir / "job.3mf").is_file()):
             report.layout_note = prev.get("layout_note")  # same parts: the 3MF is still right
         else:
-            report.layout_note = _write_3mf(out_dir / "job.3mf", out_dir, report.done)
+            report.layout_note = _write_3mf(out_dir / "job.3mf", out_dir, report.done, carved)
         if report.done:
             report.files["3mf"] = out_dir / "job.3mf"
     report.wall_s = time.perf_counter() - t0
@@ -270,6 +274,8 @@ def _augment_one(task) -> tuple[str, dict]:
         "facet": int(placement.facet_index),
         "T_part_pattern": [float(x) for x in placement.T_part_pattern.ravel()],
         "output_stl": out_rel, "output_sha256": out_sha,
+        # The STL's geometry (float32 coordinates), so the 3MF need not read the STL back.
+        "_mesh": (np.asarray(result.mesh.vertices, dtype=np.float32), np.asarray(result.mesh.faces)),
         "removed_volume_mm3": result.removed_volume_mm3,
         "expected_volume_mm3": result.expected_volume_mm3,
         "augmented_at": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -368,7 +374,8 @@ def _read_json(path: Path) -> dict:
     return value if isinstance(value, dict) else {}
 
 
-def _write_3mf(path: Path, out_dir: Path, done: list[dict]) -> str | None:
+def _write_3mf(path: Path, out_dir: Path, done: list[dict],
+               carved: dict[str, tuple[np.ndarray, np.ndarray]]) -> str | None:
     """All augmented parts in one 3MF, shelf-packed into the build volume (no rotation)."""
     scene = trimesh.Scene()
     x = y = z = 0.0
@@ -376,7 +383,11 @@ def _write_3mf(path: Path, out_dir: Path, done: list[dict]) -> str | None:
     beyond = 0
     bx, by, bz = BUILD_VOLUME_MM
     for r in sorted(done, key=lambda r: r["part"]):
-        mesh = trimesh.load_mesh(out_dir / r["output_stl"], file_type="stl")
+        if r["part"] in carved:
+            vertices, faces = carved[r["part"]]
+            mesh = trimesh.Trimesh(vertices.astype(np.float64), faces, process=False)
+        else:  # reused from an earlier run
+            mesh = trimesh.load_mesh(out_dir / r["output_stl"], file_type="stl")
         lo, hi = mesh.bounds
         w, d, h = hi - lo
         if x > 0 and x + w > bx:

@@ -7,6 +7,7 @@ alternative the issue names), and the same 300-part job with one worker for the 
 from __future__ import annotations
 
 import os
+import resource
 import statistics
 import tempfile
 import time
@@ -29,6 +30,12 @@ from tacpat.sample_parts import write_sample_parts
 
 # 300 parts: the paper's three parts and a few freeform vanes (~100k faces each).
 JOB_PARTS = {"cube": 96, "stairs": 96, "cylinder": 96, "vane": 12}
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process and its finished children (the pool's workers)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def _time_part(stl: Path, pattern, settings: CarveSettings, out: Path, repeats: int) -> dict:
@@ -88,19 +95,28 @@ def run(out_dir: Path) -> dict:
         lines = [f"  - {{id: {n}, stl: parts/{n}.stl, quantity: {q}, order: BENCH, destination: BOX-{n}}}"
                  for n, q in JOB_PARTS.items()]
         (tmp / "job.yaml").write_text("job: BENCH-300\nparts:\n" + "\n".join(lines) + "\n")
-        job = {}
-        for workers in (1, 2):
+        # Interleaved 1, 2, 2, 1 and the best of each: other work on the shared machine comes
+        # and goes, and this keeps a burst from landing on one setting only.
+        runs: dict[int, list[dict]] = {1: [], 2: []}
+        for k, workers in enumerate((1, 2, 2, 1)):
             manifest = load_manifest(tmp / "job.yaml")
-            store = LeaseStore(tmp / f"leases-{workers}.sqlite")
+            store = LeaseStore(tmp / f"leases-{k}.sqlite")
+            cpu0 = _cpu_s()
             t0 = time.perf_counter()
-            report = augment_job(manifest, tmp / f"out-{workers}", lib.patterns, lib.version, store,
+            report = augment_job(manifest, tmp / f"out-{k}", lib.patterns, lib.version, store,
                                  settings, workers=workers, show_progress=False)
             wall = time.perf_counter() - t0
-            job[workers] = {"wall_s": wall, "augmented": len(report.done), "failed": len(report.failed),
-                            "parts": len(report.rows), **{f"{k}_s": v for k, v in report.phase_s.items()}}
+            cpu = _cpu_s() - cpu0
+            runs[workers].append({"wall_s": wall, "cpu_s": cpu, "cores_used": cpu / wall,
+                                  "augmented": len(report.done),
+                                  "failed": len(report.failed), "parts": len(report.rows),
+                                  **{f"{k}_s": v for k, v in report.phase_s.items()}})
+        job = {w: min(r, key=lambda x: x["wall_s"]) for w, r in runs.items()}
         figures["job_300"] = job
+        figures["job_300_all_runs"] = runs
         figures["job_300_speedup_2_workers"] = job[1]["wall_s"] / job[2]["wall_s"]
-        figures["job_300_carve_phase_speedup_2_workers"] = job[1]["carve_s"] / job[2]["carve_s"]
+        figures["job_300_carve_phase_speedup_2_workers"] = (
+            min(r["carve_s"] for r in runs[1]) / min(r["carve_s"] for r in runs[2]))
 
     print(f"library {lib.version}, {os.cpu_count()} cores, load average at start "
           f"{figures['load_average_1min_at_start']:.1f} (other work on the machine slows both runs)")
@@ -112,8 +128,9 @@ def run(out_dir: Path) -> dict:
     print(f"cube carve, pymeshlab boolean instead of manifold3d: {t_pml * 1e3:.1f} ms "
           f"({figures['cube_carve_pymeshlab_over_manifold']:.1f}x slower)")
     for w, r in job.items():
-        print(f"300-part job, {w} worker(s): {r['wall_s']:.1f} s end to end ({r['augmented']} augmented, "
-              f"{r['failed']} failed), {r['wall_s'] / r['parts'] * 1e3:.1f} ms/part; phases: hash+lease "
+        print(f"300-part job, {w} worker(s), best of 2: {r['wall_s']:.1f} s end to end ({r['augmented']} augmented, "
+              f"{r['failed']} failed), {r['wall_s'] / r['parts'] * 1e3:.1f} ms/part, CPU {r['cpu_s']:.1f} s = "
+              f"{r['cores_used']:.2f} cores busy; phases: hash+lease "
               f"{r['prepare_s']:.2f} s, carve {r['carve_s']:.2f} s, catalog+3MF+report {r['outputs_s']:.2f} s")
     print(f"parallel speed-up, 2 workers vs 1: {figures['job_300_speedup_2_workers']:.2f}x end to end, "
           f"{figures['job_300_carve_phase_speedup_2_workers']:.2f}x in the carve phase")
