@@ -4,8 +4,9 @@ Run: ``.venv/bin/python -m tacpat.bench sensor_sim`` (part of ``make bench``).
 
 - Speed: frames per second of :func:`render_pattern_press` (library patterns at random poses, tilt
   and noise) at 320 x 240 (0.0634 mm/px) and 640 x 480 (0.0295 mm/px), against the plain
-  implementation (every blur at full resolution, the lookup at every pixel) on the same frames in
-  the same command, and against the real sensor's 25 fps.
+  implementation (every blur at full resolution, the lookup at every pixel) on the same frames,
+  interleaved frame by frame in the same command (speed-up = median of per-frame ratios), and
+  against the real sensor's 25 fps.
 - Realism: :func:`tacpat.sensor.validate_sim.validate` on all 24 presses, both lookup references,
   with the unshaded background as the baseline.
 - Slope-scale check: the same presses with every slope scaled by k (k = 1 should fit best).
@@ -42,20 +43,27 @@ def _poses(n: int, seed: int) -> list[tuple[float, float, float, float, float]]:
              float(rng.uniform(-1, 1)), float(rng.uniform(-1, 1))) for _ in range(n)]
 
 
-def _time_frames(params: SimParams, patterns, poses, reference: bool) -> np.ndarray:
-    """Seconds per frame for each (pattern, pose), fast path or plain implementation."""
+def _render(params: SimParams, grid, pattern, pose, seed: int, reference: bool) -> None:
+    x, y, th, tx, ty = pose
+    if reference:
+        face, cover = surface_from_pattern(pattern, x, y, th, grid, params.supersample, tx, ty)
+        render_surface(face, params=params, seed=seed, press_depth_mm=params.press_depth_mm,
+                       recess_fraction=cover, recess_depth_mm=pattern.depth_mm, reference_impl=True)
+    else:
+        render_pattern_press(pattern, x, y, th, params=params, seed=seed, tilt_x_deg=tx, tilt_y_deg=ty)
+
+
+def _time_frames(params: SimParams, patterns, poses) -> tuple[np.ndarray, np.ndarray]:
+    """Seconds per frame, fast path and plain implementation, interleaved frame by frame so that
+    the load of a shared machine affects both alike."""
     grid = render_grid(params)
-    times = []
-    for i, (pattern, (x, y, th, tx, ty)) in enumerate(zip(patterns, poses)):
-        t0 = time.perf_counter()
-        if reference:
-            face, cover = surface_from_pattern(pattern, x, y, th, grid, params.supersample, tx, ty)
-            render_surface(face, params=params, seed=i, press_depth_mm=params.press_depth_mm,
-                           recess_fraction=cover, recess_depth_mm=pattern.depth_mm, reference_impl=True)
-        else:
-            render_pattern_press(pattern, x, y, th, params=params, seed=i, tilt_x_deg=tx, tilt_y_deg=ty)
-        times.append(time.perf_counter() - t0)
-    return np.asarray(times)
+    fast, plain = [], []
+    for i, (pattern, pose) in enumerate(zip(patterns, poses)):
+        for reference, times in ((False, fast), (True, plain)):
+            t0 = time.perf_counter()
+            _render(params, grid, pattern, pose, i, reference)
+            times.append(time.perf_counter() - t0)
+    return np.asarray(fast), np.asarray(plain)
 
 
 def _speed(patterns) -> dict:
@@ -63,16 +71,15 @@ def _speed(patterns) -> dict:
     for label, params, n in (("320x240", SimParams(), 200), ("640x480", SimParams.calibration_grid(), 40)):
         poses = _poses(n, seed=1)
         pats = [patterns[i % len(patterns)] for i in range(n)]
-        _time_frames(params, pats[:3], poses[:3], reference=False)  # warm caches
-        _time_frames(params, pats[:3], poses[:3], reference=True)
-        fast = _time_frames(params, pats, poses, reference=False)
-        plain = _time_frames(params, pats[: max(10, n // 4)], poses[: max(10, n // 4)], reference=True)
+        _time_frames(params, pats[:3], poses[:3])  # warm caches
+        fast, plain = _time_frames(params, pats, poses)
         out[label] = {
             "frames": n, "median_ms": round(1e3 * float(np.median(fast)), 2),
+            "best_ms": round(1e3 * float(fast.min()), 2),
             "p95_ms": round(1e3 * float(np.percentile(fast, 95)), 2),
             "fps": round(1.0 / float(np.median(fast)), 1),
             "plain_median_ms": round(1e3 * float(np.median(plain)), 2),
-            "speedup_vs_plain": round(float(np.median(plain) / np.median(fast)), 2),
+            "speedup_vs_plain": round(float(np.median(plain / fast)), 2),
             "ratio_vs_real_sensor_25fps": round(1.0 / float(np.median(fast)) / REAL_SENSOR_FPS, 1),
         }
     return out
@@ -111,11 +118,11 @@ def run(out_dir: Path) -> dict:
     lib = load_library()
     patterns = lib.patterns[:50]
     speed = _speed(patterns)
-    print(f"{'grid':10s} {'median ms':>10s} {'p95 ms':>8s} {'fps':>7s} {'plain ms':>9s} {'speedup':>8s} "
-          f"{'x real 25 fps':>14s}")
+    print(f"{'grid':10s} {'median ms':>10s} {'best ms':>8s} {'p95 ms':>8s} {'fps':>7s} {'plain ms':>9s} "
+          f"{'speedup':>8s} {'x real 25 fps':>14s}")
     for label, s in speed.items():
-        print(f"{label:10s} {s['median_ms']:10.2f} {s['p95_ms']:8.2f} {s['fps']:7.1f} {s['plain_median_ms']:9.2f} "
-              f"{s['speedup_vs_plain']:8.2f} {s['ratio_vs_real_sensor_25fps']:14.1f}")
+        print(f"{label:10s} {s['median_ms']:10.2f} {s['best_ms']:8.2f} {s['p95_ms']:8.2f} {s['fps']:7.1f} "
+              f"{s['plain_median_ms']:9.2f} {s['speedup_vs_plain']:8.2f} {s['ratio_vs_real_sensor_25fps']:14.1f}")
     realism = {ref: validate(ref) for ref in ("flat", "taxim")}
     print("\nrealism on the 24 real ball presses (MAE 0..255 per channel R,G,B; SSIM)")
     for ref, r in realism.items():

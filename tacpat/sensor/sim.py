@@ -442,7 +442,8 @@ def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
         if hold is not None:
             np.copyto(out, lower, where=hold)
         else:
-            out = held + free * out
+            out *= free
+            out += held
     out = blur(out, cal.final_sigma_mm / mm_per_px)
     # The gel cannot pass through the part (the last blur would otherwise lift sharp edges).
     np.maximum(out, lower, out=out)
@@ -593,8 +594,8 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
                                      recess_fraction=recess_fraction, recess_depth_mm=recess_depth_mm)
     optics = _optics(params.shape_hw, params.mm_per_px, params.lookup_reference,
                      params.marker_pitch_mm, params.marker_radius_mm)
-    colour = optics.background + shading_rgb(indentation, params.mm_per_px, optics, grid.margin_px,
-                                             all_pixels=reference_impl)
+    colour = shading_rgb(indentation, params.mm_per_px, optics, grid.margin_px, all_pixels=reference_impl)
+    colour += optics.background
     if optics.marker_gain is not None:
         colour *= optics.marker_gain
     drift = params.lighting_drift if lighting_drift is None else lighting_drift
@@ -605,7 +606,9 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
     if noise_scale > 0 and max(params.noise_std_rgb) > 0:
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         std = np.asarray(params.noise_std_rgb, np.float32) * np.float32(noise_scale)
-        colour += rng.standard_normal(colour.shape, dtype=np.float32) * std
+        noise = rng.standard_normal(colour.shape, dtype=np.float32)
+        noise *= std
+        colour += noise
     depth = np.array(grid.crop(indentation), dtype=np.float32)
     depth[depth < _MIN_INDENTATION_MM] = 0.0  # the Gaussian tails far from any contact
     return TactileFrame(rgb=_to_uint8(colour), depth_mm=depth, mm_per_px=float(params.mm_per_px),
@@ -616,7 +619,8 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
 
 
 def _to_uint8(a: np.ndarray) -> np.ndarray:
-    return np.clip(a + np.float32(0.5), 0, 255).astype(np.uint8)
+    """Round to the nearest level and saturate at 0 and 255."""
+    return cv2.convertScaleAbs(np.maximum(a, np.float32(0.0)))
 
 
 def render_pattern_press(pattern: Pattern, x_mm: float = 0.0, y_mm: float = 0.0, theta_deg: float = 0.0,
