@@ -1,0 +1,104 @@
+"""`tacpat identify FRAME.npz` and `tacpat evaluate perception`: the perception commands."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from tacpat.errors import TacpatError
+
+DEFAULT_CAMPAIGNS = "paper30,default,outside10,outside20,outside30,tilt,noise2x"
+evaluate_app = typer.Typer(help="Reproducible evaluations on simulated frames.", no_args_is_help=True)
+
+
+def identify(
+    frame: Annotated[Path, typer.Argument(help="frame file (.npz, see tacpat/frame.py)")],
+    library: Annotated[Path | None, typer.Option("--library", help="pattern catalog (default: library.catalog)")] = None,
+    candidates: Annotated[str | None, typer.Option("--candidates", help="comma-separated pattern ids leased to the "
+                                                                         "job (default: the whole library)")] = None,
+    registration: Annotated[str | None, typer.Option("--registration",
+                                                     help="contour | filterreg | icp_point | icp_generalized")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object on stdout")] = False,
+    config: Annotated[str | None, typer.Option("--config", help="path to line_config.yaml")] = None,
+) -> None:
+    """Identify the pattern in one tactile frame and register its pose (one JSON object with --json)."""
+    from tacpat.config import load_line_config
+    from tacpat.frame import load_frame
+    from tacpat.perception.pipeline import identify_frame, require_library
+
+    cfg = load_line_config(config)
+    fr = load_frame(frame)
+    lib = require_library(library, cfg)
+    ids = None
+    if candidates:
+        try:
+            ids = [int(t) for t in candidates.replace(" ", "").split(",") if t]
+        except ValueError as exc:
+            raise TacpatError(f"--candidates {candidates!r}: give pattern ids as integers, e.g. 12,57,301") from exc
+        if not ids:
+            raise TacpatError("--candidates is empty; leave it out to match against the whole library")
+    result = identify_frame(fr, lib, candidates=ids, config=cfg, register_method=registration)
+    out = result.to_json_dict()
+    if as_json:
+        typer.echo(json.dumps(out))
+        return
+    if result.identified:
+        typer.echo(f"identified pattern {result.pattern_id}: x {result.x_mm:+.3f} mm, y {result.y_mm:+.3f} mm, "
+                   f"theta {result.theta_deg:+.2f} deg (IoU loss {result.iou_loss:.3f}, margin {result.margin:.3f}, "
+                   f"fitness {result.fitness:.2f})")
+    else:
+        typer.echo(f"rejected: {result.reason}")
+    typer.echo("timings (ms): " + ", ".join(f"{k} {v:.1f}" for k, v in result.timings_ms.items()))
+
+
+@evaluate_app.command("perception")
+def evaluate_perception(
+    out: Annotated[Path, typer.Option("--out", help="folder for results and plots")] = Path("out/eval/perception"),
+    grasps: Annotated[int, typer.Option("--grasps", help="grasps of the default campaign")] = 10000,
+    hard_grasps: Annotated[int | None, typer.Option("--hard-grasps",
+                                                    help="grasps per harder campaign (default: --grasps)")] = None,
+    campaigns: Annotated[str, typer.Option("--campaigns", help="comma-separated campaigns")] = DEFAULT_CAMPAIGNS,
+    seed: Annotated[int, typer.Option("--seed", help="seed of the grasps and the sensor noise")] = 0,
+    workers: Annotated[int, typer.Option("--workers", help="processes (the machine's cores)")] = 2,
+    resolution: Annotated[str, typer.Option("--resolution", help="320x240 or 640x480")] = "320x240",
+    compare_registration: Annotated[int, typer.Option(
+        "--compare-registration", help="run every registration method on the first N default grasps")] = 0,
+    library: Annotated[Path | None, typer.Option("--library", help="pattern catalog (default: library.catalog)")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON on stdout")] = False,
+    config: Annotated[str | None, typer.Option("--config", help="path to line_config.yaml")] = None,
+) -> None:
+    """Identification and pose accuracy on simulator frames (fixed seeds), with plots and a confusion summary."""
+    from tacpat.config import load_line_config
+    from tacpat.perception.evaluate import CAMPAIGNS, run_campaigns
+
+    cfg = load_line_config(config)
+    names = [c for c in campaigns.replace(" ", "").split(",") if c]
+    unknown = [c for c in names if c not in CAMPAIGNS]
+    if unknown or not names:
+        raise TacpatError(f"--campaigns: unknown {unknown}; choose from {list(CAMPAIGNS)}")
+    lib_path = Path(library) if library is not None else cfg.resolve(cfg.library.catalog)
+    if not lib_path.exists():
+        raise TacpatError(f"{lib_path}: no pattern library there; build it (tacpat library build) or pass --library")
+    summary = run_campaigns(lib_path, cfg, out, names, grasps=grasps, hard_grasps=hard_grasps, seed=seed,
+                            workers=workers, resolution=resolution, compare_registration=compare_registration)
+    if as_json:
+        typer.echo(json.dumps(summary))
+        return
+    typer.echo(f"{'campaign':<10} {'grasps':>6} {'correct':>8} {'rejected':>8} {'wrong':>6} "
+               f"{'xy p95 mm':>9} {'xy max':>7} {'th p95':>7}")
+    for name, s in summary["campaigns"].items():
+        pe = s.get("pose_error", {})
+        xy, th = pe.get("xy_mm", {}), pe.get("theta_deg", {})
+        typer.echo(f"{name:<10} {s['grasps']:>6} {s['share_correct']:>8.2%} {s['share_rejected']:>8.2%} "
+                   f"{s['identified_wrong']:>6} {xy.get('p95', float('nan')):>9.3f} {xy.get('max', float('nan')):>7.3f} "
+                   f"{th.get('p95', float('nan')):>7.3f}")
+    typer.echo(f"-> {out}/summary.json (per campaign: results.csv, summary.json, errors.png, worst.png)")
+
+
+def register(app: typer.Typer) -> None:
+    """Add `identify` and `evaluate perception` to the root app (one line in tacpat/cli.py)."""
+    app.command("identify")(identify)
+    app.add_typer(evaluate_app, name="evaluate")

@@ -1,0 +1,390 @@
+"""Reproducible evaluation of identification and pose on simulated frames (paper §IV, then beyond).
+
+Every frame comes from the GelSight Mini simulator (:func:`tacpat.sensor.sim.render_pattern_press`)
+with its default noise, never from the identification code. Each campaign is a list of grasps drawn
+from a fixed seed; each grasp is rendered, identified against the whole library (or a candidate
+set) and compared with the simulator's ground truth.
+
+Campaigns (``CAMPAIGNS``):
+
+=============  =================================================================================
+paper30        the paper's test: 30 random patterns, one grasp each at the nominal pose (0, 0, 0)
+default        N grasps over the whole library, offsets uniform in +-3 mm, rotation in +-3 deg
+outside10/20/30  as default, but placed so that 10 / 20 / 30 % of the pattern's area is outside
+               the sensing area (towards a random image edge)
+tilt           as default, with the part tilted 1-2 deg about a random in-plane axis
+noise2x        as default, with twice the simulator's default sensor noise
+=============  =================================================================================
+
+Outputs per campaign in ``out_dir/<campaign>/``: ``results.csv`` (one row per grasp),
+``summary.json`` (shares, pose error statistics, confusion summary), ``errors.png`` (error
+histograms), ``worst.png`` (the worst frames with their masks). ``out_dir/summary.json`` holds all
+campaigns.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from tacpat.config import LineConfig
+from tacpat.errors import TacpatError
+from tacpat.pattern import rasterize_mask
+
+CAMPAIGNS = ("paper30", "default", "outside10", "outside20", "outside30", "tilt", "noise2x")
+RESOLUTIONS = {"320x240": (320, 240, 0.0634), "640x480": (640, 480, 0.0295)}
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """One simulated grasp: which pattern, where, and the nuisances."""
+
+    campaign: str
+    index: int
+    pattern_id: int
+    x_mm: float
+    y_mm: float
+    theta_deg: float
+    tilt_x_deg: float = 0.0
+    tilt_y_deg: float = 0.0
+    noise_scale: float = 1.0
+    outside_target: float = 0.0
+    seed: int = 0
+
+
+def outside_fraction(triangles_mm: np.ndarray, pose: tuple[float, float, float], shape_hw: tuple[int, int],
+                     mm_per_px: float) -> float:
+    """Share of the pattern's area outside a W x H sensing area at ``pose`` (by a padded raster)."""
+    h, w = shape_hw
+    pad = int(np.ceil(8.0 / mm_per_px))
+    big = rasterize_mask(triangles_mm, mm_per_px, (h + 2 * pad, w + 2 * pad), *pose)
+    inside = big[pad:pad + h, pad:pad + w].sum()
+    total = big.sum()
+    return float(1.0 - inside / total) if total else 0.0
+
+
+def _place_outside(triangles_mm, theta_deg: float, target: float, direction: int, along_mm: float,
+                   shape_hw, mm_per_px: float) -> tuple[float, float]:
+    """(x_mm, y_mm) that puts ``target`` of the pattern's area outside the view, towards an edge.
+
+    direction: 0 right, 1 left, 2 down, 3 up; the offset along the edge is ``along_mm``.
+    """
+    h, w = shape_hw
+    half = (w * mm_per_px / 2, h * mm_per_px / 2)
+    axis = 0 if direction < 2 else 1
+    sign = 1.0 if direction in (0, 2) else -1.0
+
+    def pose(d):
+        p = [along_mm, along_mm]
+        p[axis] = sign * d
+        return p[0], p[1], theta_deg
+
+    lo, hi = 0.0, half[axis] + 6.0
+    for _ in range(30):  # bisection: the outside share grows with the distance from the centre
+        mid = 0.5 * (lo + hi)
+        if outside_fraction(triangles_mm, pose(mid), shape_hw, mm_per_px) < target:
+            lo = mid
+        else:
+            hi = mid
+    x, y, _ = pose(0.5 * (lo + hi))
+    return x, y
+
+
+def make_grasps(campaign: str, library, n: int, seed: int, shape_hw: tuple[int, int],
+                mm_per_px: float) -> list[Grasp]:
+    """The grasps of one campaign (deterministic for a seed)."""
+    if campaign not in CAMPAIGNS:
+        raise TacpatError(f"unknown campaign {campaign!r}; choose from {list(CAMPAIGNS)}")
+    rng = np.random.default_rng([seed, CAMPAIGNS.index(campaign)])
+    ids = np.asarray(library.ids)
+    if campaign == "paper30":
+        chosen = rng.choice(ids, size=min(30, len(ids)), replace=False)
+        return [Grasp(campaign, i, int(p), 0.0, 0.0, 0.0, seed=int(rng.integers(2**31)))
+                for i, p in enumerate(chosen)]
+    # Over the whole library: every pattern before any repeats, in a shuffled order.
+    order = np.concatenate([rng.permutation(ids) for _ in range(int(np.ceil(n / len(ids))))])[:n]
+    grasps = []
+    for i, pid in enumerate(order):
+        x, y = rng.uniform(-3.0, 3.0, 2)
+        theta = rng.uniform(-3.0, 3.0)
+        g = {"campaign": campaign, "index": i, "pattern_id": int(pid), "x_mm": float(x), "y_mm": float(y),
+                 "theta_deg": float(theta), "seed": int(rng.integers(2**31))}
+        if campaign.startswith("outside"):
+            frac = int(campaign[len("outside"):]) / 100.0
+            direction, along = int(rng.integers(4)), float(rng.uniform(-1.5, 1.5))
+            x, y = _place_outside(library.by_id(int(pid)).triangles_mm, theta, frac, direction, along,
+                                  shape_hw, mm_per_px)
+            g.update(x_mm=float(x), y_mm=float(y), outside_target=frac)
+        elif campaign == "tilt":
+            mag, axis = rng.uniform(1.0, 2.0), rng.uniform(0, 2 * np.pi)
+            g.update(tilt_x_deg=float(mag * np.cos(axis)), tilt_y_deg=float(mag * np.sin(axis)))
+        elif campaign == "noise2x":
+            g.update(noise_scale=2.0)
+        grasps.append(Grasp(**g))
+    return grasps
+
+
+# ---------------------------------------------------------------------------- worker processes
+_W: dict = {}
+
+
+def _init_worker(catalog: str, config: LineConfig, resolution: str, compare: int) -> None:
+    from tacpat.library import load_library
+    from tacpat.perception.pipeline import get_index
+    from tacpat.sensor.sim import SimParams
+
+    w, h, mpp = RESOLUTIONS[resolution]
+    lib = load_library(catalog)
+    params = SimParams.from_config(config.sensor.model_copy(update={"width_px": w, "height_px": h,
+                                                                     "mm_per_px": mpp}))
+    _W.update(lib=lib, config=config, params=params, compare=compare,
+              index=get_index(lib, params.mm_per_px, config.perception,
+                              config.resolve(config.perception.cache_dir), show_progress=False))
+
+
+def _run_grasp(g: Grasp) -> dict:
+    from tacpat.perception.pipeline import _register, identify_frame
+    from tacpat.perception.register import METHODS
+    from tacpat.sensor.sim import render_pattern_press
+
+    lib, cfg = _W["lib"], _W["config"]
+    frame = render_pattern_press(lib.by_id(g.pattern_id), g.x_mm, g.y_mm, g.theta_deg, params=_W["params"],
+                                 seed=g.seed, tilt_x_deg=g.tilt_x_deg, tilt_y_deg=g.tilt_y_deg,
+                                 noise_scale=g.noise_scale)
+    r = identify_frame(frame, lib, config=cfg, index=_W["index"])
+    row = asdict(g)
+    row.update(status=r.status, reason=(r.reason or "").split(":")[0], reason_detail=r.reason or "",
+               predicted_id=r.pattern_id, best_id=r.best_id, second_id=r.second_id, iou_loss=r.iou_loss,
+               margin=r.margin, incomplete=r.incomplete, full_search=r.full_search,
+               shortlist_rank=r.shortlist_rank, fitness=r.fitness, rmse_mm=r.rmse_mm,
+               outside_actual=outside_fraction(lib.by_id(g.pattern_id).triangles_mm,
+                                               (g.x_mm, g.y_mm, g.theta_deg), frame.shape_hw, frame.mm_per_px)
+               if g.campaign.startswith("outside") else 0.0)
+    for k, v in r.timings_ms.items():
+        row[f"ms_{k}"] = v
+    if r.identified:
+        row.update(err_x_mm=r.x_mm - g.x_mm, err_y_mm=r.y_mm - g.y_mm, err_theta_deg=r.theta_deg - g.theta_deg)
+        if r.iou_pose is not None:
+            row.update(iou_err_x_mm=r.iou_pose[0] - g.x_mm, iou_err_y_mm=r.iou_pose[1] - g.y_mm,
+                       iou_err_theta_deg=r.iou_pose[2] - g.theta_deg)
+        if g.index < _W["compare"] and r.pattern_id == g.pattern_id:
+            import time
+            for m in METHODS:
+                t0 = time.perf_counter()
+                reg = _register(frame, r.segmentation, lib.by_id(r.pattern_id), lib.version, r.iou_pose, m,
+                                cfg.perception.voxel_mm, cfg.resolve(cfg.perception.cache_dir),
+                                cfg.perception.edge_fraction)
+                row[f"{m}_ms"] = 1000 * (time.perf_counter() - t0)
+                row[f"{m}_err_xy_mm"] = float(np.hypot(reg.x_mm - g.x_mm, reg.y_mm - g.y_mm))
+                row[f"{m}_err_theta_deg"] = reg.theta_deg - g.theta_deg
+    return row
+
+
+# -------------------------------------------------------------------------------- campaigns
+def run_campaigns(library_path: Path, config: LineConfig, out_dir: Path, campaigns=CAMPAIGNS,
+                  grasps: int = 10000, hard_grasps: int | None = None, seed: int = 0, workers: int = 2,
+                  resolution: str = "320x240", compare_registration: int = 0, progress: bool = True) -> dict:
+    """Run the campaigns, write their results and plots, return the summary.
+
+    Parameters
+    ----------
+    grasps : grasps of the ``default`` campaign
+    hard_grasps : grasps of each harder campaign (default: ``grasps``)
+    compare_registration : for the first this many grasps of ``default`` (when identified
+        correctly) also run every registration method (FilterReg, Open3D ICPs, contour) from the
+        same initial pose and record their errors and times
+    """
+    from tacpat.library import load_library
+    from tacpat.perception.pipeline import get_index
+    from tacpat.progress import progress_bar
+
+    if resolution not in RESOLUTIONS:
+        raise TacpatError(f"unknown resolution {resolution!r}; choose from {list(RESOLUTIONS)}")
+    if grasps < 1 or workers < 1:
+        raise TacpatError("--grasps and --workers must be >= 1")
+    w, h, mpp = RESOLUTIONS[resolution]
+    lib = load_library(library_path)
+    # Build (or load) the library index and its separability once, before the workers start.
+    get_index(lib, mpp, config.perception, config.resolve(config.perception.cache_dir), show_progress=progress)
+    out_dir = Path(out_dir)
+    summary = {"library": str(library_path), "library_version": lib.version, "resolution": resolution,
+               "seed": seed, "campaigns": {}}
+    for name in campaigns:
+        n = grasps if name == "default" else (hard_grasps or grasps)
+        todo = make_grasps(name, lib, n, seed, (h, w), mpp)
+        compare = compare_registration if name == "default" else 0
+        rows = []
+        with progress_bar(f"evaluate {name}", len(todo), progress) as advance:
+            if workers == 1:
+                _init_worker(str(library_path), config, resolution, compare)
+                for g in todo:
+                    rows.append(_run_grasp(g))
+                    advance()
+            else:
+                ctx = get_context("fork" if os.name == "posix" else "spawn")
+                with ctx.Pool(workers, _init_worker, (str(library_path), config, resolution, compare)) as pool:
+                    for row in pool.imap(_run_grasp, todo, chunksize=8):
+                        rows.append(row)
+                        advance()
+        df = pd.DataFrame(rows)
+        folder = out_dir / name
+        folder.mkdir(parents=True, exist_ok=True)
+        _atomic_write_text(folder / "results.csv", df.to_csv(index=False))
+        s = summarize(df)
+        _atomic_write_text(folder / "summary.json", json.dumps(s, indent=2))
+        plot_errors(df, folder / "errors.png", name)
+        plot_worst(df, lib, config, resolution, folder / "worst.png")
+        summary["campaigns"][name] = s
+    _atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2))
+    return summary
+
+
+def _stats(v: np.ndarray) -> dict:
+    v = np.abs(np.asarray(v, float))
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"n": 0}
+    return {"n": int(v.size), "median": float(np.median(v)), "p95": float(np.percentile(v, 95)),
+            "max": float(v.max())}
+
+
+def summarize(df: pd.DataFrame) -> dict:
+    """Shares, pose error statistics and the confusion summary of one campaign's results."""
+    n = len(df)
+    ident = df["status"] == "identified"
+    correct = ident & (df["predicted_id"] == df["pattern_id"])
+    wrong = ident & ~correct
+    s = {"grasps": n, "identified_correct": int(correct.sum()), "rejected": int((~ident).sum()),
+         "identified_wrong": int(wrong.sum()),
+         "share_correct": float(correct.mean()), "share_rejected": float((~ident).mean()),
+         "share_wrong": float(wrong.mean()),
+         "rejected_by_reason": {str(k): int(v) for k, v in df.loc[~ident, "reason"].value_counts().items()},
+         "wrong_pairs": [{"true": int(a), "predicted": int(b)} for a, b in
+                         df.loc[wrong, ["pattern_id", "predicted_id"]].itertuples(index=False)],
+         "best_candidate_wrong_but_rejected": int((~ident & df["best_id"].notna()
+                                                   & (df["best_id"] != df["pattern_id"])).sum()),
+         "full_search_share": float(df["full_search"].mean()) if "full_search" in df else 0.0}
+    ranks = df["shortlist_rank"].dropna()
+    ranks = ranks[~df.loc[ranks.index, "full_search"].astype(bool)] if "full_search" in df else ranks
+    s["shortlist"] = {"frames": len(ranks), "true_pattern_missing": int((ranks < 0).sum()),
+                      "true_rank_max": int(ranks.max()) if len(ranks) else None,
+                      "note": "frames decided on the shortlist alone (no full search)"}
+    if correct.any():
+        c = df[correct]
+        s["pose_error"] = {"xy_mm": _stats(np.hypot(c["err_x_mm"], c["err_y_mm"])),
+                           "x_mm": _stats(c["err_x_mm"]), "y_mm": _stats(c["err_y_mm"]),
+                           "theta_deg": _stats(c["err_theta_deg"])}
+        if "iou_err_x_mm" in c:
+            s["pose_error_iou_alignment_only"] = {
+                "xy_mm": _stats(np.hypot(c["iou_err_x_mm"], c["iou_err_y_mm"])),
+                "theta_deg": _stats(c["iou_err_theta_deg"])}
+        s["iou_loss_correct"] = _stats(c["iou_loss"])
+    from tacpat.perception.register import METHODS
+    cmp = {}
+    for m in METHODS:
+        if f"{m}_err_xy_mm" in df and df[f"{m}_err_xy_mm"].notna().any():
+            cmp[m] = {"xy_mm": _stats(df[f"{m}_err_xy_mm"]), "theta_deg": _stats(df[f"{m}_err_theta_deg"]),
+                      "ms": _stats(df[f"{m}_ms"])}
+    if cmp:
+        s["registration_comparison"] = cmp
+    for k in ("ms_segment", "ms_classify", "ms_register", "ms_total"):
+        if k in df:
+            s.setdefault("timings_ms", {})[k[3:]] = _stats(df[k])
+    return s
+
+
+def plot_errors(df: pd.DataFrame, path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ident = (df["status"] == "identified") & (df["predicted_id"] == df["pattern_id"])
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.5))
+    for ax, col, unit in zip(axes[:3], ("err_x_mm", "err_y_mm", "err_theta_deg"), ("mm", "mm", "deg")):
+        if col in df and ident.any():
+            ax.hist(df.loc[ident, col].dropna(), bins=50, color="tab:blue")
+        ax.set_title(f"{title}: {col[4:]} error ({unit})")
+    axes[3].hist(df["iou_loss"].dropna(), bins=50, color="tab:gray")
+    axes[3].set_title("best IoU loss (all frames)")
+    fig.tight_layout()
+    _atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def plot_worst(df: pd.DataFrame, library, config: LineConfig, resolution: str, path: Path, k: int = 6) -> None:
+    """Re-render the k worst frames (wrong, then rejected, then largest pose error) with their masks."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tacpat.frames import pose_points_mm, px_from_mm
+    from tacpat.perception.pipeline import identify_frame
+    from tacpat.sensor.sim import SimParams, render_pattern_press
+
+    d = df.copy()
+    d["err"] = np.hypot(d.get("err_x_mm", np.nan), d.get("err_y_mm", np.nan))
+    d["rank_key"] = np.where((d["status"] == "identified") & (d["predicted_id"] != d["pattern_id"]), 3,
+                             np.where(d["status"] != "identified", 2, 1))
+    worst = d.sort_values(["rank_key", "err", "iou_loss"], ascending=False).head(k)
+    w, h, mpp = RESOLUTIONS[resolution]
+    params = SimParams.from_config(config.sensor.model_copy(update={"width_px": w, "height_px": h, "mm_per_px": mpp}))
+    fig, axes = plt.subplots(2, max(len(worst), 1), figsize=(3.2 * max(len(worst), 1), 6.4), squeeze=False)
+    for col, (_, r) in enumerate(worst.iterrows()):
+        pat = library.by_id(int(r["pattern_id"]))
+        frame = render_pattern_press(pat, r["x_mm"], r["y_mm"], r["theta_deg"], params=params, seed=int(r["seed"]),
+                                     tilt_x_deg=r["tilt_x_deg"], tilt_y_deg=r["tilt_y_deg"],
+                                     noise_scale=r["noise_scale"])
+        res = identify_frame(frame, library, config=config)
+        axes[0, col].imshow(frame.rgb)
+        seg = res.segmentation
+        overlay = np.zeros((*frame.shape_hw, 3))
+        if seg is not None:
+            overlay[..., 0] = seg.mask
+            overlay[..., 2] = ~seg.window
+        axes[1, col].imshow(frame.depth_mm, cmap="gray")
+        axes[1, col].imshow(overlay, alpha=0.35)
+        for tri in pat.triangles_mm:
+            q = px_from_mm(pose_points_mm(tri, r["x_mm"], r["y_mm"], r["theta_deg"]), frame.shape_hw, mpp)
+            q = np.vstack([q, q[:1]])
+            axes[1, col].plot(q[:, 0], q[:, 1], "g-", lw=0.6)
+        label = (f"true {int(r['pattern_id'])} -> {r['status']} "
+                 f"{'' if pd.isna(r['predicted_id']) else int(r['predicted_id'])}\n{str(r['reason'])[:28]} "
+                 f"L={r['iou_loss']:.3f}")
+        axes[0, col].set_title(label, fontsize=7)
+        axes[1, col].set_title(f"mask (red), truth (green), err {r['err']:.3f} mm", fontsize=7)
+        for a in axes[:, col]:
+            a.axis("off")
+    fig.tight_layout()
+    _atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _atomic_savefig(fig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=90)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
