@@ -40,3 +40,4 @@ from tacpat.cli_library import app as _library_app; app.add_typer(_library_app, 
 from tacpat.cli_sensor import app as _sensor_app; app.add_typer(_sensor_app, name="sensor")  # noqa: E402,E702
 from tacpat.cli_augment import app as _augment_app; app.add_typer(_augment_app, name="augment")  # noqa: E402,E702
 from tacpat.cli_sim import app as _sim_app; app.add_typer(_sim_app, name="sim")  # noqa: E402,E702
+from tacpat.cli_perception import register as _perception; _perception(app)  # noqa: E402,E702
