@@ -111,6 +111,19 @@ def run(out_dir: Path) -> dict:
                                   "augmented": len(report.done),
                                   "failed": len(report.failed), "parts": len(report.rows),
                                   **{f"{k}_s": v for k, v in report.phase_s.items()}})
+        # 3. Carving alone: 200 cubes, no 3MF (the parallel part of a job), same interleaving.
+        (tmp / "cubes.yaml").write_text("job: BENCH-CUBES\nparts:\n  - {id: cube, stl: parts/cube.stl, "
+                                        "quantity: 200, order: BENCH, destination: BOX}\n")
+        cubes: dict[int, list[float]] = {1: [], 2: []}
+        for k, workers in enumerate((1, 2, 2, 1)):
+            t0 = time.perf_counter()
+            augment_job(load_manifest(tmp / "cubes.yaml"), tmp / f"cubes-{k}", lib.patterns,
+                        lib.version, LeaseStore(tmp / f"cubes-{k}.sqlite"), settings,
+                        workers=workers, show_progress=False, write_3mf=False)
+            cubes[workers].append(time.perf_counter() - t0)
+        figures["cubes_200_no3mf_wall_s"] = {w: min(v) for w, v in cubes.items()}
+        figures["cubes_200_no3mf_speedup_2_workers"] = min(cubes[1]) / min(cubes[2])
+
         job = {w: min(r, key=lambda x: x["wall_s"]) for w, r in runs.items()}
         figures["job_300"] = job
         figures["job_300_all_runs"] = runs
@@ -132,6 +145,9 @@ def run(out_dir: Path) -> dict:
               f"{r['failed']} failed), {r['wall_s'] / r['parts'] * 1e3:.1f} ms/part, CPU {r['cpu_s']:.1f} s = "
               f"{r['cores_used']:.2f} cores busy; phases: hash+lease "
               f"{r['prepare_s']:.2f} s, carve {r['carve_s']:.2f} s, catalog+3MF+report {r['outputs_s']:.2f} s")
+    c = figures["cubes_200_no3mf_wall_s"]
+    print(f"200 cubes, carving only (no 3MF), best of 2: 1 worker {c[1]:.2f} s, 2 workers {c[2]:.2f} s "
+          f"-> {figures['cubes_200_no3mf_speedup_2_workers']:.2f}x")
     print(f"parallel speed-up, 2 workers vs 1: {figures['job_300_speedup_2_workers']:.2f}x end to end, "
           f"{figures['job_300_carve_phase_speedup_2_workers']:.2f}x in the carve phase")
     return figures
