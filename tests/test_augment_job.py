@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +16,7 @@ import trimesh
 
 from tacpat import sample_parts
 from tacpat.augment import CATALOG_SCHEMA, LeaseStore, augment_job, load_manifest, read_catalog
+from tacpat.augment.job import _augment_one as _real_augment_one
 from tacpat.errors import TacpatError
 from tacpat.pattern import Pattern
 
@@ -272,3 +274,27 @@ def test_parallel_and_serial_runs_give_the_same_parts(tmp_path):
         results.append([(r["part"], r["pattern_id"], r["output_sha256"], r["T_part_pattern"])
                         for r in report.rows])
     assert results[0] == results[1] and len(results[0]) == 6
+
+
+def _crash_on_boom(task):
+    if task[0] == "boom":
+        os._exit(3)  # what a native segfault in a mesh library looks like to the pool
+    return _real_augment_one(task)
+
+
+def test_a_crashing_worker_fails_only_its_part(tmp_path, monkeypatch):
+    import tacpat.augment.job as job_module
+
+    # The pool pickles the task function by name; forked workers see the patched module.
+    monkeypatch.setattr(job_module, "_augment_one", _crash_on_boom)
+    folder = _parts(tmp_path / "parts")
+    (tmp_path / "j.yaml").write_text(
+        f"job: K\nparts:\n  - {{id: c, stl: {folder}/cube.stl, quantity: 3, order: o, destination: d}}\n"
+        f"  - {{id: boom, stl: {folder}/stairs.stl, order: o, destination: d}}\n")
+    store = LeaseStore(tmp_path / "l.sqlite")
+    report = augment_job(load_manifest(tmp_path / "j.yaml"), tmp_path / "out", grid_patterns(10),
+                         VERSION, store, workers=2, show_progress=False, write_3mf=False)
+    status = {r["part"]: r["status"] for r in report.rows}
+    assert status == {"c-1": "augmented", "c-2": "augmented", "c-3": "augmented", "boom": "failed"}
+    assert "crashed" in report.failed[0]["reason"]
+    assert {lease.part for lease in store.active()} == {"c-1", "c-2", "c-3"}

@@ -47,6 +47,7 @@ import os
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -306,10 +307,30 @@ def _run(tasks: list, workers: int, advance):
     # Largest source files first (longest-processing-time-first scheduling), one task at a time:
     # a few big freeform parts must not end up queued behind each other in one worker.
     order = sorted(tasks, key=lambda t: -_file_size(t[1]))
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        for fut in as_completed([pool.submit(_augment_one, t) for t in order]):
-            yield fut.result()
+    unfinished = {t[0]: t for t in order}
+    try:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for fut in as_completed([pool.submit(_augment_one, t) for t in order]):
+                part, result = fut.result()
+                del unfinished[part]
+                yield part, result
+                advance()
+    except BrokenProcessPool:
+        # A worker died (e.g. a native crash on a pathological mesh). Which part did it is
+        # unknown, so each part still open runs alone in a fresh process: only the culprit fails.
+        for task in list(unfinished.values()):
+            yield _run_isolated(task)
             advance()
+
+
+def _run_isolated(task) -> tuple[str, dict]:
+    try:
+        with ProcessPoolExecutor(max_workers=1) as pool:
+            return pool.submit(_augment_one, task).result()
+    except BrokenProcessPool:
+        return task[0], {"status": "failed", "reason": (
+            "the carving process crashed on this part (native error in the mesh libraries); "
+            "repair or re-export the STL")}
 
 
 def _file_size(path: str) -> int:
