@@ -147,6 +147,14 @@ def test_rerun_is_idempotent_and_a_failed_part_is_retried(job_dir):
     augment_job(load_manifest(job_dir / "job.yaml"), out, grid_patterns(20), VERSION, store,
                 workers=1, show_progress=False)
     assert (out / "job.3mf").stat().st_mtime_ns == third_stamp  # nothing changed: not rewritten
+    # A part dropped from the manifest gives its pattern back.
+    (job_dir / "job.yaml").write_text(MANIFEST.format(job="J-1").replace("quantity: 2", "quantity: 1"))
+    fewer = augment_job(load_manifest(job_dir / "job.yaml"), out, grid_patterns(20), VERSION,
+                        store, workers=1, show_progress=False)
+    cube_patterns = {r["part"]: r["pattern_id"] for r in again.rows if r["part"].startswith("cube")}
+    assert {r["part"] for r in fewer.done} == {"cube", "stairs", "cyl", "tiny"}
+    assert sorted(fewer.dropped) == sorted(cube_patterns.items())
+    assert {lease.part for lease in store.active()} == {"cube", "stairs", "cyl", "tiny"}
     with pytest.raises(TacpatError, match="holds job 'J-1'"):
         (job_dir / "other.yaml").write_text(MANIFEST.format(job="J-2"))
         augment_job(load_manifest(job_dir / "other.yaml"), out, grid_patterns(20), VERSION, store)

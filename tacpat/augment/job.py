@@ -92,6 +92,7 @@ class JobReport:
     out_dir: Path
     rows: list[dict]
     reused: int = 0
+    dropped: list = field(default_factory=list)  # (part, pattern) released: no longer in the manifest
     wall_s: float = 0.0
     workers: int = 1
     layout_note: str | None = None
@@ -110,6 +111,7 @@ class JobReport:
     def summary(self) -> dict:
         return {"job": self.job, "out_dir": str(self.out_dir), "parts": len(self.rows),
                 "augmented": len(self.done), "failed": len(self.failed), "reused": self.reused,
+                "dropped": [{"part": p, "pattern_id": i} for p, i in self.dropped],
                 "workers": self.workers, "wall_s": round(self.wall_s, 3),
                 "failures": [{"part": r["part"], "reason": r["reason"]} for r in self.failed],
                 "layout_note": self.layout_note, "files": {k: str(v) for k, v in self.files.items()},
@@ -211,8 +213,14 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
         for p in failed_leased:
             rows[p]["pattern_id"] = None
 
+    # Parts an earlier run carved but the manifest no longer lists will not be printed with this
+    # job: their patterns go back to the pool.
+    dropped = sorted(set(previous) - set(rows))
+    released = leases.release(job, dropped, reason="removed from the job manifest") if dropped else []
+
     ordered = [rows[inst.part] for inst in manifest.parts]
-    report = JobReport(job, out_dir, ordered, reused=reused, workers=workers)
+    report = JobReport(job, out_dir, ordered, reused=reused, workers=workers,
+                       dropped=[(lease.part, lease.pattern_id) for lease in released])
     _write_catalog(out_dir / CATALOG_NAME, ordered)
     report.files["catalog"] = out_dir / CATALOG_NAME
     if write_3mf:
@@ -443,6 +451,8 @@ def _write_report(out_dir: Path, report: JobReport) -> None:
              f"- workers: {s['workers']}, wall time: {s['wall_s']} s"]
     if report.layout_note:
         lines.append(f"- 3MF layout: {report.layout_note}")
+    for part, pid in report.dropped:
+        lines.append(f"- {part}: no longer in the manifest, its lease on pattern {pid} was released")
     lines += ["", "| part | pattern | face | destination | status | reason |",
               "|---|---|---|---|---|---|"]
     for r in report.rows:
