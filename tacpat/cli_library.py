@@ -30,7 +30,7 @@ def _summary(lib, path: Path, op: dict) -> dict:
             "id_range": [int(lib.ids.min()), int(lib.ids.max())] if len(lib) else None,
             "alpha": lib.spec["alpha"], "seed": op["seed"], "accepted": op["accepted"],
             "candidates": op["candidates"], "rejected_dispersion": op["rejected_dispersion"],
-            "failed_anneal": op["failed_anneal"]}
+            "rejected_iou": op.get("rejected_iou", 0), "failed_anneal": op["failed_anneal"]}
 
 
 def _echo(summary: dict, as_json: bool, text: str) -> None:
@@ -51,6 +51,8 @@ def build(
     n_max: int = typer.Option(None, "--n-max", help="most triangles per pattern"),
     alpha: float = typer.Option(None, "--alpha", help="dispersion threshold, > 0"),
     pattern_size_mm: float = typer.Option(None, "--pattern-size-mm", help="grid square side, mm"),
+    min_iou_loss: float = typer.Option(None, "--min-iou-loss",
+                                       help="also refuse near-duplicate masks (0 = off)"),
     max_candidates: int = typer.Option(None, "--max-candidates",
                                        help="give up after this many candidates"),
     force: bool = typer.Option(False, "--force",
@@ -69,14 +71,15 @@ def build(
                           "library, or --force to replace it")
     lib = build_library(size, seed, grid_rows=grid_rows, grid_cols=grid_cols,
                         pattern_size_mm=pattern_size_mm, n_triangles_min=n_min,
-                        n_triangles_max=n_max, alpha=alpha, max_candidates=max_candidates,
+                        n_triangles_max=n_max, alpha=alpha, min_iou_loss=min_iou_loss,
+                        max_candidates=max_candidates,
                         config=lcfg, progress=not as_json or sys.stderr.isatty())
     save_library(lib, path)
     op = lib.spec["history"][-1]
     _echo(_summary(lib, path, op), as_json,
           f"built {len(lib)} patterns ({op['candidates']} candidates, "
-          f"{op['rejected_dispersion']} rejected by dispersion, {op['failed_anneal']} failed "
-          f"annealing) -> {path} [{lib.version}]")
+          f"{op['rejected_dispersion']} rejected by dispersion, {op['rejected_iou']} by IoU, "
+          f"{op['failed_anneal']} failed annealing) -> {path} [{lib.version}]")
 
 
 @app.command("expand")

@@ -38,7 +38,7 @@ class LibraryConfig(_Section):
     size: int = Field(1095, ge=1)
 
     @model_validator(mode="after")
-    def _n_range(self) -> "LibraryConfig":
+    def _n_range(self) -> LibraryConfig:
         if self.n_triangles_min > self.n_triangles_max:
             raise ValueError(f"n_triangles_min ({self.n_triangles_min}) > n_triangles_max "
                              f"({self.n_triangles_max})")
@@ -96,6 +96,7 @@ class PerceptionConfig(_Section):
     max_theta_deg: float = Field(10.0, gt=0, le=180)
     accept_fraction: float = Field(0.5, gt=0, le=0.5)  # loss < accept_fraction x nn separation
     max_loss: float = Field(0.35, gt=0, lt=1)
+    max_loss_incomplete: float = Field(0.08, gt=0, lt=1)  # stricter when part is out of view
     min_margin: float = Field(0.05, ge=0, lt=1)
     relative_margin: float = Field(1.0, ge=0)    # ... and >= relative_margin x best loss
     identify_incomplete: bool = True             # try patterns partly outside the view

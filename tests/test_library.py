@@ -245,3 +245,30 @@ def test_kd_tree_check_agrees_with_full_scan(small_lib):
             assert index.accepts(h) == full
             if full and rng.random() < 0.3:
                 index.add(h)        # also exercises patterns added after the tree was built
+
+
+# ----------------------------------------------------------------------------- IoU option
+
+def test_min_iou_loss_refuses_near_duplicate_masks():
+    from tacpat.library.iou import packed_masks
+    plain = build_library(150, seed=4, progress=False)
+    strict = build_library(150, seed=4, min_iou_loss=0.35, progress=False)
+    assert strict.spec["history"][0]["rejected_iou"] > 0
+    assert plain.spec["min_iou_loss"] == 0 and strict.spec["min_iou_loss"] == 0.35
+
+    def min_pair_loss(lib):
+        M = packed_masks([p.triangles_mm for p in lib.patterns], 5.0)
+        area = np.bitwise_count(M).sum(1)
+        inter = np.array([[np.bitwise_count(a & b).sum() for b in M] for a in M])
+        loss = 1 - inter / (area[:, None] + area[None, :] - inter)
+        np.fill_diagonal(loss, np.inf)
+        return loss.min()
+
+    assert min_pair_loss(strict) > 0.35 >= min_pair_loss(plain)
+    grown = expand_library(strict, 20, seed=2, progress=False)    # expansion keeps the rule
+    assert min_pair_loss(grown) > 0.35
+
+
+def test_min_iou_loss_out_of_range_is_a_clear_error():
+    with pytest.raises(TacpatError, match="min_iou_loss"):
+        build_library(5, seed=1, min_iou_loss=1.0, progress=False)

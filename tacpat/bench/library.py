@@ -86,11 +86,15 @@ def _python_loop_accepts(H_list: list, h: np.ndarray, alpha: float) -> bool:
     return True
 
 
-def _per_candidate_ms(fn, items) -> float:
-    t0 = time.perf_counter()
-    for it in items:
-        fn(it)
-    return (time.perf_counter() - t0) / len(items) * 1e3
+def _per_candidate_ms(fn, items, repeats: int = 3) -> float:
+    """Best of ``repeats`` timings (the machine is shared: the minimum is the least disturbed)."""
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for it in items:
+            fn(it)
+        best = min(best, time.perf_counter() - t0)
+    return best / len(items) * 1e3
 
 
 def check_cost(lib: PatternLibrary, n: int, cand: np.ndarray, n_loop: int) -> dict:
@@ -109,11 +113,13 @@ def check_cost(lib: PatternLibrary, n: int, cand: np.ndarray, n_loop: int) -> di
     ms_loop = _per_candidate_ms(lambda h: _python_loop_accepts(H_list, h, alpha), cand[:n_loop])
     ms_vec = _per_candidate_ms(index.min_d_brute, cand)
     ms_tree = _per_candidate_ms(index.accepts, cand)
-    t0 = time.perf_counter()
-    hits, n_indexed = index.tree_hits(cand)
-    for h, js in zip(cand, hits):
-        index.accepts(h, js, n_indexed)
-    ms_batched = (time.perf_counter() - t0) / len(cand) * 1e3
+
+    def batched(cands):
+        hits, n_indexed = index.tree_hits(cands)
+        for h, js in zip(cands, hits):
+            index.accepts(h, js, n_indexed)
+
+    ms_batched = _per_candidate_ms(batched, [cand]) / len(cand)
     return {"library_size": n, "candidates": len(cand), "python_loop_candidates": n_loop,
             "python_loop_ms": round(ms_loop, 4), "vectorised_scan_ms": round(ms_vec, 4),
             "kdtree_ms": round(ms_tree, 4), "kdtree_batched_ms": round(ms_batched, 4),

@@ -33,6 +33,7 @@ from tacpat.library import anneal as _anneal
 from tacpat.library.catalog import HU_COLS, HU_LOG_COLS, SCHEMA, PatternLibrary, library_from_rows
 from tacpat.library.grid import GRID_KIND, TriangleGrid, staggered_grid
 from tacpat.library.hu import HU_CLAMP, MOMENT_PQ, hu_from_raw, log_hu, triangle_raw_moments
+from tacpat.library.iou import MASK_MM_PER_PX, IoUIndex, packed_masks
 from tacpat.progress import progress_bar
 
 BATCH = 1024            # candidates annealed together
@@ -160,13 +161,15 @@ class GrowStats:
     accepted: int = 0
     candidates: int = 0
     rejected_dispersion: int = 0
+    rejected_iou: int = 0
     failed_anneal: int = 0
     acceptance_curve: list = field(default_factory=list)  # (library size, acceptance rate in window)
 
     def as_dict(self) -> dict:
-        return {"requested": self.requested, "accepted": self.accepted, "candidates": self.candidates,
-                    "rejected_dispersion": self.rejected_dispersion, "failed_anneal": self.failed_anneal,
-                    "acceptance_curve": self.acceptance_curve}
+        return {"requested": self.requested, "accepted": self.accepted,
+                "candidates": self.candidates, "rejected_dispersion": self.rejected_dispersion,
+                "rejected_iou": self.rejected_iou, "failed_anneal": self.failed_anneal,
+                "acceptance_curve": self.acceptance_curve}
 
 
 def check_params(rows: int, cols: int, size_mm: float, n_min: int, n_max: int, alpha: float,
@@ -189,8 +192,13 @@ def check_params(rows: int, cols: int, size_mm: float, n_min: int, n_max: int, a
 
 def _grow(grid: TriangleGrid, index: DispersionIndex, k: int, seed: int, stream: int,
           first_id: int, n_min: int, n_max: int, depth_mm: float, max_candidates: int | None,
-          progress: bool, label: str) -> tuple[pd.DataFrame, GrowStats]:
-    """Accept k new patterns (or stop after max_candidates); returns their rows and the stats."""
+          progress: bool, label: str, iou_index: IoUIndex | None = None,
+          min_iou_loss: float = 0.0) -> tuple[pd.DataFrame, GrowStats]:
+    """Accept k new patterns (or stop after max_candidates); returns their rows and the stats.
+
+    With ``iou_index`` (and ``min_iou_loss`` > 0), a candidate that passes the dispersion check
+    is also refused if its centroid-aligned mask IoU loss to any pattern is <= min_iou_loss.
+    """
     stats = GrowStats(requested=k)
     tri_mm = grid.triangles_mm
     tri_moments = triangle_raw_moments(tri_mm)                  # (T, 10), additive over triangles
@@ -212,7 +220,12 @@ def _grow(grid: TriangleGrid, index: DispersionIndex, k: int, seed: int, stream:
                 window_tot += 1
                 if not res.converged[i]:
                     stats.failed_anneal += 1
-                elif index.accepts(H[i], hits[i], n_indexed):
+                elif not index.accepts(H[i], hits[i], n_indexed):
+                    stats.rejected_dispersion += 1
+                elif iou_index is not None and not _iou_ok(iou_index, grid, res.selected[i],
+                                                           raw[i], min_iou_loss):
+                    stats.rejected_iou += 1
+                else:
                     index.add(H[i])
                     accepted_sel.append(res.selected[i])
                     accepted_seed.append(seeds[i])
@@ -225,8 +238,6 @@ def _grow(grid: TriangleGrid, index: DispersionIndex, k: int, seed: int, stream:
                     stats.accepted += 1
                     window_acc += 1
                     advance()
-                else:
-                    stats.rejected_dispersion += 1
                 if window_tot == window:
                     stats.acceptance_curve.append([index.n, round(window_acc / window_tot, 4)])
                     window_acc = window_tot = 0
@@ -256,10 +267,23 @@ def _grow(grid: TriangleGrid, index: DispersionIndex, k: int, seed: int, stream:
     return pd.DataFrame(rows, columns=[f.name for f in SCHEMA]), stats
 
 
+def _iou_ok(iou_index: IoUIndex, grid: TriangleGrid, selected: np.ndarray, raw: np.ndarray,
+            min_iou_loss: float) -> bool:
+    """IoU check of one candidate; adds its mask to the index when it passes."""
+    tris = grid.triangles_mm[np.nonzero(selected)[0]] - raw[1:3] / raw[0]
+    mask = packed_masks([tris], grid.size_mm)[0]
+    if iou_index.min_loss(mask) <= min_iou_loss:
+        return False
+    iou_index.add(mask)
+    return True
+
+
 def _spec(grid: TriangleGrid, n_min: int, n_max: int, alpha: float, depth_mm: float,
-          symmetric: bool) -> dict:
+          symmetric: bool, min_iou_loss: float = 0.0) -> dict:
     return {"grid": grid.spec(), "n_triangles_min": int(n_min), "n_triangles_max": int(n_max),
-            "alpha": float(alpha), "symmetric_check": bool(symmetric), "depth_mm": float(depth_mm),
+            "alpha": float(alpha), "symmetric_check": bool(symmetric),
+            "min_iou_loss": float(min_iou_loss), "iou_mask_mm_per_px": MASK_MM_PER_PX,
+            "depth_mm": float(depth_mm),
             "hu_clamp": HU_CLAMP, "moments": "exact polygon moments " + ",".join(
                 f"m{p}{q}" for p, q in MOMENT_PQ),
             "anneal": {"t0": _anneal.T0, "cooling_a": _anneal.COOLING_A,
@@ -271,6 +295,7 @@ def build_library(size: int | None = None, seed: int | None = None, *,
                   pattern_size_mm: float | None = None, depth_mm: float | None = None,
                   n_triangles_min: int | None = None, n_triangles_max: int | None = None,
                   alpha: float | None = None, symmetric_check: bool | None = None,
+                  min_iou_loss: float | None = None,
                   max_candidates: int | None = None, progress: bool = True,
                   config=None) -> PatternLibrary:
     """Build a new library of ``size`` patterns; unset parameters come from line_config.yaml.
@@ -287,6 +312,8 @@ def build_library(size: int | None = None, seed: int | None = None, *,
     alpha : dispersion threshold, > 0.
     symmetric_check : also require d(P_j, P_new) > alpha (config default True; False is exactly
         the paper's check).
+    min_iou_loss : also refuse candidates whose centroid-aligned mask IoU loss to a library
+        pattern is <= this (config default 0: off, the paper's library; see tacpat.library.iou).
     max_candidates : stop after this many candidates even if fewer than ``size`` were accepted
         (then the library is smaller; its history says so). Default: no limit.
     progress : show a progress bar on stderr.
@@ -305,13 +332,18 @@ def build_library(size: int | None = None, seed: int | None = None, *,
          "n_max": _pick(n_triangles_max, cfg.n_triangles_max),
          "alpha": _pick(alpha, cfg.alpha), "depth_mm": _pick(depth_mm, cfg.depth_mm)}
     symmetric_check = _pick(symmetric_check, cfg.symmetric_check)
+    min_iou_loss = float(_pick(min_iou_loss, cfg.min_iou_loss))
     if int(size) != size or size < 1:
         raise TacpatError(f"size = {size}: a library needs a whole number >= 1 of patterns")
     grid = check_params(**p)
+    _check_iou(min_iou_loss)
     index = DispersionIndex(np.zeros((0, 7)), p["alpha"], symmetric_check)
+    iou_index = IoUIndex(packed_masks([], grid.size_mm)) if min_iou_loss > 0 else None
     rows, stats = _grow(grid, index, int(size), int(seed), 0, 0, p["n_min"], p["n_max"],
-                        p["depth_mm"], max_candidates, progress, f"build {size} patterns")
-    spec = _spec(grid, p["n_min"], p["n_max"], p["alpha"], p["depth_mm"], symmetric_check)
+                        p["depth_mm"], max_candidates, progress, f"build {size} patterns",
+                        iou_index, min_iou_loss)
+    spec = _spec(grid, p["n_min"], p["n_max"], p["alpha"], p["depth_mm"], symmetric_check,
+                 min_iou_loss)
     spec["seed"] = int(seed)
     spec["history"] = [_history("build", seed, 0, stats)]
     return library_from_rows(rows, spec)
@@ -331,14 +363,25 @@ def expand_library(lib: PatternLibrary, k: int, seed: int, *, max_candidates: in
     grid = check_params(g["grid_rows"], g["grid_cols"], g["pattern_size_mm"],
                         s["n_triangles_min"], s["n_triangles_max"], s["alpha"], s["depth_mm"])
     index = DispersionIndex(lib.hu_log, s["alpha"], s.get("symmetric_check", True))
+    min_iou_loss = float(s.get("min_iou_loss", 0.0))
+    iou_index = None
+    if min_iou_loss > 0:
+        iou_index = IoUIndex(packed_masks([p.triangles_mm for p in lib.patterns], grid.size_mm))
     first_id = int(lib.ids.max()) + 1 if len(lib) else 0
     rows, stats = _grow(grid, index, int(k), int(seed), first_id, first_id,
                         s["n_triangles_min"], s["n_triangles_max"], s["depth_mm"],
-                        max_candidates, progress, f"expand by {k} patterns")
+                        max_candidates, progress, f"expand by {k} patterns", iou_index,
+                        min_iou_loss)
     spec = dict(s)
     spec["history"] = list(s.get("history", [])) + [_history("expand", seed, first_id, stats)]
     table = pd.concat([lib.table, rows], ignore_index=True) if len(rows) else lib.table.copy()
     return PatternLibrary(table, spec)
+
+
+def _check_iou(min_iou_loss: float) -> None:
+    if not np.isfinite(min_iou_loss) or not 0 <= min_iou_loss < 1:
+        raise TacpatError(f"min_iou_loss = {min_iou_loss}: must be in [0, 1) (0 turns the IoU "
+                          "check off; library.min_iou_loss)")
 
 
 def _pick(value, default):

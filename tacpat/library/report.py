@@ -225,6 +225,7 @@ def library_report(lib: PatternLibrary, mm_per_px: float = 0.0634, **iou_kwargs)
     rep["status_counts"] = {s: int((lib.status == s).sum()) for s in STATUSES}
     rep["alpha"] = lib.spec.get("alpha")
     rep["symmetric_check"] = lib.spec.get("symmetric_check")
+    rep["min_iou_loss"] = lib.spec.get("min_iou_loss", 0.0)
     if len(lib) >= 2:
         i = int(np.argmin(nn_d))
         rep["delta_S"] = round(float(nn_d[i]), 6)
@@ -355,5 +356,5 @@ def format_report(rep: dict) -> str:
     for h in rep.get("history", []):
         lines.append(f"{h['op']} seed {h['seed']}: {h['accepted']} accepted of {h['candidates']} "
                      f"candidates ({h['rejected_dispersion']} rejected by dispersion, "
-                     f"{h['failed_anneal']} failed annealing)")
+                     f"{h.get('rejected_iou', 0)} by IoU, {h['failed_anneal']} failed annealing)")
     return "\n".join(lines)
