@@ -112,6 +112,19 @@ def write_sample_parts(folder: str | Path, names: list[str] | None = None) -> di
     return out
 
 
+def ensure_sample_parts(folder: str | Path, names: list[str] | None = None) -> dict[str, Path]:
+    """Write the sample parts that are missing in ``folder`` (e.g. the generated vane.stl).
+
+    Existing files are left alone (the committed STLs stay byte-identical). Returns name -> path.
+    """
+    folder = Path(folder)
+    names = names or list(SAMPLE_PARTS)
+    missing = [n for n in names if not (folder / f"{n}.stl").is_file()]
+    if missing:
+        write_sample_parts(folder, missing)
+    return {n: folder / f"{n}.stl" for n in names}
+
+
 def _to_trimesh(solid: manifold3d.Manifold) -> trimesh.Trimesh:
     mesh = solid.to_mesh64()
     return trimesh.Trimesh(np.asarray(mesh.vert_properties[:, :3], dtype=float),

@@ -202,3 +202,13 @@ def test_recess_bottom_is_the_pattern_not_its_mirror_image():
     iou = (got & want).sum() / (got | want).sum()
     assert iou > 0.97
     assert (got & mirror).sum() / (got | mirror).sum() < iou - 0.1
+
+
+def test_ensure_sample_parts_writes_only_the_missing_ones(tmp_path):
+    from tacpat.sample_parts import ensure_sample_parts, write_sample_parts
+
+    write_sample_parts(tmp_path, ["cube"])
+    stamp = (tmp_path / "cube.stl").stat().st_mtime_ns
+    paths = ensure_sample_parts(tmp_path, ["cube", "stairs"])
+    assert (tmp_path / "cube.stl").stat().st_mtime_ns == stamp
+    assert load_part_mesh(paths["stairs"]).extents == pytest.approx([46.2, 20.3, 30.0], abs=1e-4)
