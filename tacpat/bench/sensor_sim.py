@@ -17,6 +17,7 @@ Run: ``.venv/bin/python -m tacpat.bench sensor_sim`` (part of ``make bench``).
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -82,6 +83,26 @@ def _speed(patterns) -> dict:
             "speedup_vs_plain": round(float(np.median(plain / fast)), 2),
             "ratio_vs_real_sensor_25fps": round(1.0 / float(np.median(fast)) / REAL_SENSOR_FPS, 1),
         }
+    # OpenCV's own threads do not help a frame this small and fight for the cores of a busy machine
+    # (and with worker processes): the same 320 x 240 frames with cv2.setNumThreads(1).
+    params, n = SimParams(), 200
+    poses, pats = _poses(n, seed=1), [patterns[i % len(patterns)] for i in range(n)]
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        grid = render_grid(params)
+        single, cpu = [], []
+        for i, (pattern, pose) in enumerate(zip(pats, poses)):
+            t0, c0 = time.perf_counter(), time.process_time()
+            _render(params, grid, pattern, pose, i, False)
+            single.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)  # CPU time: what the frame costs, load or not
+    finally:
+        cv2.setNumThreads(threads)
+    out["320x240_cv2_one_thread"] = {"frames": n, "median_ms": round(1e3 * float(np.median(single)), 2),
+                                     "best_ms": round(1e3 * float(np.min(single)), 2),
+                                     "cpu_median_ms": round(1e3 * float(np.median(cpu)), 2),
+                                     "fps": round(1.0 / float(np.median(single)), 1)}
     return out
 
 
@@ -121,8 +142,13 @@ def run(out_dir: Path) -> dict:
     print(f"{'grid':10s} {'median ms':>10s} {'best ms':>8s} {'p95 ms':>8s} {'fps':>7s} {'plain ms':>9s} "
           f"{'speedup':>8s} {'x real 25 fps':>14s}")
     for label, s in speed.items():
+        if "plain_median_ms" not in s:
+            print(f"{label}: median {s['median_ms']:.2f} ms, best {s['best_ms']:.2f} ms, {s['fps']:.1f} fps, "
+                  f"CPU time median {s['cpu_median_ms']:.2f} ms")
+            continue
         print(f"{label:10s} {s['median_ms']:10.2f} {s['best_ms']:8.2f} {s['p95_ms']:8.2f} {s['fps']:7.1f} "
               f"{s['plain_median_ms']:9.2f} {s['speedup_vs_plain']:8.2f} {s['ratio_vs_real_sensor_25fps']:14.1f}")
+    print(f"(load average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores)")
     realism = {ref: validate(ref) for ref in ("flat", "taxim")}
     print("\nrealism on the 24 real ball presses (MAE 0..255 per channel R,G,B; SSIM)")
     for ref, r in realism.items():
@@ -143,7 +169,7 @@ def run(out_dir: Path) -> dict:
     cv2.imwrite(str(out_dir / "sensor_sim_example.png"), np.concatenate(
         [example.rgb, cv2.cvtColor((255 * example.depth_mm / max(1e-6, example.depth_mm.max())).astype(np.uint8),
                                    cv2.COLOR_GRAY2RGB)], axis=1)[..., ::-1])
-    return {"speed": speed,
+    return {"speed": speed, "load_average": list(os.getloadavg()), "cpu_count": os.cpu_count(),
             "realism": {ref: {k: r[k] for k in ("sim", "background", "n_presses", "ball_diameter_mm")}
                         for ref, r in realism.items()},
             "slope_scale_check": slopes, "resampling": resampling, "recess_contrast": contrast}
