@@ -24,6 +24,7 @@ import hashlib
 import os
 import tempfile
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
@@ -303,6 +304,9 @@ class _Scorer:
         crop[vs - v0:ve - v0, us - u0:ue - u0] = mask[vs:ve, us:ue]
         win[vs - v0:ve - v0, us - u0:ue - u0] = window[vs:ve, us:ue]
         self.crop, self.win = crop, win
+        self._crop_u8, self._win_u8 = crop.view(np.uint8), win.view(np.uint8)
+        self._buf = np.zeros((size, size), np.uint8)
+        self._half_px = (size - 1) / 2.0
         self.all_window = bool(win.all())
         self.n_outside = int(mask.sum() - crop.sum())  # imprint pixels beyond the crop count as union
         self.n_mask = int(mask.sum())
@@ -313,13 +317,27 @@ class _Scorer:
         self.evals = 0
 
     def loss(self, row: int, x_mm: float, y_mm: float, theta_deg: float) -> float:
+        """IoU loss of the imprint against pattern ``row`` at pose (x_mm, y_mm, theta_deg)."""
         self.evals += 1
-        p = library_mask(self.index.triangles_mm[row], self.mm_per_px, self.shape, x_mm - self.centre_mm[0],
-                         y_mm - self.centre_mm[1], theta_deg, self.index.kernel)
+        if self.index.kernel is not None:
+            p = library_mask(self.index.triangles_mm[row], self.mm_per_px, self.shape, x_mm - self.centre_mm[0],
+                             y_mm - self.centre_mm[1], theta_deg, self.index.kernel).view(np.uint8)
+        else:
+            # The hot loop: the same raster as tacpat.pattern.rasterize_mask (pixel centres,
+            # 1/256 px vertices), drawn into a reused buffer, counted by OpenCV.
+            t = np.deg2rad(theta_deg)
+            c, s_ = np.cos(t), np.sin(t)
+            pts = self.index.triangles_mm[row] @ np.array([[c, s_], [-s_, c]])
+            pts += (x_mm - self.centre_mm[0], y_mm - self.centre_mm[1])
+            pts *= 1.0 / self.mm_per_px
+            pts += self._half_px
+            p = self._buf
+            p.fill(0)
+            cv2.fillPoly(p, list(np.round(pts * 256.0).astype(np.int32)), 1, lineType=cv2.LINE_8, shift=8)
         if not self.all_window:
-            p = p & self.win  # pattern pixels the sensor could not see are not counted against it
-        inter = np.count_nonzero(p & self.crop)
-        union = np.count_nonzero(p | self.crop) + self.n_outside
+            p = cv2.bitwise_and(p, self._win_u8)  # pattern pixels the sensor could not see do not count
+        inter = cv2.countNonZero(cv2.bitwise_and(p, self._crop_u8))
+        union = cv2.countNonZero(cv2.bitwise_or(p, self._crop_u8)) + self.n_outside
         return 1.0 - inter / union if union else 1.0
 
     def initial_pose(self, row: int, theta_deg: float) -> tuple[float, float]:
@@ -372,7 +390,7 @@ class _Scorer:
         return x_mm, y_mm
 
     def refine(self, cand: Candidate, step_px: float = 0.5, step_deg: float = 0.5,
-               levels: int = 3) -> Candidate:
+               levels: int = 2) -> Candidate:
         """Pattern search on the exact IoU loss in (x, y, theta), halving the steps each level."""
         x, y, t, best = cand.x_mm, cand.y_mm, cand.theta_deg, cand.loss
         # The polar correlation can miss the rotation by a few degrees on nearly symmetric
@@ -395,23 +413,31 @@ class _Scorer:
         return Candidate(cand.row, best, x, y, t, refined=True)
 
 
-def _best_rotation_deg(harm_a: np.ndarray, harm_b: np.ndarray, max_theta_deg: float) -> float:
-    """Angle theta (deg) that turns profile b onto profile a, within +-max_theta_deg.
-
-    ``harm_*`` are the angular Fourier coefficients 1..K of the polar profiles (n_rings, K); their
-    circular cross-correlation, evaluated on a 0.25 deg grid inside the allowed range, peaks at theta.
-    """
-    cross = (harm_a * np.conj(harm_b)).sum(axis=0)  # (K,)
-    k = np.arange(1, cross.size + 1)
+@lru_cache(maxsize=8)
+def _rotation_basis(max_theta_deg: float, n_harmonics: int) -> tuple[np.ndarray, np.ndarray]:
     grid_deg = np.arange(-max_theta_deg, max_theta_deg + 1e-9, 0.25)
-    corr = (cross[None, :] * np.exp(1j * np.deg2rad(grid_deg)[:, None] * k[None, :])).real.sum(axis=1)
-    i = int(np.argmax(corr))
-    if 0 < i < len(corr) - 1:
-        cm, c0, cp = corr[i - 1], corr[i], corr[i + 1]
-        denom = cm - 2 * c0 + cp
-        if denom < 0:
-            return float(grid_deg[i] + 0.25 * 0.5 * (cm - cp) / denom)
-    return float(grid_deg[i])
+    k = np.arange(1, n_harmonics + 1)
+    return grid_deg, np.exp(1j * np.deg2rad(grid_deg)[None, :] * k[:, None])  # (K, G)
+
+
+def _best_rotations_deg(harm_a: np.ndarray, harm_b: np.ndarray, max_theta_deg: float) -> np.ndarray:
+    """Angles theta (deg) that turn each profile b onto profile a, within +-max_theta_deg.
+
+    ``harm_a`` (n_rings, K) and ``harm_b`` (C, n_rings, K) are angular Fourier coefficients 1..K of
+    polar profiles; their circular cross-correlation, evaluated on a 0.25 deg grid inside the
+    allowed range and refined by a parabola through the peak, is highest at theta.
+    """
+    cross = np.einsum("rk,crk->ck", harm_a, np.conj(harm_b))  # (C, K)
+    grid_deg, basis = _rotation_basis(float(max_theta_deg), cross.shape[1])
+    corr = (cross @ basis).real  # (C, G)
+    i = np.argmax(corr, axis=1)
+    inner = (i > 0) & (i < corr.shape[1] - 1)
+    ic = np.clip(i, 1, corr.shape[1] - 2)
+    rows = np.arange(len(i))
+    cm, c0, cp = corr[rows, ic - 1], corr[rows, ic], corr[rows, ic + 1]
+    denom = cm - 2 * c0 + cp
+    frac = np.where(inner & (denom < 0), 0.5 * (cm - cp) / np.where(denom < 0, denom, -1.0), 0.0)
+    return grid_deg[i] + 0.25 * frac
 
 
 @dataclass(frozen=True)
@@ -425,6 +451,8 @@ class RankParams:
         ``margin`` of the best refined loss is refined too, and the second-best loss is exact
     margin : the decision margin (the refinement must cover the competitors inside it)
     full_search_below : candidate sets this small skip the descriptor shortlist
+    robust_top : in a robust or incomplete search, the best coarse candidates re-placed by the
+        trimmed centroid
     """
 
     shortlist: int = 24
@@ -432,6 +460,7 @@ class RankParams:
     refine_slack: float = 0.12
     margin: float = 0.05
     full_search_below: int = 64
+    robust_top: int = 48
 
 
 def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, rows: np.ndarray | None,
@@ -468,16 +497,29 @@ def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, r
     else:
         short = pool
     harm = np.fft.rfft(profile, axis=1)[:, 1:N_PHASE_HARMONICS + 1]
+    thetas = _best_rotations_deg(harm, index.harmonics[short], params.max_theta_deg)
     coarse = []
-    for row in short:
-        theta = _best_rotation_deg(harm, index.harmonics[row], params.max_theta_deg)
+    for row, theta in zip(short, thetas):
         x, y = scorer.initial_pose(row, theta)
         if incomplete:
-            x, y = scorer.clipped_centroid_pose(int(row), theta, x, y)
-        if incomplete or robust:
-            x, y = scorer.trimmed_centroid_pose(int(row), theta, x, y)
+            # The visible part's polar profile misleads the rotation estimate: also try the
+            # nominal rotation (the gripper aligns the part to its fingers) and keep the better.
+            x, y = scorer.clipped_centroid_pose(int(row), theta, x, y, iterations=2)
+            first = Candidate(int(row), scorer.loss(int(row), x, y, theta), x, y, theta)
+            x0, y0 = scorer.clipped_centroid_pose(int(row), 0.0, *scorer.initial_pose(row, 0.0), iterations=2)
+            second = Candidate(int(row), scorer.loss(int(row), x0, y0, 0.0), x0, y0, 0.0)
+            coarse.append(min(first, second, key=lambda c: c.loss))
+            continue
         coarse.append(Candidate(int(row), scorer.loss(int(row), x, y, theta), x, y, theta))
     coarse.sort(key=lambda c: c.loss)
+    if incomplete or robust:
+        # The trimmed centroid (robust to lost or unseen pieces) for the best coarse candidates.
+        for i, c in enumerate(coarse[:params.robust_top]):
+            x, y = scorer.trimmed_centroid_pose(c.row, c.theta_deg, c.x_mm, c.y_mm)
+            loss = scorer.loss(c.row, x, y, c.theta_deg)
+            if loss < c.loss:
+                coarse[i] = Candidate(c.row, loss, x, y, c.theta_deg)
+        coarse.sort(key=lambda c: c.loss)
     # Refine the best; then every candidate that could still come within the margin after refining.
     done: list[Candidate] = []
     for c in coarse:

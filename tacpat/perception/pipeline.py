@@ -33,6 +33,7 @@ from tacpat.perception.classify import (
     RankParams,
     build_index,
     cache_key,
+    library_mask,
     load_index,
     rank_candidates,
     save_index,
@@ -246,7 +247,13 @@ def identify_frame(frame: TactileFrame, library, candidates=None, config: LineCo
         r = index._row[frame.truth.pattern_id]
         truth_rank = short.index(r) if r in short else -1
     nn = float(index.nn_loss[best.row])
-    accept = min(cfg.max_loss, cfg.accept_fraction * nn) if np.isfinite(nn) else cfg.max_loss
+    if seg.incomplete:
+        # Part of the pattern is out of view: what must be separable is the visible part.
+        nn = min(nn, _visible_separation(index, frame, seg, best, ranked, rp))
+    # An imprint cut by the edge of the view is searched without the shortlist and the search can
+    # miss the true pattern's alignment; only a close match is trusted then.
+    cap = cfg.max_loss_incomplete if seg.incomplete else cfg.max_loss
+    accept = min(cap, cfg.accept_fraction * nn) if np.isfinite(nn) else cap
     common = {"iou_loss": l1, "margin": l2 - l1, "best_id": best_id, "second_id": second_id,
               "incomplete": seg.incomplete, "full_search": full_search or seg.incomplete,
                   "shortlist_rank": truth_rank, "iou_pose": (best.x_mm, best.y_mm, best.theta_deg), "seg": seg}
@@ -272,6 +279,24 @@ def identify_frame(frame: TactileFrame, library, candidates=None, config: LineCo
                           timings_ms={k: round(v, 3) for k, v in timings.items()}, segmentation=seg)
 
 
+def _visible_separation(index: LibraryIndex, frame: TactileFrame, seg: Segmentation, best, ranked,
+                        rp: RankParams, n_rivals: int = 12) -> float:
+    """Best-aligned loss between the winner's ideal mask, cut to the sensing window, and its rivals.
+
+    The rivals are the imprint's next best candidates: by the triangle inequality a pattern far from
+    the imprint is also far from the winner's visible part.
+    """
+    rivals = np.array([c.row for c in ranked[1:1 + n_rivals]], np.int64)
+    if rivals.size == 0:
+        return 1.0
+    ideal = library_mask(index.triangles_mm[best.row], index.mm_per_px, frame.shape_hw, best.x_mm, best.y_mm,
+                         best.theta_deg, index.kernel) & seg.window
+    if not ideal.any():
+        return 0.0
+    again = rank_candidates(index, ideal, seg.window, rivals, rp, incomplete=True)
+    return float(again[0].loss) if again else 1.0
+
+
 def _register(frame: TactileFrame, seg: Segmentation, pattern, version, init_pose, method: str, voxel_mm: float,
               cache_dir: Path | None, edge_fraction: float = 0.995) -> Registration:
     h, w = frame.shape_hw
@@ -287,7 +312,8 @@ def _register(frame: TactileFrame, seg: Segmentation, pattern, version, init_pos
     vis = None if not seg.incomplete else visible
     if method == "contour":
         outline = pattern_outline_mm(pattern.triangles_mm)
-        return register_contour(outline, imprint_contour_mm(frame, seg, edge_fraction), init_pose, visible=vis)
+        contour, normals = imprint_contour_mm(frame, seg, edge_fraction)
+        return register_contour(outline, contour, init_pose, visible=vis, normals=normals)
     source = _PointClouds.get(pattern, str(version), cache_dir)
     target = frame.point_cloud_mm(seg.mask)
     return register(source, target, init_pose, method=method, voxel_mm=voxel_mm, visible=vis)

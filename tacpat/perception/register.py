@@ -16,7 +16,7 @@ ICP is not offered: in the projected clouds every normal is +z, which constrains
 Fitness and RMSE are computed the same way for every method (see :func:`fit_quality`).
 
 ``contour`` (ours, not in the paper) registers outlines instead of filled regions: the pattern's
-outline (triangle edges not shared by two triangles, sampled every 0.02 mm) against the imprint's
+outline (triangle edges not shared by two triangles, sampled every 0.04 mm) against the imprint's
 sub-pixel outline (marching squares on the depth map at the segmentation level), by 2D ICP with
 closed-form (Kabsch) steps. Interior points carry no information about the pose; the outline does.
 """
@@ -156,7 +156,7 @@ def _icp(src: np.ndarray, tgt: np.ndarray, voxel_mm: float, method: str, max_ite
     return np.asarray(res.transformation)
 
 
-def pattern_outline_mm(triangles_mm: np.ndarray, step_mm: float = 0.02) -> np.ndarray:
+def pattern_outline_mm(triangles_mm: np.ndarray, step_mm: float = 0.04) -> np.ndarray:
     """(M, 2) points along the outline of a union of edge-to-edge triangles, pattern frame, mm.
 
     An edge shared by two triangles is interior; the others form the outline (the library's
@@ -178,39 +178,53 @@ def pattern_outline_mm(triangles_mm: np.ndarray, step_mm: float = 0.02) -> np.nd
 
 
 def register_contour(outline_pattern_mm: np.ndarray, contour_sensor_mm: np.ndarray,
-                     init_pose: tuple[float, float, float], visible=None, max_iterations: int = 30,
-                     max_distance_mm: float = 0.3, trim: float = 1.0) -> Registration:
-    """2D ICP of the pattern outline onto the imprint's sub-pixel outline (see the module docstring)."""
+                     init_pose: tuple[float, float, float], visible=None, normals: np.ndarray | None = None,
+                     max_iterations: int = 30, max_distance_mm: float = 0.3) -> Registration:
+    """2D ICP of the pattern outline onto the imprint's sub-pixel outline (see the module docstring).
+
+    With ``normals`` (unit normals of the imprint outline) each step minimises point-to-line
+    distances (Gauss-Newton in x, y, theta), which does not pull points along the outline towards
+    the nearest contour vertex; without, point-to-point with closed-form (Kabsch) steps.
+    """
     src = np.asarray(outline_pattern_mm, float)
     tgt = np.asarray(contour_sensor_mm, float)
     if len(src) < 3 or len(tgt) < 3:
         raise TacpatError("contour registration needs at least 3 outline points")
     tree = cKDTree(tgt)
     x, y, theta = init_pose
-    for it in range(max_iterations):
-        R = np.array([[np.cos(np.radians(theta)), -np.sin(np.radians(theta))],
-                      [np.sin(np.radians(theta)), np.cos(np.radians(theta))]])
-        posed = src @ R.T + (x, y)
+
+    def posed_at(x, y, theta):
+        c, s_ = np.cos(np.radians(theta)), np.sin(np.radians(theta))
+        return src @ np.array([[c, -s_], [s_, c]]).T + (x, y)
+
+    for _ in range(max_iterations):
+        posed = posed_at(x, y, theta)
         keep = np.ones(len(src), bool) if visible is None else visible(posed)
         d, j = tree.query(posed, distance_upper_bound=max_distance_mm)
         ok = keep & np.isfinite(d)
         if ok.sum() < 3:
             break
-        if trim < 1.0:  # trimmed ICP: faint outline parts (small recesses the gel barely enters) drop out
-            ok &= d <= np.quantile(d[ok], trim)
         p, q = posed[ok], tgt[j[ok]]
-        pc, qc = p.mean(axis=0), q.mean(axis=0)
-        h = (p - pc).T @ (q - qc)
-        dth = np.arctan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])  # optimal 2D rotation (Kabsch)
-        c, s = np.cos(dth), np.sin(dth)
-        Rd = np.array([[c, -s], [s, c]])
-        t_new = qc - Rd @ pc + Rd @ np.array([x, y])
-        x, y, theta = float(t_new[0]), float(t_new[1]), float(theta + np.degrees(dth))
-        if abs(dth) < 1e-6 and np.hypot(*(qc - Rd @ pc)) < 1e-6:
+        centre = np.array([x, y])
+        if normals is not None:
+            n = normals[j[ok]]
+            rel = p - centre
+            # residual n.(p - q); d/dtheta of p = J rel with J = [[0, -1], [1, 0]] (per radian)
+            a = np.column_stack([n[:, 0], n[:, 1], n[:, 1] * rel[:, 0] - n[:, 0] * rel[:, 1]])
+            b = -np.einsum("ij,ij->i", n, p - q)
+            sol = np.linalg.solve(a.T @ a + 1e-12 * np.eye(3), a.T @ b)  # normal equations, 3 x 3
+            dx, dy, dth = float(sol[0]), float(sol[1]), float(sol[2])
+        else:
+            pc, qc = p.mean(axis=0), q.mean(axis=0)
+            hm = (p - pc).T @ (q - qc)
+            dth = float(np.arctan2(hm[0, 1] - hm[1, 0], hm[0, 0] + hm[1, 1]))  # Kabsch in 2D
+            c, s_ = np.cos(dth), np.sin(dth)
+            t_new = qc - np.array([[c, -s_], [s_, c]]) @ (pc - centre)
+            dx, dy = float(t_new[0] - x), float(t_new[1] - y)
+        x, y, theta = x + dx, y + dy, theta + float(np.degrees(dth))
+        if abs(dth) < 1e-5 and np.hypot(dx, dy) < 1e-4:  # 0.0006 deg, 0.1 um: converged
             break
-    R = np.array([[np.cos(np.radians(theta)), -np.sin(np.radians(theta))],
-                  [np.sin(np.radians(theta)), np.cos(np.radians(theta))]])
-    posed = src @ R.T + (x, y)
+    posed = posed_at(x, y, theta)
     if visible is not None:
         posed = posed[visible(posed)]
     fitness, rmse = fit_quality(posed, tgt, 0.1)

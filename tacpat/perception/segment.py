@@ -210,8 +210,8 @@ def make_segmenter(name: str, weights: Path | None = None) -> Segmenter:
     raise TacpatError(f"unknown segmenter {name!r}; use 'classical' or 'fastsam'")
 
 
-def imprint_contour_mm(frame: TactileFrame, seg: Segmentation, edge_fraction: float) -> np.ndarray:
-    """(K, 2) sub-pixel outline of the imprint in the sensor frame, mm.
+def imprint_contour_mm(frame: TactileFrame, seg: Segmentation, edge_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2) sub-pixel outline of the imprint in the sensor frame, mm, and its (K, 2) unit normals.
 
     Marching squares (skimage) on depth / face depth at ``edge_fraction``, the level that defines
     the mask, on a crop around the mask; only outline points next to the mask and inside the
@@ -231,11 +231,23 @@ def imprint_contour_mm(frame: TactileFrame, seg: Segmentation, edge_fraction: fl
     near = cv2.dilate(seg.mask[v0:v1, u0:u1].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     inner = cv2.erode(seg.window[v0:v1, u0:u1].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     ratio = np.where(near, ratio, 1.0)  # other low regions do not make contours
-    pts = [c for c in find_contours(ratio, edge_fraction) if len(c) >= 2]
+    pts, tangents = [], []
+    for c in find_contours(ratio, edge_fraction):
+        if len(c) < 3:
+            continue
+        closed = np.allclose(c[0], c[-1])
+        nxt = np.roll(c, -1, axis=0) if closed else np.vstack([c[1:], c[-1:]])
+        prv = np.roll(c, 1, axis=0) if closed else np.vstack([c[:1], c[:-1]])
+        pts.append(c)
+        tangents.append(nxt - prv)
     if not pts:
-        return np.zeros((0, 2))
-    rc = np.concatenate(pts)
-    ri, ci = np.clip(np.round(rc[:, 0]).astype(int), 0, v1 - v0 - 1), np.clip(np.round(rc[:, 1]).astype(int), 0, u1 - u0 - 1)
-    rc = rc[inner[ri, ci]]
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    rc, tg = np.concatenate(pts), np.concatenate(tangents)
+    ri = np.clip(np.round(rc[:, 0]).astype(int), 0, v1 - v0 - 1)
+    ci = np.clip(np.round(rc[:, 1]).astype(int), 0, u1 - u0 - 1)
+    keep = inner[ri, ci] & (np.hypot(tg[:, 0], tg[:, 1]) > 1e-9)
+    rc, tg = rc[keep], tg[keep]
     uv = np.column_stack([rc[:, 1] + u0, rc[:, 0] + v0])
-    return mm_from_px(uv, (h, w), frame.mm_per_px)
+    normal = np.column_stack([-tg[:, 0], tg[:, 1]])  # (u, v) normal: tangent (du, dv) turned by 90 deg
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    return mm_from_px(uv, (h, w), frame.mm_per_px), normal
