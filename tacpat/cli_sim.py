@@ -103,6 +103,8 @@ def _write_png(path: Path, rgb) -> None:
 def validate_cmd(
     reference: Annotated[str, typer.Option(
         "--reference", help="lookup reference: flat (default) or taxim")] = "flat",
+    downsample: Annotated[int, typer.Option(
+        "--downsample", help="compare on a grid this many times coarser (2: 320x240 at 0.059 mm/px)")] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="print the full result as JSON on stdout")] = False,
 ) -> None:
     """Render the 24 real GelSight Mini ball presses and compare with the real images."""
@@ -111,8 +113,10 @@ def validate_cmd(
 
     if reference not in ("flat", "taxim"):
         raise TacpatError(f"--reference {reference!r}: choose flat or taxim")
+    if downsample not in (1, 2, 4, 8):
+        raise TacpatError(f"--downsample {downsample}: choose 1, 2, 4 or 8")
     with progress_bar("rendering ball presses", 24, enabled=not as_json) as advance:
-        result = validate(reference, progress=advance)
+        result = validate(reference, progress=advance, downsample=downsample)
     if as_json:
         typer.echo(json.dumps(result, indent=2))
         return
@@ -121,8 +125,9 @@ def validate_cmd(
 
 def format_validation(result: dict) -> str:
     """The validation means as a small text table."""
+    h, w = result["shape_hw"]
     lines = [(f"{result['n_presses']} real GelSight Mini ball presses (ball {result['ball_diameter_mm']} mm, "
-             f"{result['mm_per_px']} mm/px), lookup reference {result['lookup_reference']!r}"),
+              f"{w}x{h} at {result['mm_per_px']} mm/px), lookup reference {result['lookup_reference']!r}"),
              (f"{'':12s} {'MAE R,G,B (frame)':>22s} {'MAE R,G,B (contact)':>24s} {'SSIM frame':>11s} "
              f"{'SSIM contact':>13s}")]
     for kind, name in (("sim", "simulator"), ("background", "background")):

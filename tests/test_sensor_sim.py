@@ -302,3 +302,11 @@ def test_sub_pixel_poses_move_the_imprint_without_snapping_to_pixels():
     for dx, dy in [(0.02, 0.0), (0.0, 0.03), (0.5, -0.25), (1.7, 0.9)]:
         moved = centroid(_frame(x=dx, y=dy)) - base
         assert np.allclose(moved, np.array([dx, dy]) / PARAMS.mm_per_px, atol=0.2), (dx, dy, moved)
+
+
+def test_pressing_deeper_than_the_engraving_reaches_its_bottom():
+    # 1.3 mm into the gel with a 1 mm recess: the recess bottom itself presses 0.3 mm
+    f = _frame(press_depth_mm=1.3)
+    recess = rasterize_mask(L.triangles_mm, PARAMS.mm_per_px, PARAMS.shape_hw)
+    assert f.depth_mm[recess].min() >= 0.3 - 1e-4
+    assert f.depth_mm.max() == pytest.approx(1.3, abs=1e-5)

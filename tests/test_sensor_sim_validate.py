@@ -60,6 +60,16 @@ def test_simulator_beats_the_unshaded_background_on_real_presses():
     assert all(s <= b + 0.05 for s, b in zip(sim["mae_rgb"], bg["mae_rgb"]))
 
 
+def test_realism_holds_at_the_lines_resolution():
+    # 320 x 240 over the calibration's field of view: real images area-averaged, the simulator
+    # rendering directly on the coarse grid
+    result = validate("flat", presses=load_ball_presses()[1::6], downsample=2)
+    assert result["shape_hw"] == [240, 320] and result["mm_per_px"] == pytest.approx(0.059)
+    sim, bg = result["sim"], result["background"]
+    assert all(s < 0.8 * b for s, b in zip(sim["mae_contact_rgb"], bg["mae_contact_rgb"]))
+    assert sim["ssim_contact"] > bg["ssim_contact"]
+
+
 def test_swapped_colour_channels_would_be_caught():
     # taxim's note: the table's R and B are swapped. Rendering with R and B exchanged must score
     # worse than the background in R and B: the validation can tell a wrong optic from a right one

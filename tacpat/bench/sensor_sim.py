@@ -150,11 +150,12 @@ def run(out_dir: Path) -> dict:
               f"{s['plain_median_ms']:9.2f} {s['speedup_vs_plain']:8.2f} {s['ratio_vs_real_sensor_25fps']:14.1f}")
     print(f"(load average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores)")
     realism = {ref: validate(ref) for ref in ("flat", "taxim")}
+    realism["flat_320x240"] = validate("flat", downsample=2)
     print("\nrealism on the 24 real ball presses (MAE 0..255 per channel R,G,B; SSIM)")
     for ref, r in realism.items():
         for kind in ("sim", "background"):
             m = r[kind]
-            print(f"  {ref:6s} {kind:10s} frame MAE {m['mae_rgb']}  contact MAE {m['mae_contact_rgb']}  "
+            print(f"  {ref:12s} {kind:10s} frame MAE {m['mae_rgb']}  contact MAE {m['mae_contact_rgb']}  "
                   f"SSIM {m['ssim']:.4f}  contact SSIM {m['ssim_contact']:.4f}")
     slopes = slope_scale_sensitivity()
     print("slope-scale check (all slopes x k; k = 1 should fit best): " + ", ".join(
@@ -170,6 +171,7 @@ def run(out_dir: Path) -> dict:
         [example.rgb, cv2.cvtColor((255 * example.depth_mm / max(1e-6, example.depth_mm.max())).astype(np.uint8),
                                    cv2.COLOR_GRAY2RGB)], axis=1)[..., ::-1])
     return {"speed": speed, "load_average": list(os.getloadavg()), "cpu_count": os.cpu_count(),
-            "realism": {ref: {k: r[k] for k in ("sim", "background", "n_presses", "ball_diameter_mm")}
+            "realism": {ref: {k: r[k] for k in ("sim", "background", "n_presses", "ball_diameter_mm", "shape_hw",
+                                                "mm_per_px")}
                         for ref, r in realism.items()},
             "slope_scale_check": slopes, "resampling": resampling, "recess_contrast": contrast}

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from skimage.metrics import structural_similarity
 
@@ -88,14 +89,30 @@ def render_ball_press(real: BallPress, params: SimParams) -> np.ndarray:
     return render_surface(z, params=params, noise_scale=0.0).rgb
 
 
+def downsample_press(press: BallPress, factor: int) -> BallPress:
+    """A real press area-averaged by an integer factor, its labels scaled to the coarser pixels."""
+    h, w = press.rgb.shape[:2]
+    rgb = cv2.resize(press.rgb, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+    centre = (np.asarray(press.centre_px, float) + 0.5) / factor - 0.5  # pixel centres, tacpat.frames
+    return BallPress(rgb=rgb, centre_px=centre, radius_px=press.radius_px / factor)
+
+
 def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = None,
-             progress=None) -> dict:
+             progress=None, downsample: int = 1) -> dict:
     """Score the simulator and the unshaded-background baseline on the real ball presses.
+
+    ``downsample`` > 1 compares on a coarser grid (the real images area-averaged, the simulator
+    rendering directly at ``downsample`` x 0.0295 mm/px): 2 gives 320 x 240 at 0.059 mm/px, the
+    line's resolution over the calibration's field of view.
 
     Returns a dict with per-press rows and the means (``sim`` and ``background`` entries).
     """
     presses = load_ball_presses() if presses is None else presses
     params = SimParams.calibration_grid(lookup_reference=lookup_reference)
+    if downsample > 1:
+        presses = [downsample_press(p, downsample) for p in presses]
+        params = SimParams(width_px=params.width_px // downsample, height_px=params.height_px // downsample,
+                           mm_per_px=params.mm_per_px * downsample, lookup_reference=lookup_reference)
     background = render_surface(np.full(render_grid(params).padded_hw, _FAR_Z_MM, np.float32),
                                 params=params, noise_scale=0.0).background_rgb
     rows = []
@@ -113,7 +130,7 @@ def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = N
                 "ssim": round(float(np.mean([x.ssim for x in s])), 4),
                 "ssim_contact": round(float(np.mean([x.ssim_contact for x in s])), 4)}
 
-    return {"n_presses": len(rows), "ball_diameter_mm": BALL_DIAMETER_MM,
+    return {"n_presses": len(rows), "ball_diameter_mm": BALL_DIAMETER_MM, "shape_hw": list(params.shape_hw),
             "mm_per_px": params.mm_per_px, "lookup_reference": lookup_reference,
             "sim": mean("sim"), "background": mean("background"),
             "per_press": [{"press": r["press"], "radius_px": r["radius_px"],
