@@ -310,3 +310,12 @@ def test_pressing_deeper_than_the_engraving_reaches_its_bottom():
     recess = rasterize_mask(L.triangles_mm, PARAMS.mm_per_px, PARAMS.shape_hw)
     assert f.depth_mm[recess].min() >= 0.3 - 1e-4
     assert f.depth_mm.max() == pytest.approx(1.3, abs=1e-5)
+
+
+def test_simulated_frame_converts_to_a_point_cloud_of_the_pressed_gel():
+    f = _frame(x=1.0)
+    pts = f.point_cloud_mm(min_depth_mm=0.01)
+    assert pts.shape[1] == 3 and len(pts) > 0.9 * 240 * 320
+    assert np.isclose(pts[:, 2].min(), -PRESS_MM, atol=1e-5)  # z = -indentation, towards the camera
+    low = pts[pts[:, 2] > -PRESS_MM + 0.05]                   # the engraving shows as low indentation
+    assert np.allclose(low[:, :2].mean(axis=0), [1.0, 0.0], atol=0.15)

@@ -90,7 +90,8 @@ class SimParams:
     marker_radius_mm : float
         Radius of a marker dot.
     supersample : int
-        Sub-pixels per pixel and axis when rasterising the part surface (anti-aliasing).
+        Sub-pixels per pixel and axis for the engraving outline (anti-aliasing), and sub-pixel rays
+        per axis where a mesh surface steps.
     lookup_reference : "flat" or "taxim"
         "flat": colour change relative to the lookup at zero slope, so an untouched or evenly
         pressed flat gel shows the background exactly (measured closer to the real presses);
