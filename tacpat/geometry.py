@@ -1,8 +1,8 @@
 """Pattern geometry: the engraving solid and its STL, the 2D mask, the registration point cloud.
 
-Everything here is in the pattern frame (:mod:`tacpat.frames`): x/y in the part face, z out of the
-face, origin at the pattern's area centroid. ``z = 0`` is the part face and the recess bottoms at
-``z = -depth_mm``.
+Everything here is in the pattern frame (:mod:`tacpat.frames`): x/y in the part face, z into the
+part (the direction the tactile sensor looks), origin at the pattern's area centroid. ``z = 0`` is
+the part face and the recess bottoms at ``z = +depth_mm``.
 
 The pattern region is the union of the pattern's triangles (``manifold3d.CrossSection``, exact
 polygon clipping). Two triangles of a pattern may touch at a single corner; extruded as is, that
@@ -34,7 +34,7 @@ from tacpat.errors import TacpatError
 from tacpat.pattern import Pattern, rasterize_mask
 
 # Bump when the geometry of derived artefacts changes: old cache entries then stop matching.
-GEOMETRY_VERSION = 1
+GEOMETRY_VERSION = 2  # 2: pattern frame z into the part (recess at z > 0)
 # Radius of the morphological closing that turns corner-only contacts into thin bridges.
 BRIDGE_MM = 0.01
 # Default height of the cutter above the part face, so the boolean never meets a coplanar face.
@@ -69,14 +69,15 @@ def pattern_region(pattern: Pattern) -> manifold3d.CrossSection:
 
 def pattern_solid(pattern: Pattern, overshoot_mm: float = DEFAULT_OVERSHOOT_MM,
                   cache: GeometryCache | None = None) -> trimesh.Trimesh:
-    """The engraving solid: the pattern region extruded from ``-depth_mm`` to ``+overshoot_mm``.
+    """The engraving solid: the pattern region extruded from ``-overshoot_mm`` to ``+depth_mm``.
 
     Parameters
     ----------
     pattern : Pattern
         Its ``depth_mm`` is the engraving depth.
     overshoot_mm : float
-        Height above the face (z = 0), so the cut is clean; 0 gives the recess itself.
+        Height outside the face (z = 0 down to -overshoot_mm), so the cut is clean; 0 gives the
+        recess itself.
     cache : GeometryCache, optional
         Reuse a stored solid for the same pattern and parameters.
 
@@ -92,7 +93,7 @@ def pattern_solid(pattern: Pattern, overshoot_mm: float = DEFAULT_OVERSHOOT_MM,
 
     def build() -> trimesh.Trimesh:
         height = pattern.depth_mm + overshoot_mm
-        solid = pattern_region(pattern).extrude(height).translate((0.0, 0.0, -pattern.depth_mm))
+        solid = pattern_region(pattern).extrude(height).translate((0.0, 0.0, -overshoot_mm))
         mesh = solid.to_mesh64()
         out = trimesh.Trimesh(np.asarray(mesh.vert_properties[:, :3], dtype=float),
                               np.asarray(mesh.tri_verts, dtype=np.int64))
@@ -129,7 +130,7 @@ def pattern_point_cloud_mm(pattern: Pattern, edge_mm: float = 0.1, voxel_mm: flo
                            cache: GeometryCache | None = None) -> np.ndarray:
     """Registration point cloud of the pattern surface, as in the paper (§III-B).
 
-    The recess surface (the pattern solid from ``z = -depth_mm`` to ``z = 0``: bottom, walls and
+    The recess surface (the pattern solid from ``z = 0`` to ``z = +depth_mm``: bottom, walls and
     the opening at the face) is subdivided with trimesh until every edge is at most ``edge_mm``;
     its vertices are voxelised with Open3D (one point per ``voxel_mm`` voxel, the voxel mean).
 

@@ -105,7 +105,8 @@ def test_job_augments_good_parts_and_reports_each_bad_one(job_dir):
     assert table.num_rows == len(manifest.parts)
     row = by_part["cube-1"]
     T = np.array(row["T_part_pattern"]).reshape(4, 4)
-    assert np.allclose(T[:3, 2], [0, -1, 0]) and row["destination"] == "BOX-C"
+    # pattern z points into the part: the -y face is carved towards +y
+    assert np.allclose(T[:3, 2], [0, 1, 0]) and row["destination"] == "BOX-C"
     assert row["source_sha256"] and row["library_version"] == VERSION
     # 3MF with every augmented part, and the report.
     scene = trimesh.load(out / "job.3mf")

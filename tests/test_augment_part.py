@@ -57,7 +57,8 @@ def test_cube_default_face_pose_and_carve(tmp_path):
     T = placement.T_part_pattern
     # Sensor side -y (x and y tie), pattern z = outward normal, y = up, right-handed.
     assert placement.face == "-y"
-    assert np.allclose(T[:3, 2], [0, -1, 0]) and np.allclose(T[:3, 1], [0, 0, 1])
+    # pattern z into the part (+y for the -y face), pattern y down the face, x to the right
+    assert np.allclose(T[:3, 2], [0, 1, 0]) and np.allclose(T[:3, 1], [0, 0, -1])
     assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3)) and np.linalg.det(T[:3, :3]) > 0
     pts = _pattern_points_in_part(p, T)
     assert np.allclose(pts[:, 1], -15.1)                       # on the face
@@ -73,8 +74,8 @@ def test_cube_default_face_pose_and_carve(tmp_path):
     assert mesh.volume - back.volume == pytest.approx(expected, rel=0.01)
     assert result.removed_volume_mm3 == pytest.approx(expected, rel=0.01)
     # The recess is where T says: a point 0.5 mm deep under a pattern triangle is now outside.
-    centre = np.append(p.triangles_mm[0].mean(axis=0), [-0.5, 1.0]) @ T.T
-    inside = np.append(p.triangles_mm[0].mean(axis=0) - (0.0, 8.0), [-0.5, 1.0]) @ T.T
+    centre = np.append(p.triangles_mm[0].mean(axis=0), [0.5, 1.0]) @ T.T
+    inside = np.append(p.triangles_mm[0].mean(axis=0) + (0.0, 8.0), [0.5, 1.0]) @ T.T  # 8 mm down
     assert not _solid_at(back, centre[:3]) and _solid_at(back, inside[:3])
 
 
@@ -114,8 +115,8 @@ def test_override_face_centre_and_rotation():
     placement = find_placement(mesh, p, SETTINGS, choice)
     T = placement.T_part_pattern
     assert placement.face == "+x"
-    assert np.allclose(T[:3, 3], [15.1, 3.0, 10.0]) and np.allclose(T[:3, 2], [1, 0, 0])
-    assert np.allclose(T[:3, 0], [0, 0, 1])  # pattern x turned 90 deg onto the face's up
+    assert np.allclose(T[:3, 3], [15.1, 3.0, 10.0]) and np.allclose(T[:3, 2], [-1, 0, 0])
+    assert np.allclose(T[:3, 0], [0, 0, -1])  # pattern x turned 90 deg onto the face's down
     assert carve(mesh, p, placement).mesh.is_watertight
     with pytest.raises(TacpatError, match="holds pattern"):
         find_placement(mesh, p, SETTINGS, FaceChoice(face="+x", center_mm=(15.1, 14.0, 10.0)))

@@ -45,8 +45,9 @@ def test_solid_is_watertight_and_holds_area_times_height(pattern):
     solid = pattern_solid(pattern, overshoot_mm=0.2)
     assert solid.is_watertight and solid.is_winding_consistent
     assert solid.volume == pytest.approx(pattern.area_mm2 * 1.2, rel=1e-3)
-    assert solid.bounds[0, 2] == pytest.approx(-pattern.depth_mm)
-    assert solid.bounds[1, 2] == pytest.approx(0.2)
+    # pattern frame z points into the part: the recess is 0..+depth, the overshoot outside the face
+    assert solid.bounds[0, 2] == pytest.approx(-0.2)
+    assert solid.bounds[1, 2] == pytest.approx(pattern.depth_mm)
 
 
 def test_solid_of_library_patterns(tmp_path):
@@ -90,16 +91,16 @@ def test_point_cloud_covers_the_recess_at_the_requested_density():
     p = corner_touching_pattern()
     cloud = pattern_point_cloud_mm(p, edge_mm=0.1, voxel_mm=0.05)
     assert cloud.ndim == 2 and cloud.shape[1] == 3 and len(cloud) > 1000
-    # z = 0 is the face, the recess bottoms at -depth.
-    assert cloud[:, 2].min() == pytest.approx(-p.depth_mm, abs=1e-6)
-    assert cloud[:, 2].max() == pytest.approx(0.0, abs=1e-6)
+    # z = 0 is the face, the recess bottoms at +depth (z into the part).
+    assert cloud[:, 2].min() == pytest.approx(0.0, abs=1e-6)
+    assert cloud[:, 2].max() == pytest.approx(p.depth_mm, abs=1e-6)
     lo, hi = p.triangles_mm.reshape(-1, 2).min(0), p.triangles_mm.reshape(-1, 2).max(0)
     assert np.all(cloud[:, :2] >= lo - 0.02) and np.all(cloud[:, :2] <= hi + 0.02)
     # Every point of the bottom face lies within one edge length of a cloud point.
     rng = np.random.default_rng(0)
     tri = p.triangles_mm[0]
     w = rng.dirichlet(np.ones(3), size=200)
-    probe = np.column_stack([w @ tri, np.full(200, -p.depth_mm)])
+    probe = np.column_stack([w @ tri, np.full(200, p.depth_mm)])
     d = np.min(np.linalg.norm(probe[:, None] - cloud[None], axis=2), axis=1)
     assert d.max() < 0.1
     # Voxelising: no two points share a 0.05 mm voxel and the result is reproducible.

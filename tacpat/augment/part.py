@@ -5,8 +5,11 @@ Part frame: the STL's own frame, mm, with +z up as the part will sit when the gr
 (``trimesh.Trimesh.facets``).
 
 Face frame of a facet, looking at it from outside: z = outward normal, y = "up" (part +z projected
-onto the face; part +y for faces looking up or down), x = y cross z (to the right). The pattern
-frame is the face frame moved to the pattern centre (and turned by ``rotation_deg`` about z), so
+onto the face; part +y for faces looking up or down), x = y cross z (to the right); placement works
+in this frame. The pattern frame (:mod:`tacpat.frames`) is the face frame moved to the pattern
+centre and turned 180 deg about x, so that its z points into the part and its y down the face (x
+stays to the right), then turned by ``rotation_deg`` about its z: that is how the tactile sensor
+touching the face sees it, so library masks match imprints without a mirror.
 ``T_part_pattern`` maps pattern-frame points (:mod:`tacpat.geometry`) into the part frame.
 
 Default placement (paper §III-B): the centre of the planar side face the tactile finger touches,
@@ -264,11 +267,12 @@ class _Facet:
         return manifold3d.CrossSection([t for t in uv[np.abs(cross) > 1e-12]])
 
     def T_part_pattern(self, u: float, v: float, rotation_deg: float) -> np.ndarray:
+        down, inward = -self.y_axis, -self.normal  # x_axis x down == inward: right-handed
         t = np.deg2rad(rotation_deg)
-        x = np.cos(t) * self.x_axis + np.sin(t) * self.y_axis
-        y = -np.sin(t) * self.x_axis + np.cos(t) * self.y_axis
+        x = np.cos(t) * self.x_axis + np.sin(t) * down
+        y = -np.sin(t) * self.x_axis + np.cos(t) * down
         T = np.eye(4)
-        T[:3, 0], T[:3, 1], T[:3, 2] = x, y, self.normal
+        T[:3, 0], T[:3, 1], T[:3, 2] = x, y, inward
         T[:3, 3] = self.origin + u * self.x_axis + v * self.y_axis
         return T
 
