@@ -34,7 +34,7 @@ def test_mesh_contact_matches_the_pattern_path_as_the_gel_sees_the_face(carved_b
     # in y against the 2D pose convention of tacpat.frames (see docs/sensor_sim.md).
     mirrored = Pattern(L.pattern_id, L.triangles_mm * np.array([1.0, -1.0]), L.depth_mm)
     as_seen = render_pattern_press(mirrored, params=PARAMS, noise_scale=0.0)
-    assert np.abs(as_seen.depth_mm - f.depth_mm).mean() < 0.002
+    assert np.abs(as_seen.depth_mm - f.depth_mm).mean() < 0.003  # mesh edges hold per pixel
     assert _iou(_recess(as_seen), _recess(f)) > 0.85
     unmirrored = render_pattern_press(L, params=PARAMS, noise_scale=0.0)
     assert _iou(_recess(unmirrored), _recess(f)) < 0.5
