@@ -34,6 +34,18 @@ def show_config(config: str = typer.Option(None, "--config", help="path to line_
     typer.echo(cfg.model_dump_json(indent=2))
 
 
+@app.command("demo")
+def demo(out: str = typer.Option("out/demo", "--out", help="folder for everything the demo writes"),
+         seed: int = typer.Option(0, "--seed", help="seed of the simulated grasps and sensor noise"),
+         config: str = typer.Option(None, "--config", help="path to line_config.yaml")) -> None:
+    """Run the line as far as it goes today on the simulated cell (library -> augment -> grasp -> identify)."""
+    from tacpat.config import load_line_config
+    from tacpat.demo import run_demo
+    summary = run_demo(out, load_line_config(config), seed=seed)
+    if summary["wrong"]:
+        raise typer.Exit(1)
+
+
 # Sub-command modules register themselves here (one line each).
 # from tacpat.cli_library import app as _library_app; app.add_typer(_library_app, name="library")
 from tacpat.cli_library import app as _library_app; app.add_typer(_library_app, name="library")  # noqa: E402, E702
