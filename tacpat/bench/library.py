@@ -135,19 +135,23 @@ def run(out_dir: Path) -> dict:
     figures: dict = {}
     # 1. build the default library
     base = load_library()
-    t0 = time.perf_counter()
+    # wall time, and this process's CPU time (the machine is shared: CPU time is steadier)
+    t0, c0 = time.perf_counter(), time.process_time()
     built = build_library(len(base), seed=base.spec["seed"], progress=False)
     figures["build_1095_s"] = round(time.perf_counter() - t0, 2)
+    figures["build_1095_cpu_s"] = round(time.process_time() - c0, 2)
     figures["build_reproduces_committed_catalog"] = built.version == base.version
     figures["build_1095_candidates"] = built.spec["history"][0]["candidates"]
     # 2. expand to 10k and 100k (measured every run; the results refresh the cache)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     lib10k = expand_library(built, 10_000 - len(built), seed=BENCH_SEED, progress=False)
     figures["expand_to_10000_s"] = round(time.perf_counter() - t0, 1)
+    figures["expand_to_10000_cpu_s"] = round(time.process_time() - c0, 1)
     save_library(lib10k, _cache_path(10_000, out_dir))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     lib100k = expand_library(lib10k, 90_000, seed=BENCH_SEED, progress=False)
     figures["expand_10000_to_100000_s"] = round(time.perf_counter() - t0, 1)
+    figures["expand_10000_to_100000_cpu_s"] = round(time.process_time() - c0, 1)
     save_library(lib100k, _cache_path(100_000, out_dir))
     curve = [pt for h in lib100k.spec["history"] for pt in h["acceptance_curve"]]
     figures["acceptance_curve"] = curve
@@ -162,10 +166,12 @@ def run(out_dir: Path) -> dict:
         figures[f"{key}_growth_100k_over_10k"] = round(c[100_000][key] / c[10_000][key], 2)
 
     print(f"build {len(base)} patterns: {figures['build_1095_s']} s "
+          f"(CPU {figures['build_1095_cpu_s']} s) "
           f"({figures['build_1095_candidates']} candidates), reproduces committed catalog: "
           f"{figures['build_reproduces_committed_catalog']}")
-    print(f"expand 1095 -> 10,000: {figures['expand_to_10000_s']} s;  "
-          f"10,000 -> 100,000: {figures['expand_10000_to_100000_s']} s")
+    print(f"expand 1095 -> 10,000: {figures['expand_to_10000_s']} s "
+          f"(CPU {figures['expand_to_10000_cpu_s']} s);  10,000 -> 100,000: "
+          f"{figures['expand_10000_to_100000_s']} s (CPU {figures['expand_10000_to_100000_cpu_s']} s)")
     print("acceptance rate vs library size:")
     shown = curve[::max(1, len(curve) // 12)]
     for size, rate in shown + ([curve[-1]] if curve and shown[-1] != curve[-1] else []):
