@@ -1,5 +1,6 @@
 """Mesh contacts: the simulator ray casts a carved part and agrees with the pattern geometry path."""
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -11,14 +12,14 @@ from tacpat.pattern import Pattern
 from tacpat.sensor.sim import Contact, SimParams, SimulatedGelSight, render_pattern_press
 
 PARAMS = SimParams()
-# The part's face (part z = 0, z out of the part) turned towards the camera: 180 deg about x.
-T_SENSOR_PART = np.diag([1.0, -1.0, -1.0, 1.0])
+# The part frame is the pattern frame (tacpat.frames: z into the part), and the face lies on the gel.
+T_SENSOR_PART = np.eye(4)
 
 
 @pytest.fixture(scope="module")
 def carved_box():
     box = trimesh.creation.box((30.0, 30.0, 10.0))
-    box.apply_translation((0.0, 0.0, -5.0))      # face at z = 0, the body below it
+    box.apply_translation((0.0, 0.0, 5.0))       # face at z = 0, the body behind it (z into the part)
     part = trimesh.boolean.difference([box, pattern_solid(L)], engine="manifold")
     assert part.is_watertight
     return part
@@ -30,14 +31,12 @@ def test_mesh_contact_matches_the_pattern_path_as_the_gel_sees_the_face(carved_b
                                press_depth_mm=PRESS_MM))
     f = sensor.capture()
     assert f.usable and f.depth_mm.max() == pytest.approx(PRESS_MM, abs=1e-5)
-    # Turning the face towards the camera flips the part's y: the gel sees the pattern mirrored
-    # in y against the 2D pose convention of tacpat.frames (see docs/sensor_sim.md).
-    mirrored = Pattern(L.pattern_id, L.triangles_mm * np.array([1.0, -1.0]), L.depth_mm)
-    as_seen = render_pattern_press(mirrored, params=PARAMS, noise_scale=0.0)
+    # The pattern frame is what the touching sensor sees: the imprint is the pattern, not its mirror.
+    as_seen = render_pattern_press(L, params=PARAMS, noise_scale=0.0)
     assert np.abs(as_seen.depth_mm - f.depth_mm).mean() < 0.003  # mesh edges hold per pixel
     assert _iou(_recess(as_seen), _recess(f)) > 0.85
-    unmirrored = render_pattern_press(L, params=PARAMS, noise_scale=0.0)
-    assert _iou(_recess(unmirrored), _recess(f)) < 0.5
+    mirrored = Pattern(L.pattern_id, L.triangles_mm * np.array([1.0, -1.0]), L.depth_mm)
+    assert _iou(_recess(render_pattern_press(mirrored, params=PARAMS, noise_scale=0.0)), _recess(f)) < 0.5
 
 
 def test_mesh_pose_alone_sets_the_indentation_without_press_depth(carved_box):
@@ -84,22 +83,33 @@ def test_mesh_edge_of_the_part_in_view(carved_box):
 
 
 def test_face_on_gel_pose_places_a_carved_part_at_a_pattern_pose():
-    # a cube carved on its +x face, the pattern frame placed there by a rotation: pressed face-on
-    # at a pose, the imprint is the y-mirrored pattern at that pose (a face seen from outside)
+    # the sample cube carved by the augmentation on its default face: pressed face-on at a pose,
+    # the imprint is the pattern at that pose (the library mask), not its mirror image
+    from tacpat import sample_parts
+    from tacpat.augment.part import CarveSettings, carve, find_placement
     from tacpat.sensor.sim import T_sensor_part_face_on_gel
 
-    box = trimesh.creation.box((40.0, 40.0, 40.0))
-    T_part_pattern = np.array([[0.0, 0.0, 1.0, 20.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0],
-                               [0.0, 0.0, 0.0, 1.0]])  # pattern x = part y, y = part z, z = part x
-    cutter = pattern_solid(L).apply_transform(T_part_pattern)
-    part = trimesh.boolean.difference([box, cutter], engine="manifold")
+    cube = sample_parts.cube()
+    placement = find_placement(cube, L, CarveSettings())
+    part = carve(cube, L, placement).mesh
     pose = (1.2, -0.7, 35.0)
     sensor = SimulatedGelSight(PARAMS, seed=0)
+    T = T_sensor_part_face_on_gel(placement.T_part_pattern, *pose)
     sensor.set_contact(Contact(pattern=L, x_mm=pose[0], y_mm=pose[1], theta_deg=pose[2], part_mesh=part,
-                               T_sensor_part=T_sensor_part_face_on_gel(T_part_pattern, *pose),
-                               press_depth_mm=PRESS_MM))
+                               T_sensor_part=T, press_depth_mm=PRESS_MM))
     f = sensor.capture()
+    # Compare near the pattern only: the cube's top edge (1 mm above the pattern) is in view, and
+    # beyond it nothing touches the gel at all.
+    from tacpat.pattern import rasterize_mask
+
+    near = rasterize_mask(L.triangles_mm, PARAMS.mm_per_px, PARAMS.shape_hw, *pose)
+    k = int(round(0.6 / PARAMS.mm_per_px))
+    near = cv2.dilate(near.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)).astype(bool)
+    rec = _recess(f) & near
+    as_seen = render_pattern_press(L, *pose, params=PARAMS, noise_scale=0.0)
+    iou = _iou(_recess(as_seen) & near, rec)
+    assert iou > 0.8  # the edge 1 mm away lowers the gel near it a little
     mirrored = Pattern(L.pattern_id, L.triangles_mm * np.array([1.0, -1.0]), L.depth_mm)
-    as_seen = render_pattern_press(mirrored, *pose, params=PARAMS, noise_scale=0.0)
-    assert _iou(_recess(as_seen), _recess(f)) > 0.85
-    assert np.abs(as_seen.depth_mm - f.depth_mm).mean() < 0.003
+    mirror_seen = render_pattern_press(mirrored, *pose, params=PARAMS, noise_scale=0.0)
+    iou_mirror = _iou(_recess(mirror_seen) & near, rec)
+    assert iou_mirror < 0.6 and iou > iou_mirror + 0.25, (iou, iou_mirror)

@@ -284,22 +284,19 @@ def surface_from_pattern(pattern: Pattern, x_mm: float, y_mm: float, theta_deg: 
 
 def T_sensor_part_face_on_gel(T_part_pattern: np.ndarray, x_mm: float = 0.0, y_mm: float = 0.0,
                               theta_deg: float = 0.0) -> np.ndarray:
-    """Rigid pose of a part whose engraved face lies on the gel, turned towards the camera.
+    """Rigid pose of a part whose engraved face lies on the gel with its pattern at a 2D pose.
 
-    The pattern frame's origin goes to (x_mm, y_mm, 0) in the sensor frame, its z axis (out of the
-    face) to -z (towards the camera), its x axis to angle ``theta_deg`` in the image. A proper
-    rotation that turns z over must flip one in-plane axis: the imprint then shows the pattern
-    mirrored in y against the 2D pose convention of :mod:`tacpat.frames` (a face seen from
-    outside), i.e. the frame equals ``render_pattern_press`` of the pattern with y negated at the
-    same pose (tested; see docs/sensor_sim.md).
+    The pattern frame (:mod:`tacpat.frames`: z into the part, y down the face) is the sensor frame
+    of a sensor touching the face, so the pattern origin goes to (x_mm, y_mm, 0), its z along the
+    sensor's +z (away from the camera, into the part) and its x to angle ``theta_deg``: the imprint
+    then equals ``render_pattern_press`` of the same pattern at the same pose (tested).
 
     Parameters
     ----------
     T_part_pattern : (4, 4) array
         The pattern frame in the part frame (mm), e.g. the augmentation's placement.
     """
-    turn_over = np.diag([1.0, -1.0, -1.0, 1.0])  # 180 deg about x
-    return T_from_pose_2d(x_mm, y_mm, theta_deg) @ turn_over @ np.linalg.inv(np.asarray(T_part_pattern, float))
+    return T_from_pose_2d(x_mm, y_mm, theta_deg) @ np.linalg.inv(np.asarray(T_part_pattern, float))
 
 
 def surface_z_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[int, int],
