@@ -25,7 +25,6 @@ import numpy as np
 from tacpat.config import LineConfig, load_line_config
 from tacpat.errors import TacpatError
 from tacpat.frame import save_frame
-from tacpat.frames import T_from_pose_2d
 
 SAMPLE_JOB = Path(__file__).resolve().parent.parent / "catalogs" / "sample_job" / "job.yaml"
 
@@ -56,10 +55,10 @@ class GraspOutcome:
 def simulate_grasp_frame(part_mesh, T_part_pattern: np.ndarray, pattern, sensor, x_mm: float,
                          y_mm: float, theta_deg: float):
     """A frame of the carved part pressed into the simulated gel with its pattern at a pose."""
-    from tacpat.sensor.sim import Contact
+    from tacpat.sensor.sim import Contact, T_sensor_part_face_on_gel
 
-    # The face carrying the pattern lies at the sensor's z = 0 plane (the simulator presses it in).
-    T_sensor_part = T_from_pose_2d(x_mm, y_mm, theta_deg) @ np.linalg.inv(T_part_pattern)
+    # The face carrying the pattern lies on the gel (the simulator presses it in).
+    T_sensor_part = T_sensor_part_face_on_gel(T_part_pattern, x_mm, y_mm, theta_deg)
     sensor.set_contact(Contact(pattern=pattern, x_mm=x_mm, y_mm=y_mm, theta_deg=theta_deg,
                                part_mesh=part_mesh, T_sensor_part=T_sensor_part,
                                press_depth_mm=sensor.params.press_depth_mm))
