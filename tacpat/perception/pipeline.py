@@ -211,6 +211,18 @@ def identify_frame(frame: TactileFrame, library, candidates=None, config: LineCo
     timings["segment"] = 1000 * (time.perf_counter() - t0)
     if seg.reason is not None:
         return _rejected(seg.reason, timings, t_start, seg=seg)
+    return identify_segmented(frame, seg, library, candidates, config, index, register_method, timings, t_start)
+
+
+def identify_segmented(frame: TactileFrame, seg: Segmentation, library, candidates=None,
+                       config: LineConfig | None = None, index: LibraryIndex | None = None,
+                       register_method: str | None = None, timings: dict | None = None,
+                       t_start: float | None = None) -> Identification:
+    """Everything after the mask: identify by aligned IoU, decide, register (see :func:`identify_frame`)."""
+    t_start = time.perf_counter() if t_start is None else t_start
+    timings = {} if timings is None else timings
+    config = config or load_line_config()
+    cfg = config.perception
     if seg.incomplete and not cfg.identify_incomplete:
         return _rejected("pattern incomplete: the imprint touches the edge of the view", timings, t_start,
                          seg=seg, incomplete=True)

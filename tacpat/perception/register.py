@@ -130,10 +130,11 @@ def _filterreg(src: np.ndarray, tgt: np.ndarray, voxel_mm: float, max_iterations
     from probreg import filterreg
 
     # sigma^2 of the Gaussian filter: start at a few voxels (the IoU alignment is already close),
-    # let EM shrink it, floor at a quarter voxel so the lattice never degenerates.
+    # let EM shrink it, floor at half a voxel: below, differently sampled clouds lock onto their
+    # sampling grids (measured on a known shift: 0.05 mm error at a quarter voxel, 0.01 at a half).
     res = filterreg.registration_filterreg(src, tgt, sigma2=(2.0 * voxel_mm) ** 2, update_sigma2=True,
-                                           maxiter=max_iterations, tol=1e-5,
-                                           min_sigma2=(0.25 * voxel_mm) ** 2)
+                                           maxiter=max_iterations, tol=1e-6,
+                                           min_sigma2=(0.5 * voxel_mm) ** 2)
     T = np.eye(4)
     T[:3, :3] = res.transformation.rot
     T[:3, 3] = res.transformation.t

@@ -1,0 +1,227 @@
+"""Perception: segment -> identify by aligned IoU -> open-set decision -> register (issue 5).
+
+Small sizes and fixed seeds: a 60-pattern slice of the default library, frames from the simulator.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tacpat.config import load_line_config
+from tacpat.errors import TacpatError
+from tacpat.frame import TactileFrame, save_frame
+from tacpat.frames import pose_points_mm
+from tacpat.library import PatternLibrary, load_library, save_library
+from tacpat.pattern import Pattern, rasterize_mask
+from tacpat.perception.classify import IndexParams, build_index, load_index, save_index
+from tacpat.perception.pipeline import get_index, identify_frame
+from tacpat.perception.register import pattern_outline_mm, register, register_contour
+from tacpat.perception.segment import ClassicalSegmenter, FastSamSegmenter
+from tacpat.sensor.sim import SimParams, render_pattern_press
+
+N_LIB = 60
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """(library, catalog path, config) for a 60-pattern slice, cache in a temp folder."""
+    tmp = tmp_path_factory.mktemp("perception")
+    base = load_library()
+    lib = PatternLibrary(base.table.iloc[:N_LIB].reset_index(drop=True), base.spec)
+    catalog = save_library(lib, tmp / "lib.parquet")
+    cfg_path = tmp / "line_config.yaml"
+    cfg_path.write_text(f"library:\n  catalog: {catalog}\nperception:\n  cache_dir: {tmp / 'cache'}\n")
+    cfg = load_line_config(cfg_path)
+    lib = load_library(catalog)
+    return lib, catalog, cfg, base
+
+
+def _frame(pattern, x=0.4, y=-0.3, theta=1.5, seed=3, **kw):
+    return render_pattern_press(pattern, x, y, theta, seed=seed, **kw)
+
+
+def test_segmentation_finds_the_imprint_of_the_pattern():
+    pat = load_library().patterns[7]
+    f = _frame(pat)
+    seg = ClassicalSegmenter().segment(f)
+    truth = rasterize_mask(pat.triangles_mm, f.mm_per_px, f.shape_hw, 0.4, -0.3, 1.5)
+    iou = (seg.mask & truth).sum() / (seg.mask | truth).sum()
+    assert seg.reason is None and not seg.incomplete
+    assert iou > 0.85
+
+
+def test_no_contact_is_rejected_with_that_reason(small):
+    lib, _, cfg, _ = small
+    blank = TactileFrame(rgb=np.zeros((240, 320, 3), np.uint8), depth_mm=np.zeros((240, 320), np.float32),
+                         mm_per_px=0.0634, timestamp_s=0.0, sensor_id="test")
+    r = identify_frame(blank, lib, config=cfg)
+    assert r.status == "rejected" and r.reason == "no contact" and r.pattern_id is None
+
+
+@pytest.mark.parametrize("k", [0, 17, 41])
+def test_identifies_library_patterns_with_accurate_pose(small, k):
+    lib, _, cfg, _ = small
+    pat = lib.patterns[k]
+    r = identify_frame(_frame(pat, seed=k), lib, config=cfg)
+    assert r.status == "identified", r.reason
+    assert r.pattern_id == pat.pattern_id
+    assert np.hypot(r.x_mm - 0.4, r.y_mm + 0.3) < 0.1
+    assert abs(r.theta_deg - 1.5) < 0.5
+    assert r.y_ref_mm == pytest.approx(r.y_mm)
+    assert r.margin >= cfg.perception.min_margin and 0 <= r.iou_loss < 0.2
+    assert set(r.timings_ms) >= {"segment", "classify", "register", "total"}
+
+
+def test_pattern_not_in_the_library_is_never_identified(small):
+    lib, _, cfg, base = small
+    for k, pat in enumerate(base.patterns[N_LIB:N_LIB + 6]):
+        r = identify_frame(_frame(pat, seed=100 + k), lib, config=cfg)
+        assert r.status == "rejected", f"foreign pattern {pat.pattern_id} identified as {r.pattern_id}"
+
+
+def test_candidates_restrict_the_search_and_unknown_ids_are_refused(small):
+    lib, _, cfg, _ = small
+    pat = lib.patterns[5]
+    f = _frame(pat, seed=9)
+    r = identify_frame(f, lib, candidates=[pat.pattern_id, lib.patterns[6].pattern_id], config=cfg)
+    assert r.identified and r.pattern_id == pat.pattern_id
+    # The true pattern not among the candidates: rejected, not assigned to the wrong part.
+    r2 = identify_frame(f, lib, candidates=[p.pattern_id for p in lib.patterns[10:20]], config=cfg)
+    assert r2.status == "rejected"
+    with pytest.raises(TacpatError, match="not in library"):
+        identify_frame(f, lib, candidates=[10**9], config=cfg)
+
+
+class _TwinLibrary:
+    """Two ids with the same triangles: no imprint can tell them apart."""
+
+    def __init__(self, pattern):
+        self.patterns = [pattern, Pattern(pattern.pattern_id + 10**6, pattern.triangles_mm.copy())]
+        self.version = "twins-" + str(pattern.pattern_id)
+
+    def by_id(self, i):
+        return next(p for p in self.patterns if p.pattern_id == i)
+
+
+def test_indistinguishable_patterns_are_rejected_as_ambiguous(small, tmp_path):
+    _, _, cfg, base = small
+    twins = _TwinLibrary(base.patterns[3])
+    index = build_index(twins.patterns, twins.version, 0.0634)
+    index.separability()
+    r = identify_frame(_frame(base.patterns[3], seed=4), twins, config=cfg, index=index)
+    assert r.status == "rejected"
+    assert r.reason.startswith(("ambiguous", "no match"))
+
+
+def test_pattern_partly_outside_the_view_is_flagged_and_never_wrong(small):
+    lib, _, cfg, _ = small
+    for k in (2, 30):
+        pat = lib.patterns[k]
+        f = _frame(pat, x=9.0, y=0.5, theta=-1.0, seed=k)  # the right edge of the 20.3 mm wide view
+        r = identify_frame(f, lib, config=cfg)
+        assert r.incomplete
+        assert r.status == "rejected" or r.pattern_id == pat.pattern_id
+
+
+def test_works_at_640x480(small):
+    lib, _, cfg, _ = small
+    params = SimParams(width_px=640, height_px=480, mm_per_px=0.0295)
+    pat = lib.patterns[11]
+    r = identify_frame(render_pattern_press(pat, -0.5, 0.8, -2.0, params=params, seed=1), lib, config=cfg)
+    assert r.identified and r.pattern_id == pat.pattern_id
+    assert np.hypot(r.x_mm + 0.5, r.y_mm - 0.8) < 0.1
+
+
+def test_index_cache_round_trip_and_keying(small, tmp_path):
+    lib, _, cfg, _ = small
+    idx = build_index(lib.patterns[:20], "v-test", 0.0634)
+    path = save_index(idx, tmp_path / "i.npz")
+    again = load_index(path, "v-test", 0.0634, IndexParams())
+    assert again is not None and np.array_equal(again.descriptors, idx.descriptors)
+    assert load_index(path, "v-other", 0.0634, IndexParams()) is None  # another library version
+    assert load_index(path, "v-test", 0.0295, IndexParams()) is None   # another pixel pitch
+    cached = get_index(lib, 0.0634, cfg.perception, cfg.resolve(cfg.perception.cache_dir))
+    assert cached.has_separability and len(list(cfg.resolve(cfg.perception.cache_dir).glob("perception-*.npz")))
+
+
+def test_library_separability_is_the_closest_other_pattern(small):
+    lib, _, cfg, _ = small
+    idx = get_index(lib, 0.0634, cfg.perception, cfg.resolve(cfg.perception.cache_dir))
+    j = int(np.argmin(idx.nn_loss))
+    a, b = lib.by_id(int(idx.pattern_ids[j])), lib.by_id(int(idx.nn_id[j]))
+    # Brute force over a pose grid can not beat the aligned loss by much.
+    ma = rasterize_mask(a.triangles_mm, 0.0634, (200, 200))
+    best = min(1 - (ma & (mb := rasterize_mask(b.triangles_mm, 0.0634, (200, 200), dx, dy, dt))).sum()
+               / (ma | mb).sum()
+               for dx in np.linspace(-0.6, 0.6, 13) for dy in np.linspace(-0.6, 0.6, 13) for dt in (-2, 0, 2))
+    assert idx.nn_loss[j] <= best + 0.02
+
+
+def test_contour_registration_recovers_a_known_pose():
+    pat = load_library().patterns[12]
+    outline = pattern_outline_mm(pat.triangles_mm)
+    target = pose_points_mm(outline, 0.7, -0.4, 2.0)
+    normals = None
+    reg = register_contour(outline, target, (0.6, -0.3, 1.0), normals=normals)
+    assert np.hypot(reg.x_mm - 0.7, reg.y_mm + 0.4) < 1e-3 and abs(reg.theta_deg - 2.0) < 0.01
+    assert reg.fitness > 0.99
+
+
+def test_filterreg_recovers_a_small_offset_of_the_library_point_cloud():
+    from tacpat.geometry import pattern_point_cloud_mm
+
+    pat = load_library().patterns[12]
+    cloud = pattern_point_cloud_mm(pat)
+    moved = np.column_stack([pose_points_mm(cloud[:, :2], 0.15, -0.1, 1.0), cloud[:, 2]])
+    reg = register(cloud, moved, (0.0, 0.0, 0.0), method="filterreg")
+    assert np.hypot(reg.x_mm - 0.15, reg.y_mm + 0.1) < 0.03
+    assert abs(reg.theta_deg - 1.0) < 0.3
+    # Point-to-point ICP on filled regions barely moves (every point already has a neighbour
+    # within half the spacing): it must at least not make the pose worse.
+    icp = register(cloud, moved, (0.0, 0.0, 0.0), method="icp_point")
+    assert np.hypot(icp.x_mm - 0.15, icp.y_mm + 0.1) <= np.hypot(0.15, 0.1) + 1e-6
+
+
+def test_fastsam_without_weights_says_what_to_do(tmp_path):
+    with pytest.raises(TacpatError, match="weights"):
+        FastSamSegmenter(tmp_path / "missing.pt").segment(_frame(load_library().patterns[0]))
+
+
+def _cli(*args):
+    return subprocess.run([str(Path(sys.executable).parent / "tacpat"), *args], capture_output=True, text=True,
+                          check=False)
+
+
+def test_cli_identify_prints_one_json_object(small, tmp_path):
+    lib, _, cfg, _ = small
+    pat = lib.patterns[9]
+    path = save_frame(_frame(pat, seed=5), tmp_path / "f.npz")
+    res = _cli("identify", str(path), "--json", "--config", str(cfg.source))
+    assert res.returncode == 0, res.stderr
+    lines = [ln for ln in res.stdout.splitlines() if ln.strip()]
+    assert len(lines) == 1
+    out = json.loads(lines[0])
+    for key in ("status", "reason", "pattern_id", "iou_loss", "margin", "x_mm", "y_mm", "theta_deg",
+                "fitness", "timings_ms"):
+        assert key in out
+    assert out["status"] == "identified" and out["pattern_id"] == pat.pattern_id
+    assert {"segment", "classify", "register"} <= set(out["timings_ms"])
+
+
+def test_cli_identify_bad_inputs_exit_2_with_a_clear_message(small, tmp_path):
+    lib, _, cfg, _ = small
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a frame")
+    res = _cli("identify", str(bad), "--json", "--config", str(cfg.source))
+    assert res.returncode == 2 and "error:" in res.stderr and res.stdout == ""
+    good = save_frame(_frame(lib.patterns[0]), tmp_path / "g.npz")
+    res = _cli("identify", str(good), "--candidates", "1,x", "--config", str(cfg.source))
+    assert res.returncode == 2 and "--candidates" in res.stderr
+    res = _cli("identify", str(good), "--library", str(tmp_path / "none.parquet"), "--config", str(cfg.source))
+    assert res.returncode == 2 and "no pattern library" in res.stderr

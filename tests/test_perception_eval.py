@@ -1,0 +1,56 @@
+"""`tacpat evaluate perception`, tiny: frames from the simulator, results, confusion summary, plots."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+
+from tacpat.config import load_line_config
+from tacpat.library import PatternLibrary, load_library, save_library
+from tacpat.perception.evaluate import make_grasps, outside_fraction, run_campaigns
+
+
+def test_outside_campaign_places_the_requested_share_outside():
+    lib = load_library()
+    grasps = make_grasps("outside20", lib, 5, seed=1, shape_hw=(240, 320), mm_per_px=0.0634)
+    for g in grasps:
+        share = outside_fraction(lib.by_id(g.pattern_id).triangles_mm, (g.x_mm, g.y_mm, g.theta_deg),
+                                 (240, 320), 0.0634)
+        assert abs(share - 0.20) < 0.02
+
+
+def test_grasps_are_reproducible_and_cover_the_library():
+    lib = load_library()
+    a = make_grasps("default", lib, 50, seed=3, shape_hw=(240, 320), mm_per_px=0.0634)
+    b = make_grasps("default", lib, 50, seed=3, shape_hw=(240, 320), mm_per_px=0.0634)
+    assert a == b
+    assert len({g.pattern_id for g in a}) == 50  # no pattern repeats before all were used
+    assert all(abs(g.x_mm) <= 3 and abs(g.theta_deg) <= 3 for g in a)
+
+
+def test_tiny_evaluation_writes_results_summary_and_plots(tmp_path):
+    base = load_library()
+    lib = PatternLibrary(base.table.iloc[:40].reset_index(drop=True), base.spec)
+    catalog = save_library(lib, tmp_path / "lib.parquet")
+    cfg_path = tmp_path / "line_config.yaml"
+    cfg_path.write_text(f"library:\n  catalog: {catalog}\nperception:\n  cache_dir: {tmp_path / 'cache'}\n")
+    cfg = load_line_config(cfg_path)
+    out = tmp_path / "eval"
+    summary = run_campaigns(catalog, cfg, out, ["default", "outside20"], grasps=4, hard_grasps=3, seed=0,
+                            workers=1, compare_registration=2, progress=False)
+    for name, n in (("default", 4), ("outside20", 3)):
+        folder = out / name
+        df = pd.read_csv(folder / "results.csv")
+        assert len(df) == n
+        assert (folder / "errors.png").stat().st_size > 0 and (folder / "worst.png").stat().st_size > 0
+        s = json.loads((folder / "summary.json").read_text())
+        assert s["grasps"] == n
+        assert s["identified_correct"] + s["rejected"] + s["identified_wrong"] == n
+        assert s["identified_wrong"] == 0
+    d = summary["campaigns"]["default"]
+    assert d["identified_correct"] >= 3
+    assert d["pose_error"]["xy_mm"]["max"] < 0.2
+    assert set(d["registration_comparison"]) == {"filterreg", "icp_point", "icp_generalized", "contour"}
+    assert np.isfinite(d["registration_comparison"]["contour"]["xy_mm"]["median"])
