@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import typer
@@ -69,12 +68,13 @@ def build(
         raise TacpatError(f"{path} already exists; parts may already carry its patterns. Use "
                           "`tacpat library expand` to add patterns, --out NEW.parquet for a new "
                           "library, or --force to replace it")
+    from tacpat.library.catalog import catalog_lock
     lib = build_library(size, seed, grid_rows=grid_rows, grid_cols=grid_cols,
                         pattern_size_mm=pattern_size_mm, n_triangles_min=n_min,
                         n_triangles_max=n_max, alpha=alpha, min_iou_loss=min_iou_loss,
-                        max_candidates=max_candidates,
-                        config=lcfg, progress=not as_json or sys.stderr.isatty())
-    save_library(lib, path)
+                        max_candidates=max_candidates, config=lcfg)
+    with catalog_lock(path):
+        save_library(lib, path)
     op = lib.spec["history"][-1]
     _echo(_summary(lib, path, op), as_json,
           f"built {len(lib)} patterns ({op['candidates']} candidates, "
@@ -96,18 +96,17 @@ def expand(
     as_json: bool = _JSON,
 ) -> None:
     """Add K patterns, each checked against the whole library; existing ids never change."""
-    from tacpat.library import expand_library, load_library, save_library
+    from tacpat.library import expand_catalog
     cfg, lcfg = _library_config(config)
     src = Path(catalog) if catalog is not None else cfg.resolve(lcfg.catalog)
-    lib = load_library(src)
-    new = expand_library(lib, k, lcfg.seed if seed is None else seed,
-                         max_candidates=max_candidates, progress=not as_json or sys.stderr.isatty())
     path = Path(out) if out is not None else src
-    save_library(new, path)
+    new = expand_catalog(src, k, lcfg.seed if seed is None else seed, path,
+                         max_candidates=max_candidates)
     op = new.spec["history"][-1]
+    n_before = len(new) - op["accepted"]
     _echo(_summary(new, path, op), as_json,
           f"added {op['accepted']} of {k} patterns ({op['candidates']} candidates, "
-          f"{op['rejected_dispersion']} rejected by dispersion): {len(lib)} -> {len(new)} "
+          f"{op['rejected_dispersion']} rejected by dispersion): {n_before} -> {len(new)} "
           f"-> {path} [{new.version}]")
 
 

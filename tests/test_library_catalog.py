@@ -223,3 +223,14 @@ def test_cli_bad_input_is_a_clear_error_and_writes_nothing(tmp_path, saved):
     assert r.returncode == 2 and "not a readable Parquet file" in r.stderr
     assert corrupt.read_bytes() == data
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["corrupt.parquet", saved.name])
+
+
+def test_concurrent_writer_is_refused_and_nothing_is_lost(saved):
+    from tacpat.library import catalog_lock, expand_catalog
+    before = saved.read_bytes()
+    with catalog_lock(saved):                       # e.g. a nightly expansion still running
+        r = _run("expand", "-k", "3", "--catalog", str(saved))
+        assert r.returncode == 2 and "another process is writing" in r.stderr
+    assert saved.read_bytes() == before
+    grown = expand_catalog(saved, 3, seed=1, progress=False)     # free again
+    assert len(load_library(saved)) == len(grown) == 43

@@ -7,22 +7,24 @@ Public API::
     lib.by_id(17).triangles_mm      # (N, 3, 2) mm, pattern frame
 """
 
-from tacpat.library.build import DispersionIndex, build_library, expand_library
-from tacpat.library.catalog import PatternLibrary, load_library, save_library
+from tacpat.library.build import DispersionIndex, build_library, expand_catalog, expand_library
+from tacpat.library.catalog import PatternLibrary, catalog_lock, load_library, save_library
 from tacpat.library.grid import TriangleGrid, staggered_grid
 from tacpat.library.hu import dispersion, dispersion_matrix, hu_moments, log_hu
 
 __all__ = [
-           "DispersionIndex",
-           "PatternLibrary",
-           "TriangleGrid",
-           "build_library",
-           "dispersion",
-           "dispersion_matrix",
-           "expand_library",
-           "hu_moments",
-           "load_library",
-           "log_hu",
-           "save_library",
-           "staggered_grid",
+    "DispersionIndex",
+    "PatternLibrary",
+    "TriangleGrid",
+    "build_library",
+    "catalog_lock",
+    "dispersion",
+    "dispersion_matrix",
+    "expand_catalog",
+    "expand_library",
+    "hu_moments",
+    "load_library",
+    "log_hu",
+    "save_library",
+    "staggered_grid",
 ]

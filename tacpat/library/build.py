@@ -22,7 +22,9 @@ seed recorded in its row, and a build is reproducible from (seed, size) alone.
 from __future__ import annotations
 
 import datetime as _dt
+from contextlib import nullcontext
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -30,7 +32,16 @@ from scipy.spatial import cKDTree
 
 from tacpat.errors import TacpatError
 from tacpat.library import anneal as _anneal
-from tacpat.library.catalog import HU_COLS, HU_LOG_COLS, SCHEMA, PatternLibrary, library_from_rows
+from tacpat.library.catalog import (
+    HU_COLS,
+    HU_LOG_COLS,
+    SCHEMA,
+    PatternLibrary,
+    catalog_lock,
+    library_from_rows,
+    load_library,
+    save_library,
+)
 from tacpat.library.grid import GRID_KIND, TriangleGrid, staggered_grid
 from tacpat.library.hu import HU_CLAMP, MOMENT_PQ, hu_from_raw, log_hu, triangle_raw_moments
 from tacpat.library.iou import MASK_MM_PER_PX, IoUIndex, packed_masks
@@ -376,6 +387,24 @@ def expand_library(lib: PatternLibrary, k: int, seed: int, *, max_candidates: in
     spec["history"] = list(s.get("history", [])) + [_history("expand", seed, first_id, stats)]
     table = pd.concat([lib.table, rows], ignore_index=True) if len(rows) else lib.table.copy()
     return PatternLibrary(table, spec)
+
+
+def expand_catalog(path, k: int, seed: int, out=None, *, max_candidates: int | None = None,
+                   progress: bool = True) -> PatternLibrary:
+    """Expand the catalog file at ``path`` by ``k`` patterns and save it (to ``out`` or in place).
+
+    Holds the catalog's write lock from load to save (see catalog_lock); the write is atomic.
+    A bad catalog raises TacpatError before anything is written.
+    """
+    path = Path(path)
+    out = path if out is None else Path(out)
+    load_library(path)                    # refuse a missing/foreign/corrupt file before locking
+    with catalog_lock(path), (catalog_lock(out) if out != path else nullcontext()):
+        lib = load_library(path)
+        new = expand_library(lib, k, seed, max_candidates=max_candidates, progress=progress)
+        save_library(new, out)
+    new.source = out.resolve()
+    return new
 
 
 def _check_iou(min_iou_loss: float) -> None:

@@ -24,10 +24,13 @@ without it is refused as foreign. Writes are atomic (temp file in the same folde
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from functools import cached_property
 from pathlib import Path
 
@@ -224,6 +227,29 @@ def save_library(lib: PatternLibrary, path: str | Path) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+@contextmanager
+def catalog_lock(path: str | Path) -> Iterator[None]:
+    """Hold the exclusive write lock of a catalog (a sidecar ``.<name>.lock`` file, flock).
+
+    Read-modify-write of a catalog (expansion, status changes) must hold it so that two writers
+    cannot both start from the same file and the later one silently drop the other's patterns.
+    Raises TacpatError at once if another process holds it.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock_path = path.parent / f".{path.name}.lock"
+    with open(lock_path, "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise TacpatError(f"{path}: another process is writing this catalog (lock "
+                              f"{lock_path}); wait for it to finish and retry") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def load_library(path: str | Path | None = None) -> PatternLibrary:
