@@ -98,6 +98,25 @@ def evaluate_perception(
     typer.echo(f"-> {out}/summary.json (per campaign: results.csv, summary.json, errors.png, worst.png)")
 
 
+@evaluate_app.command("perception-segmentation")
+def evaluate_segmentation(
+    frames: Annotated[int, typer.Option("--frames", help="frames per resolution")] = 10,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="print the table as JSON on stdout")] = False,
+) -> None:
+    """Mask vs true raster IoU loss by perception.edge_fraction and library dilation (simulator frames)."""
+    from tacpat.perception.evaluate import segmentation_calibration
+
+    table = segmentation_calibration(frames, seed)
+    if as_json:
+        typer.echo(json.dumps(table))
+        return
+    for res, rows in table.items():
+        for frac, by_d in rows.items():
+            typer.echo(f"{res} edge_fraction {frac}: IoU loss at dilation " +
+                       ", ".join(f"{d} px {v:.3f}" for d, v in by_d.items()))
+
+
 def register(app: typer.Typer) -> None:
     """Add `identify` and `evaluate perception` to the root app (one line in tacpat/cli.py)."""
     app.command("identify")(identify)

@@ -99,13 +99,15 @@ def run(out_dir: Path) -> dict:
             cloud(p)
     rows = []
     for size in SIZES:
-        if size <= len(base):
+        if size < len(base):
+            # A job's leased set: the true pattern and size - 1 others.
             lib = base
             rng = np.random.default_rng(size)
             others = rng.choice(np.setdiff1d(base.ids, [f.truth.pattern_id for f in frames]),
-                                size=max(size - 1, 0), replace=False)
-            cand_sets = [np.concatenate([[f.truth.pattern_id], others]) if size < len(base) else None
-                         for f in frames]
+                                size=size - 1, replace=False)
+            cand_sets = [np.concatenate([[f.truth.pattern_id], others]) for f in frames]
+        elif size == len(base):
+            lib, cand_sets = base, [None] * len(frames)
         else:
             lib = bench_library(size, progress=False)
             cand_sets = [None] * len(frames)
