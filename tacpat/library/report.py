@@ -83,26 +83,37 @@ def nearest_dispersion(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             nn_j[lo:lo + 512] = D.argmin(axis=1)
             nn_d[lo:lo + 512] = D.min(axis=1)
         return nn_d, nn_j
-    # d(P_i, P_j) <= D needs every |H_mj - H_mi| <= D |H_mi|, so |ln|H_mj| - ln|H_mi|| <= -ln(1-D):
-    # a Chebyshev ball in G. Grow D until every pattern has found its nearest neighbour.
+    # Exact without n^2 work. d(P_i, P_j) <= U needs every |H_mj - H_mi| <= U |H_mi|, i.e.
+    # |ln|H_mj| - ln|H_mi|| <= -ln(1 - U): a Chebyshev ball in G = sign(H) ln|H|. U_i = the best d
+    # among i's 16 nearest neighbours in G (L1) bounds nn_d(i); the ball of radius rho(U_i) then
+    # holds every pattern that could beat it, and d is evaluated exactly on those.
     G = _g_coords(H)
     tree = cKDTree(G)
-    todo = np.arange(n)
-    for D in (0.2, 0.4, 0.6, 0.8, 0.95):
-        if todo.size == 0:
-            break
-        hits = tree.query_ball_point(G[todo], r=-np.log1p(-D) * (1 + 1e-9), p=np.inf)
-        found = np.zeros(todo.size, dtype=bool)
-        for k, (i, js) in enumerate(zip(todo, hits)):
-            js = np.asarray([j for j in js if j != i], dtype=np.int64)
-            if js.size == 0:
-                continue
-            d = np.abs(H[js] - H[i]) @ (1.0 / np.abs(H[i]))
-            a = int(d.argmin())
-            if d[a] <= D:
-                nn_d[i], nn_j[i], found[k] = d[a], js[a], True
-        todo = todo[~found]
-    for i in todo:  # nearest neighbour farther than 0.95: scan everything
+    k = min(17, n)
+    _, knn = tree.query(G, k=k, p=1)
+    for lo in range(0, n, 4096):
+        rows = np.arange(lo, min(n, lo + 4096))
+        cand = knn[rows]
+        d = (np.abs(H[cand] - H[rows, None, :]) / np.abs(H[rows, None, :])).sum(-1)
+        d[cand == rows[:, None]] = np.inf
+        a = d.argmin(axis=1)
+        nn_d[rows], nn_j[rows] = d[np.arange(len(rows)), a], cand[np.arange(len(rows)), a]
+    bounded = nn_d < 0.99
+    todo = np.nonzero(bounded)[0]
+    for lo in range(0, len(todo), 2048):
+        rows = todo[lo:lo + 2048]
+        radius = -np.log1p(-nn_d[rows]) * (1 + 1e-9) + 1e-12
+        hits = tree.query_ball_point(G[rows], r=radius, p=np.inf)
+        lengths = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(rows))
+        flat = np.fromiter((j for h in hits for j in h), dtype=np.int64, count=int(lengths.sum()))
+        owner = np.repeat(rows, lengths)
+        d = (np.abs(H[flat] - H[owner]) / np.abs(H[owner])).sum(-1)
+        d[flat == owner] = np.inf
+        order = np.lexsort((d, owner))                 # per owner, smallest d first
+        first = order[np.r_[0, np.cumsum(lengths)[:-1]]]
+        better = d[first] < nn_d[rows]
+        nn_d[rows[better]], nn_j[rows[better]] = d[first][better], flat[first][better]
+    for i in np.nonzero(~bounded)[0]:               # nearest neighbour >= 0.99 away: scan all
         d = np.abs(H - H[i]) @ (1.0 / np.abs(H[i]))
         d[i] = np.inf
         nn_j[i] = int(d.argmin())
