@@ -180,7 +180,8 @@ def pattern_outline_mm(triangles_mm: np.ndarray, step_mm: float = 0.04) -> np.nd
 
 def register_contour(outline_pattern_mm: np.ndarray, contour_sensor_mm: np.ndarray,
                      init_pose: tuple[float, float, float], visible=None, normals: np.ndarray | None = None,
-                     max_iterations: int = 30, max_distance_mm: float = 0.3) -> Registration:
+                     max_iterations: int = 30, max_distance_mm: float = 0.3,
+                     final_distance_mm: float = 0.1) -> Registration:
     """2D ICP of the pattern outline onto the imprint's sub-pixel outline (see the module docstring).
 
     With ``normals`` (unit normals of the imprint outline) each step minimises point-to-line
@@ -198,10 +199,13 @@ def register_contour(outline_pattern_mm: np.ndarray, contour_sensor_mm: np.ndarr
         c, s_ = np.cos(np.radians(theta)), np.sin(np.radians(theta))
         return src @ np.array([[c, -s_], [s_, c]]).T + (x, y)
 
-    for _ in range(max_iterations):
+    for it in range(max_iterations):
         posed = posed_at(x, y, theta)
         keep = np.ones(len(src), bool) if visible is None else visible(posed)
-        d, j = tree.query(posed, distance_upper_bound=max_distance_mm)
+        # After the first steps only close correspondences: an outline piece the gel barely shows
+        # (a small, shallow imprint) sits inside its true place and would pull the pose.
+        reach = max_distance_mm if it < 5 else final_distance_mm
+        d, j = tree.query(posed, distance_upper_bound=reach)
         ok = keep & np.isfinite(d)
         if ok.sum() < 3:
             break
@@ -223,7 +227,7 @@ def register_contour(outline_pattern_mm: np.ndarray, contour_sensor_mm: np.ndarr
             t_new = qc - np.array([[c, -s_], [s_, c]]) @ (pc - centre)
             dx, dy = float(t_new[0] - x), float(t_new[1] - y)
         x, y, theta = x + dx, y + dy, theta + float(np.degrees(dth))
-        if abs(dth) < 1e-5 and np.hypot(dx, dy) < 1e-4:  # 0.0006 deg, 0.1 um: converged
+        if it >= 5 and abs(dth) < 1e-5 and np.hypot(dx, dy) < 1e-4:  # 0.0006 deg, 0.1 um: converged
             break
     posed = posed_at(x, y, theta)
     if visible is not None:
