@@ -7,7 +7,8 @@ against any library pattern's mask, both aligned on their area centroids, is at 
 ``min_iou_loss``. Masks are rasterised at ``MASK_MM_PER_PX`` on a square canvas of
 2 x pattern_size_mm (every point of a pattern is within pattern_size_mm of its centroid in x and
 y) and packed into bits, so one comparison is an AND + popcount over ~160 64-bit words.
-The cost is linear in the library size (~0.5 ms per candidate at 1k patterns, ~5 ms at 10k).
+The cost is linear in the library size (measured 0.46 ms per candidate at 1k patterns, 5.5 ms
+at 10k; see docs/library.md).
 """
 
 from __future__ import annotations
