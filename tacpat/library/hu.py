@@ -8,10 +8,11 @@ tactile resolution are noisier than alpha = 0.1, see the architecture guide).
 Log transform and clamp
     H_m = -sign(h_m) * log10(max(|h_m|, HU_CLAMP)), with sign(h_m) taken as +1 when |h_m| < HU_CLAMP.
     Hu moments of (nearly) symmetric patterns are ~0 (h_7 is exactly 0 for a mirror-symmetric
-    pattern, up to rounding at ~1e-20): without the clamp the log is undefined or rounding noise
-    decides it. HU_CLAMP = 1e-12 lies well below the smallest moments of asymmetric 10-20 triangle
-    patterns that matter (see docs/library.md) and far above rounding, so every moment below it
-    maps to the same H = 12 with sign +.
+    pattern, up to rounding at ~1e-22): without the clamp the log is undefined or rounding noise
+    decides it. HU_CLAMP = 1e-12 is ten orders above rounding and below the moments of all but
+    (nearly) mirror-symmetric patterns: in the default library only 3 patterns have an h_7 below
+    it and no other moment is (the smallest, an h_5, is 6.6e-12). Every moment below it maps to
+    the same H = 12 with sign +.
 
 Distance
     d(Pi, Pj) = sum_m |H_m,i - H_m,j| / |H_m,i|, with Pi the NEW pattern: d is asymmetric.
