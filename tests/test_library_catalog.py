@@ -234,3 +234,11 @@ def test_concurrent_writer_is_refused_and_nothing_is_lost(saved):
     assert saved.read_bytes() == before
     grown = expand_catalog(saved, 3, seed=1, progress=False)     # free again
     assert len(load_library(saved)) == len(grown) == 43
+
+
+def test_iou_screen_of_a_big_library_uses_a_seeded_subset(lib):
+    from tacpat.library.report import iou_separability
+    a = iou_separability(lib, max_iou_patterns=20, n_refine=5, n_keep=3, seed=1)
+    b = iou_separability(lib, max_iou_patterns=20, n_refine=5, n_keep=3, seed=1)
+    assert a["patterns_screened"] == 20 and a["pairs_screened"] == 190
+    assert a == b and len(a["closest_best_aligned"]) == 3
