@@ -46,10 +46,15 @@ def demo(out: str = typer.Option("out/demo", "--out", help="folder for everythin
         raise typer.Exit(1)
 
 
-# Sub-command modules register themselves here (one line each).
-# from tacpat.cli_library import app as _library_app; app.add_typer(_library_app, name="library")
-from tacpat.cli_library import app as _library_app; app.add_typer(_library_app, name="library")  # noqa: E402, E702
-from tacpat.cli_sensor import app as _sensor_app; app.add_typer(_sensor_app, name="sensor")  # noqa: E402,E702
-from tacpat.cli_augment import app as _augment_app; app.add_typer(_augment_app, name="augment")  # noqa: E402,E702
-from tacpat.cli_sim import app as _sim_app; app.add_typer(_sim_app, name="sim")  # noqa: E402,E702
-from tacpat.cli_perception import register as _perception; _perception(app)  # noqa: E402,E702
+def _register_subcommands() -> None:
+    """Each area of the line owns its sub-command module; they are attached here."""
+    from tacpat import cli_augment, cli_library, cli_perception, cli_sensor, cli_sim
+
+    app.add_typer(cli_library.app, name="library")
+    app.add_typer(cli_augment.app, name="augment")
+    app.add_typer(cli_sensor.app, name="sensor")
+    app.add_typer(cli_sim.app, name="sim")
+    cli_perception.register(app)  # `tacpat identify` and `tacpat evaluate ...`
+
+
+_register_subcommands()
