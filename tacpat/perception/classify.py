@@ -504,15 +504,20 @@ def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, r
         if incomplete:
             # The visible part's polar profile misleads the rotation estimate: also try the
             # nominal rotation (the gripper aligns the part to its fingers) and keep the better.
+            # The clipped centroid alone converges to a biased place when much is out of view;
+            # the trimmed centroid then walks the rest of the way (measured: 10 steps needed for a
+            # pattern 30 % outside), for every candidate: the true one must not be missed.
             x, y = scorer.clipped_centroid_pose(int(row), theta, x, y, iterations=2)
+            x, y = scorer.trimmed_centroid_pose(int(row), theta, x, y, iterations=10)
             first = Candidate(int(row), scorer.loss(int(row), x, y, theta), x, y, theta)
             x0, y0 = scorer.clipped_centroid_pose(int(row), 0.0, *scorer.initial_pose(row, 0.0), iterations=2)
+            x0, y0 = scorer.trimmed_centroid_pose(int(row), 0.0, x0, y0, iterations=10)
             second = Candidate(int(row), scorer.loss(int(row), x0, y0, 0.0), x0, y0, 0.0)
             coarse.append(min(first, second, key=lambda c: c.loss))
             continue
         coarse.append(Candidate(int(row), scorer.loss(int(row), x, y, theta), x, y, theta))
     coarse.sort(key=lambda c: c.loss)
-    if incomplete or robust:
+    if robust and not incomplete:
         # The trimmed centroid (robust to lost or unseen pieces) for the best coarse candidates.
         for i, c in enumerate(coarse[:params.robust_top]):
             x, y = scorer.trimmed_centroid_pose(c.row, c.theta_deg, c.x_mm, c.y_mm)
