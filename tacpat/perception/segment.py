@@ -123,8 +123,9 @@ class ClassicalSegmenter:
         return Segmentation(mask, window, None, bool(touching.any()), face_depth, plane)
 
 
-def _plane_image(plane: tuple, shape_hw: tuple[int, int]) -> np.ndarray:
-    v, u = np.mgrid[0:shape_hw[0], 0:shape_hw[1]]
+def _plane_image(plane: tuple, shape_hw: tuple[int, int], v0: int = 0, u0: int = 0) -> np.ndarray:
+    """Face depth of the fitted plane on rows v0.. and columns u0.. of a (H, W) window."""
+    v, u = np.mgrid[v0:v0 + shape_hw[0], u0:u0 + shape_hw[1]]
     return (plane[0] * u + plane[1] * v + plane[2]).astype(np.float32)
 
 
@@ -226,7 +227,7 @@ def imprint_contour_mm(frame: TactileFrame, seg: Segmentation, edge_fraction: fl
     v0, v1 = max(v.min() - 3, 0), min(v.max() + 4, h)
     u0, u1 = max(u.min() - 3, 0), min(u.max() + 4, w)
     depth = frame.depth_mm[v0:v1, u0:u1].astype(np.float64)
-    face = _plane_image(seg.face_plane, (h, w))[v0:v1, u0:u1]
+    face = _plane_image(seg.face_plane, (v1 - v0, u1 - u0), v0, u0)
     ratio = depth / np.maximum(face, 1e-6)
     near = cv2.dilate(seg.mask[v0:v1, u0:u1].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     inner = cv2.erode(seg.window[v0:v1, u0:u1].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
