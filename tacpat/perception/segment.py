@@ -9,7 +9,9 @@ the frame's depth map:
    depth varies across the image); refitted on the pixels near the plane so the pattern's
    shallow pixels do not pull it;
 3. the sensing window: where the fitted face is pressed at least ``min_face_depth_mm`` (a pattern
-   can only be seen where the face touches the gel);
+   can only be seen where the face touches the gel), less the region where the part is absent
+   although the plane says it should press (an edge of the part in view) and the gel dragged
+   down towards it;
 4. the pattern: window pixels whose depth is below ``edge_fraction`` x the face depth (the
    sharp edge of the recess in the simulated gel), cleaned of specks, keeping the components that lie
    within one pattern diameter of the largest one.
@@ -110,9 +112,14 @@ class ClassicalSegmenter:
         window = face >= self.min_face_depth_mm
         # Erode the window by a pixel: at its very edge the gel is barely touched, depth is noise.
         window = cv2.erode(window.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        low_all = depth < self.edge_fraction * face
+        # Where the plane says the face should press but nothing touches, the part is not there
+        # (its edge is in view, as on a part engraved 1 mm below its top edge): that region and the
+        # gel dragged down towards it are not the pattern.
+        window &= ~_off_part(low_all, window & ~contact)
         if window.mean() < self.min_contact_fraction:
             return Segmentation(empty, window, reason="no contact")
-        low = window & (depth < self.edge_fraction * face)
+        low = window & low_all
         mask = _clean(low, frame.mm_per_px, self.min_component_mm2, self.pattern_diameter_mm)
         face_depth = float(np.median(depth[window & ~mask])) if (window & ~mask).any() else 0.0
         if not mask.any():
@@ -121,6 +128,21 @@ class ClassicalSegmenter:
         outside[0, :] = outside[-1, :] = outside[:, 0] = outside[:, -1] = True
         touching = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & outside
         return Segmentation(mask, window, None, bool(touching.any()), face_depth, plane)
+
+
+def _off_part(low: np.ndarray, absent: np.ndarray) -> np.ndarray:
+    """The pieces of ``low`` (less pressed than the face) that reach a pixel where the part is absent.
+
+    The engraving is a recess *inside* the face, ringed by pressed face (at least the augmentation's
+    margin), so it never joins such a piece; what lies beyond an edge of the part always does.
+    4-connectivity keeps a diagonal pixel of noise from bridging the ring.
+    """
+    if not absent.any():
+        return np.zeros_like(low)
+    n, labels = cv2.connectedComponents(low.astype(np.uint8), connectivity=4)
+    hit = np.unique(labels[absent & low])
+    hit = hit[hit > 0]
+    return np.isin(labels, hit)
 
 
 def _plane_image(plane: tuple, shape_hw: tuple[int, int], v0: int = 0, u0: int = 0) -> np.ndarray:
