@@ -103,7 +103,7 @@ def test_face_on_gel_pose_places_a_carved_part_at_a_pattern_pose():
     from tacpat.pattern import rasterize_mask
 
     near = rasterize_mask(L.triangles_mm, PARAMS.mm_per_px, PARAMS.shape_hw, *pose)
-    k = int(round(0.6 / PARAMS.mm_per_px))
+    k = round(0.6 / PARAMS.mm_per_px)
     near = cv2.dilate(near.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)).astype(bool)
     rec = _recess(f) & near
     as_seen = render_pattern_press(L, *pose, params=PARAMS, noise_scale=0.0)

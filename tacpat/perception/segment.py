@@ -139,7 +139,7 @@ def _off_part(low: np.ndarray, absent: np.ndarray) -> np.ndarray:
     """
     if not absent.any():
         return np.zeros_like(low)
-    n, labels = cv2.connectedComponents(low.astype(np.uint8), connectivity=4)
+    _, labels = cv2.connectedComponents(low.astype(np.uint8), connectivity=4)
     hit = np.unique(labels[absent & low])
     hit = hit[hit > 0]
     return np.isin(labels, hit)
