@@ -52,6 +52,7 @@ perception:                   # docs/perception.md
   accept_fraction: 0.5        # identified only if loss < accept_fraction x the pattern's separation
   max_loss: 0.35              # ... and loss < max_loss
   max_loss_incomplete: 0.08   # ... or < this when the imprint touches the edge of the view
+  min_visible_fraction: 0.6   # ... and then at least this share of the pattern in view
   min_margin: 0.05            # ... and second-best loss - best loss >= min_margin
   relative_margin: 1.0        # ... and >= relative_margin x best loss (second best twice as far)
   identify_incomplete: true   # try patterns partly outside the view (window-aware IoU)

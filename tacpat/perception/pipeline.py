@@ -260,6 +260,17 @@ def identify_segmented(frame: TactileFrame, seg: Segmentation, library, candidat
         truth_rank = short.index(r) if r in short else -1
     nn = float(index.nn_loss[best.row])
     if seg.incomplete:
+        # The imprint runs off the view: the winner must run off it too (else the imprint may be
+        # the visible part of a larger pattern), and enough of it must be seen.
+        ideal = library_mask(index.triangles_mm[best.row], index.mm_per_px, frame.shape_hw, best.x_mm,
+                             best.y_mm, best.theta_deg, index.kernel)
+        seen = float((ideal & seg.window).sum() / max(float(index.area_px[best.row]), 1.0))
+        if seen > 0.97 or seen < cfg.min_visible_fraction:
+            why = (f"pattern {best_id} would lie inside the view, the imprint runs off it" if seen > 0.97
+                   else f"only {seen:.0%} of pattern {best_id} is in view")
+            return _rejected(f"pattern incomplete: {why}", timings, t_start, iou_loss=l1, margin=l2 - l1,
+                             best_id=best_id, second_id=second_id, incomplete=True, full_search=True,
+                             shortlist_rank=truth_rank, iou_pose=(best.x_mm, best.y_mm, best.theta_deg), seg=seg)
         # Part of the pattern is out of view: what must be separable is the visible part.
         nn = min(nn, _visible_separation(index, frame, seg, best, ranked, rp))
     # An imprint cut by the edge of the view is searched without the shortlist and the search can
