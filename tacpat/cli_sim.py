@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from tacpat.atomic import atomic_write_bytes
 from tacpat.errors import TacpatError
 
 # The GelSight Mini's two usual outputs: the official software's 320 x 240 and the calibration's grid.
@@ -78,9 +79,7 @@ def frame_cmd(
 
 
 def _write_png(path: Path, rgb) -> None:
-    import os
-    import tempfile
-
+        
     import cv2
 
     if path.suffix.lower() != ".png":
@@ -89,14 +88,7 @@ def _write_png(path: Path, rgb) -> None:
     ok, buf = cv2.imencode(".png", rgb[..., ::-1])
     if not ok:
         raise TacpatError(f"--png {path}: could not encode the image")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(buf.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, buf.tobytes())
 
 
 @app.command("validate")

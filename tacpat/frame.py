@@ -27,13 +27,12 @@ corrected by its driver before a frame is made.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from tacpat.atomic import atomic_save_npz
 from tacpat.errors import TacpatError
 from tacpat.frames import mm_from_px
 
@@ -136,16 +135,7 @@ def save_frame(frame: TactileFrame, path: str | Path) -> Path:
         data.update(true_pattern_id=np.int64(frame.truth.pattern_id),
                     true_x_mm=np.float64(frame.truth.x_mm), true_y_mm=np.float64(frame.truth.y_mm),
                     true_theta_deg=np.float64(frame.truth.theta_deg))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_save_npz(path, **data)
 
 
 def load_frame(path: str | Path) -> TactileFrame:

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +28,7 @@ import manifold3d
 import numpy as np
 import trimesh
 
+from tacpat.atomic import atomic_write_bytes
 from tacpat.errors import TacpatError
 from tacpat.pattern import Pattern, rasterize_mask
 
@@ -39,8 +38,6 @@ GEOMETRY_VERSION = 2  # 2: pattern frame z into the part (recess at z > 0)
 BRIDGE_MM = 0.01
 # Default height of the cutter above the part face, so the boolean never meets a coplanar face.
 DEFAULT_OVERSHOOT_MM = 0.2
-_UMASK = os.umask(0)
-os.umask(_UMASK)
 
 
 def pattern_region(pattern: Pattern) -> manifold3d.CrossSection:
@@ -231,16 +228,3 @@ class GeometryCache:
         return value.copy()
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs are ordinary files
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

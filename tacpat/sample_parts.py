@@ -19,7 +19,7 @@ import manifold3d
 import numpy as np
 import trimesh
 
-from tacpat.geometry import atomic_write_bytes
+from tacpat.atomic import atomic_write_bytes
 
 
 def cube(size_mm: float = 30.2) -> trimesh.Trimesh:

@@ -57,6 +57,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import trimesh
 
+from tacpat.atomic import atomic_write_bytes
 from tacpat.augment.leases import LeaseStore
 from tacpat.augment.manifest import JobManifest, PartInstance
 from tacpat.augment.part import (
@@ -69,7 +70,7 @@ from tacpat.augment.part import (
     write_stl,
 )
 from tacpat.errors import TacpatError
-from tacpat.geometry import GeometryCache, atomic_write_bytes
+from tacpat.geometry import GeometryCache
 from tacpat.pattern import Pattern
 from tacpat.progress import progress_bar
 

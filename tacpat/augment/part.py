@@ -30,8 +30,9 @@ import manifold3d
 import numpy as np
 import trimesh
 
+from tacpat.atomic import atomic_write_bytes
 from tacpat.errors import TacpatError
-from tacpat.geometry import GeometryCache, atomic_write_bytes, pattern_region, pattern_solid
+from tacpat.geometry import GeometryCache, pattern_region, pattern_solid
 from tacpat.pattern import Pattern
 
 SIDES = {"+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0),

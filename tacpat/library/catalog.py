@@ -27,8 +27,6 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import json
-import os
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from functools import cached_property
@@ -39,6 +37,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from tacpat.atomic import atomic_output
 from tacpat.errors import TacpatError
 from tacpat.library.grid import GRID_KIND, TriangleGrid, staggered_grid
 from tacpat.pattern import Pattern
@@ -216,16 +215,8 @@ def save_library(lib: PatternLibrary, path: str | Path) -> Path:
     table = pa.Table.from_pandas(lib.table[[f.name for f in SCHEMA]], schema=SCHEMA,
                                  preserve_index=False)
     table = table.replace_schema_metadata({META_KEY: json.dumps(meta, default=str).encode()})
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            pq.write_table(table, fh, compression="zstd")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_output(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
     return path
 
 

@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -32,25 +30,13 @@ import numpy as np
 from scipy.signal import fftconvolve
 from scipy.spatial import cKDTree
 
+from tacpat.atomic import atomic_write_bytes
 from tacpat.library.build import _g_coords
 from tacpat.library.catalog import STATUSES, PatternLibrary
 from tacpat.library.hu import dispersion_matrix
 from tacpat.pattern import rasterize_mask
 
 BRUTE_MAX = 5000
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # ----------------------------------------------------------------------------- dispersion
@@ -339,9 +325,9 @@ def write_report(lib: PatternLibrary, out_dir: str | Path, mm_per_px: float = 0.
     files = {"json": out_dir / "report.json", "contact_sheet": out_dir / "contact_sheet.png",
              "closest_pairs": out_dir / "closest_pairs.png"}
     rep["files"] = {k: str(v) for k, v in files.items()}
-    _atomic_write_bytes(files["contact_sheet"], contact_sheet_png(lib, sheet_max))
-    _atomic_write_bytes(files["closest_pairs"], closest_pairs_png(lib, rep))
-    _atomic_write_bytes(files["json"], json.dumps(rep, indent=2, default=str).encode())
+    atomic_write_bytes(files["contact_sheet"], contact_sheet_png(lib, sheet_max))
+    atomic_write_bytes(files["closest_pairs"], closest_pairs_png(lib, rep))
+    atomic_write_bytes(files["json"], json.dumps(rep, indent=2, default=str).encode())
     return rep
 
 

@@ -21,8 +21,6 @@ between pattern j's ideal mask and its closest other pattern, computed with the 
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -30,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tacpat.atomic import atomic_save_npz
 from tacpat.errors import TacpatError
 from tacpat.frames import mm_from_px, rotation_2d
 from tacpat.pattern import Pattern, rasterize_mask
@@ -237,22 +236,13 @@ def save_index(index: LibraryIndex, path: Path) -> Path:
     """Write the index atomically as .npz."""
     tris = np.concatenate(index.triangles_mm).astype(np.float32)
     counts = np.array([len(t) for t in index.triangles_mm], np.int64)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, pattern_ids=index.pattern_ids, tris=tris, counts=counts, area_px=index.area_px,
-                     centroid_mm=index.centroid_mm, radius_mm=index.radius_mm,
-                     descriptors=index.descriptors, pca_mean=index.pca_mean, pca_basis=index.pca_basis,
-                     harmonics=index.harmonics,
-                     mm_per_px=index.mm_per_px, version=np.str_(index.version),
-                     nn_loss=index.nn_loss, nn_id=index.nn_id, key=np.str_(cache_key(
-                         index.version, index.mm_per_px, index.params)))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_save_npz(
+        path, compressed=False, pattern_ids=index.pattern_ids, tris=tris, counts=counts,
+        area_px=index.area_px, centroid_mm=index.centroid_mm, radius_mm=index.radius_mm,
+        descriptors=index.descriptors, pca_mean=index.pca_mean, pca_basis=index.pca_basis,
+        harmonics=index.harmonics, mm_per_px=index.mm_per_px, version=np.str_(index.version),
+        nn_loss=index.nn_loss, nn_id=index.nn_id,
+        key=np.str_(cache_key(index.version, index.mm_per_px, index.params)))
 
 
 def load_index(path: Path, version: str, mm_per_px: float, params: IndexParams) -> LibraryIndex | None:

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -34,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tacpat.atomic import atomic_output, atomic_write_text
 from tacpat.config import LineConfig
 from tacpat.errors import TacpatError
 from tacpat.pattern import rasterize_mask
@@ -236,13 +236,13 @@ def run_campaigns(library_path: Path, config: LineConfig, out_dir: Path, campaig
         df = pd.DataFrame(rows)
         folder = out_dir / name
         folder.mkdir(parents=True, exist_ok=True)
-        _atomic_write_text(folder / "results.csv", df.to_csv(index=False))
+        atomic_write_text(folder / "results.csv", df.to_csv(index=False))
         s = summarize(df)
-        _atomic_write_text(folder / "summary.json", json.dumps(s, indent=2))
+        atomic_write_text(folder / "summary.json", json.dumps(s, indent=2))
         plot_errors(df, folder / "errors.png", name)
         plot_worst(df, lib, config, resolution, folder / "worst.png")
         summary["campaigns"][name] = s
-    _atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2))
+    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 
@@ -314,7 +314,8 @@ def plot_errors(df: pd.DataFrame, path: Path, title: str) -> None:
     axes[3].hist(df["iou_loss"].dropna(), bins=50, color="tab:gray")
     axes[3].set_title("best IoU loss (all frames)")
     fig.tight_layout()
-    _atomic_savefig(fig, path)
+    with atomic_output(path, suffix=".tmp.png") as tmp:
+        fig.savefig(tmp, dpi=90)
     plt.close(fig)
 
 
@@ -362,32 +363,9 @@ def plot_worst(df: pd.DataFrame, library, config: LineConfig, resolution: str, p
         for a in axes[:, col]:
             a.axis("off")
     fig.tight_layout()
-    _atomic_savefig(fig, path)
-    plt.close(fig)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _atomic_savefig(fig, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.png")
-    os.close(fd)
-    try:
+    with atomic_output(path, suffix=".tmp.png") as tmp:
         fig.savefig(tmp, dpi=90)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    plt.close(fig)
 
 
 def segmentation_calibration(n_frames: int = 10, seed: int = 0,

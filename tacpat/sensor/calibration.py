@@ -31,8 +31,6 @@ Calibration file (``.npz``, written atomically by :func:`save_calibration`): ``t
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -40,6 +38,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from tacpat.atomic import atomic_save_npz
 from tacpat.errors import TacpatError
 from tacpat.sensor.reconstruct import depth_mm_from_gradients
 
@@ -474,15 +473,7 @@ def save_calibration(cal: ColourCalibration, path: str | Path) -> Path:
         "blur_sigma_px": np.float64(cal.blur_sigma_px),
         "noise_diff": np.float64(cal.noise_diff),
     }
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_save_npz(path, **data)
 
 
 def load_calibration(path: str | Path) -> ColourCalibration:
