@@ -10,7 +10,7 @@ import typer
 
 from tacpat.errors import TacpatError
 
-DEFAULT_CAMPAIGNS = "paper30,default,outside10,outside20,outside30,tilt,noise2x"
+DEFAULT_CAMPAIGNS = "paper30,default,outside10,outside20,outside30,tilt,noise2x,edge"
 evaluate_app = typer.Typer(help="Reproducible evaluations on simulated frames.", no_args_is_help=True)
 
 

@@ -213,3 +213,20 @@ def test_ensure_sample_parts_writes_only_the_missing_ones(tmp_path):
     paths = ensure_sample_parts(tmp_path, ["cube", "stairs"])
     assert (tmp_path / "cube.stl").stat().st_mtime_ns == stamp
     assert load_part_mesh(paths["stairs"]).extents == pytest.approx([46.2, 20.3, 30.0], abs=1e-4)
+
+
+def test_every_pattern_lands_on_the_face_below_the_top_edge():
+    # The fit check and the carve must agree on where the pattern lies (y runs down the face):
+    # across library patterns the whole recess is carved and stays the offset below the top edge.
+    from tacpat.library import load_library
+
+    lib = load_library()
+    cube = sample_parts.cube()
+    for pid in range(0, len(lib), 37):
+        p = lib.by_id(pid)
+        placement = find_placement(cube, p, SETTINGS)
+        result = carve(cube, p, placement)  # raises if the removed volume is not area x depth
+        assert result.removed_volume_mm3 == pytest.approx(p.area_mm2 * p.depth_mm, rel=0.01)
+        pts = _pattern_points_in_part(p, placement.T_part_pattern)
+        # within the 0.01 mm corner bridge of the fit region (tacpat.geometry.BRIDGE_MM)
+        assert pts[:, 2].max() == pytest.approx(30.2 - SETTINGS.offset_from_top_mm, abs=0.011)

@@ -161,9 +161,13 @@ def find_placement(mesh: trimesh.Trimesh, pattern: Pattern, settings: CarveSetti
         No planar face in the wanted direction holds the pattern plus ``margin_mm``.
     """
     sides = [choice.face] if choice.face else _default_sides(mesh, settings.sensor_side)
+    # The pattern as it lies in the face frame (x right, y up): turned by rotation_deg about the
+    # pattern's z, then mirrored in y, because the pattern frame's y runs down the face (see
+    # _Facet.T_part_pattern).
     footprint = pattern_region(pattern)
     if choice.rotation_deg:
         footprint = footprint.rotate(choice.rotation_deg)
+    footprint = footprint.mirror((0.0, 1.0))
     fp_min, fp_max = _bounds(footprint)
     need_w, need_h = fp_max - fp_min + 2 * settings.margin_mm
     cos_tilt = np.cos(np.deg2rad(settings.max_face_tilt_deg))

@@ -14,6 +14,9 @@ outside10/20/30  as default, but placed so that 10 / 20 / 30 % of the pattern's 
                the sensing area (towards a random image edge)
 tilt           as default, with the part tilted 1-2 deg about a random in-plane axis
 noise2x        as default, with twice the simulator's default sensor noise
+edge           as default, but rendered from the sample cube carved with the pattern by the
+               augmentation (the paper's placement, 1 mm below the top edge): the part's top edge
+               and the empty space beyond it are in view, as on a real part
 =============  =================================================================================
 
 Outputs per campaign in ``out_dir/<campaign>/``: ``results.csv`` (one row per grasp),
@@ -38,7 +41,8 @@ from tacpat.config import LineConfig
 from tacpat.errors import TacpatError
 from tacpat.pattern import rasterize_mask
 
-CAMPAIGNS = ("paper30", "default", "outside10", "outside20", "outside30", "tilt", "noise2x")
+# New campaigns go at the end: a campaign's grasps are seeded by its position here.
+CAMPAIGNS = ("paper30", "default", "outside10", "outside20", "outside30", "tilt", "noise2x", "edge")
 RESOLUTIONS = {"320x240": (320, 240, 0.0634), "640x480": (640, 480, 0.0295)}
 
 
@@ -149,15 +153,40 @@ def _init_worker(catalog: str, config: LineConfig, resolution: str, compare: int
                               config.resolve(config.perception.cache_dir), show_progress=False))
 
 
+def render_grasp(g: Grasp, library, params):
+    """The simulator's frame of one grasp (the carved sample cube's mesh for the edge campaign)."""
+    from tacpat.sensor.sim import (
+        Contact,
+        SimulatedGelSight,
+        T_sensor_part_face_on_gel,
+        render_pattern_press,
+    )
+
+    pattern = library.by_id(int(g.pattern_id))
+    if g.campaign != "edge":
+        return render_pattern_press(pattern, g.x_mm, g.y_mm, g.theta_deg, params=params, seed=int(g.seed),
+                                    tilt_x_deg=g.tilt_x_deg, tilt_y_deg=g.tilt_y_deg,
+                                    noise_scale=g.noise_scale)
+    from tacpat import sample_parts
+    from tacpat.augment.part import CarveSettings, carve, find_placement
+
+    cube = sample_parts.cube()
+    placement = find_placement(cube, pattern, CarveSettings())
+    part = carve(cube, pattern, placement).mesh
+    sensor = SimulatedGelSight(params, seed=int(g.seed))
+    sensor.set_contact(Contact(pattern=pattern, x_mm=g.x_mm, y_mm=g.y_mm, theta_deg=g.theta_deg,
+                               part_mesh=part, press_depth_mm=params.press_depth_mm,
+                               T_sensor_part=T_sensor_part_face_on_gel(placement.T_part_pattern, g.x_mm,
+                                                                       g.y_mm, g.theta_deg)))
+    return sensor.capture()
+
+
 def _run_grasp(g: Grasp) -> dict:
     from tacpat.perception.pipeline import _register, identify_frame
     from tacpat.perception.register import METHODS
-    from tacpat.sensor.sim import render_pattern_press
 
     lib, cfg = _W["lib"], _W["config"]
-    frame = render_pattern_press(lib.by_id(g.pattern_id), g.x_mm, g.y_mm, g.theta_deg, params=_W["params"],
-                                 seed=g.seed, tilt_x_deg=g.tilt_x_deg, tilt_y_deg=g.tilt_y_deg,
-                                 noise_scale=g.noise_scale)
+    frame = render_grasp(g, lib, _W["params"])
     r = identify_frame(frame, lib, config=cfg, index=_W["index"])
     row = asdict(g)
     row.update(status=r.status, reason=(r.reason or "").split(":")[0], reason_detail=r.reason or "",
@@ -327,7 +356,7 @@ def plot_worst(df: pd.DataFrame, library, config: LineConfig, resolution: str, p
 
     from tacpat.frames import pose_points_mm, px_from_mm
     from tacpat.perception.pipeline import identify_frame
-    from tacpat.sensor.sim import SimParams, render_pattern_press
+    from tacpat.sensor.sim import SimParams
 
     d = df.copy()
     d["err"] = np.hypot(d.get("err_x_mm", np.nan), d.get("err_y_mm", np.nan))
@@ -339,9 +368,8 @@ def plot_worst(df: pd.DataFrame, library, config: LineConfig, resolution: str, p
     fig, axes = plt.subplots(2, max(len(worst), 1), figsize=(3.2 * max(len(worst), 1), 6.4), squeeze=False)
     for col, (_, r) in enumerate(worst.iterrows()):
         pat = library.by_id(int(r["pattern_id"]))
-        frame = render_pattern_press(pat, r["x_mm"], r["y_mm"], r["theta_deg"], params=params, seed=int(r["seed"]),
-                                     tilt_x_deg=r["tilt_x_deg"], tilt_y_deg=r["tilt_y_deg"],
-                                     noise_scale=r["noise_scale"])
+        fields = Grasp.__dataclass_fields__
+        frame = render_grasp(Grasp(**{k: r[k] for k in fields}), library, params)
         res = identify_frame(frame, library, config=config)
         axes[0, col].imshow(frame.rgb)
         seg = res.segmentation
