@@ -6,10 +6,9 @@ from tacpat.atomic import atomic_output, atomic_save_npz, atomic_write_text
 def test_failed_write_keeps_the_previous_file_and_leaves_no_temp(tmp_path):
     target = tmp_path / "catalog.parquet"
     atomic_write_text(target, "old")
-    with pytest.raises(RuntimeError):
-        with atomic_output(target) as tmp:
-            tmp.write_text("half")
-            raise RuntimeError("writer crashed")
+    with pytest.raises(RuntimeError), atomic_output(target) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("writer crashed")
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["catalog.parquet"]
 

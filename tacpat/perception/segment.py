@@ -32,6 +32,10 @@ import numpy as np
 from tacpat.errors import TacpatError
 from tacpat.frame import TactileFrame
 
+# Below this share of the face depth the part cannot be there: over an engraved recess the gel is
+# pressed >= 0.31 x the face depth in the simulator (its measured minimum).
+ABSENT_FRACTION = 0.2
+
 
 @dataclass(frozen=True)
 class Segmentation:
@@ -116,7 +120,11 @@ class ClassicalSegmenter:
         # Where the plane says the face should press but nothing touches, the part is not there
         # (its edge is in view, as on a part engraved 1 mm below its top edge): that region and the
         # gel dragged down towards it are not the pattern.
-        window &= ~_off_part(low_all, window & ~contact)
+        # "Absent": nothing touches, or far less than the gel over a recess ever is (>= 0.31 x the
+        # press depth, docs/sensor_sim.md), as in the gel dragged down beyond an edge near the
+        # border of the view.
+        absent = window & (~contact | (depth < ABSENT_FRACTION * face))
+        window &= ~_off_part(low_all, absent)
         if window.mean() < self.min_contact_fraction:
             return Segmentation(empty, window, reason="no contact")
         low = window & low_all
