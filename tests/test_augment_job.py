@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import trimesh
+from grid_triangles import square_grid_triangles_mm
 
 from tacpat import sample_parts
 from tacpat.augment import CATALOG_SCHEMA, LeaseStore, augment_job, load_manifest, read_catalog
@@ -24,13 +25,7 @@ VERSION = "vtest-1"
 
 
 def grid_patterns(n: int) -> list[Pattern]:
-    g = np.linspace(-2.5, 2.5, 4)
-    tris = []
-    for i in range(3):
-        for j in range(3):
-            p00, p10, p01, p11 = (g[i], g[j]), (g[i + 1], g[j]), (g[i], g[j + 1]), (g[i + 1], g[j + 1])
-            tris += [[p00, p10, p11], [p00, p11, p01]]
-    tris = np.array(tris)
+    tris = square_grid_triangles_mm()
     rng = np.random.default_rng(42)
     return [Pattern(pattern_id=100 + k, triangles_mm=tris[rng.choice(18, int(rng.integers(10, 16)),
                                                                      replace=False)])

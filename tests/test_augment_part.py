@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from grid_triangles import square_grid_triangles_mm
 
 from tacpat import sample_parts
 from tacpat.augment import CarveSettings, FaceChoice, carve, find_placement, load_part_mesh
@@ -18,13 +19,7 @@ SETTINGS = CarveSettings()
 
 def pattern_5mm(pid: int = 3) -> Pattern:
     """12 triangles of a 4 x 4 point grid over 5 mm, some meeting only at corners."""
-    g = np.linspace(-2.5, 2.5, 4)
-    tris = []
-    for i in range(3):
-        for j in range(3):
-            p00, p10, p01, p11 = (g[i], g[j]), (g[i + 1], g[j]), (g[i], g[j + 1]), (g[i + 1], g[j + 1])
-            tris += [[p00, p10, p11], [p00, p11, p01]]
-    tris = np.array(tris)[np.random.default_rng(pid).choice(18, 12, replace=False)]
+    tris = square_grid_triangles_mm()[np.random.default_rng(pid).choice(18, 12, replace=False)]
     return Pattern(pattern_id=pid, triangles_mm=tris)
 
 

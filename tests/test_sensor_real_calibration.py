@@ -186,60 +186,24 @@ def test_cli_calibrate_folder_and_evaluate(tmp_path, presses, datapack):
     assert ev["n"] == 12 and ev["centre_error_px_median"] < 12.0
 
 
+def _calibrate_cli(folder, out, *extra):
+    return subprocess.run(
+        [str(TACPAT), "sensor", "calibrate", str(folder), "--ball-radius-mm", "2", *extra,
+         "--out", str(out)],
+        check=False, capture_output=True, text=True)
+
+
 def test_cli_calibrate_bad_inputs(tmp_path, presses):
+    out = tmp_path / "c.npz"
     _write_folder(tmp_path / "nobg", presses, range(2), background=False)
-    res = subprocess.run(
-        [
-            str(TACPAT),
-            "sensor",
-            "calibrate",
-            str(tmp_path / "nobg"),
-            "--ball-radius-mm",
-            "2",
-            "--mm-per-px",
-            "0.0295",
-            "--out",
-            str(tmp_path / "c.npz"),
-        ],
-        check=False,
-        capture_output=True,
-        text=True,
-    )
+    res = _calibrate_cli(tmp_path / "nobg", out, "--mm-per-px", "0.0295")
     assert res.returncode == 2 and "no background image" in res.stderr
     # Images not at the configured 320x240 and no --mm-per-px: refused, nothing written.
     _write_folder(tmp_path / "big", presses, range(2))
     (tmp_path / "big" / "broken.png").write_bytes(b"not a png")
-    res = subprocess.run(
-        [
-            str(TACPAT),
-            "sensor",
-            "calibrate",
-            str(tmp_path / "big"),
-            "--ball-radius-mm",
-            "2",
-            "--out",
-            str(tmp_path / "c.npz"),
-        ],
-        check=False,
-        capture_output=True,
-        text=True,
-    )
+    res = _calibrate_cli(tmp_path / "big", out)
     assert res.returncode == 2 and "broken.png: not a readable image" in res.stderr
     (tmp_path / "big" / "broken.png").unlink()
-    res = subprocess.run(
-        [
-            str(TACPAT),
-            "sensor",
-            "calibrate",
-            str(tmp_path / "big"),
-            "--ball-radius-mm",
-            "2",
-            "--out",
-            str(tmp_path / "c.npz"),
-        ],
-        check=False,
-        capture_output=True,
-        text=True,
-    )
+    res = _calibrate_cli(tmp_path / "big", out)
     assert res.returncode == 2 and "pass --mm-per-px" in res.stderr
-    assert not (tmp_path / "c.npz").exists()
+    assert not out.exists()
