@@ -28,6 +28,6 @@ clean:
 	rm -rf $(VENV) out .pytest_cache
 
 # Regenerate the pinned lock file after changing dependencies in pyproject.toml.
-lock:
-	uv pip compile pyproject.toml --extra dev --python-version 3.11 \
+lock: $(VENV)/.installed
+	$(VENV)/bin/uv pip compile pyproject.toml --extra dev --python-version 3.11 \
 	  --python-platform x86_64-manylinux_2_35 -o requirements.lock

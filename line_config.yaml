@@ -33,7 +33,7 @@ sensor:
     device_name: GelSight Mini  # matched in /sys/class/video4linux/*/name
     device_path: null           # or a fixed /dev/v4l/by-id/... path
     crop_fraction: 0.142857     # 1/7 border cut from each side, as gsrobotics does, then resize
-    flip_horizontal: false      # mounting correction so frames obey tacpat/frames.py
+    flip_horizontal: false      # mounting correction so frames obey tacpat/coordinates.py
     flip_vertical: false
     rotation_deg: 0             # 0 | 90 | 180 | 270, clockwise, applied after the flips
     background_frames: 10       # averaged at start, nothing touching the gel

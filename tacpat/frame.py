@@ -17,10 +17,10 @@ key                  type                meaning
 ``true_pattern_id``  int scalar          optional, simulated frames: ground-truth pattern
 ``true_x_mm``        float scalar        optional, simulated frames: ground-truth pose ...
 ``true_y_mm``        float scalar        ... of the pattern in the sensor frame
-``true_theta_deg``   float scalar        ... (see :mod:`tacpat.frames`)
+``true_theta_deg``   float scalar        ... (see :mod:`tacpat.coordinates`)
 ===================  ==================  ====================================================
 
-The image obeys the sensor-frame convention of :mod:`tacpat.frames`: a pattern at pose (0, 0, 0)
+The image obeys the sensor-frame convention of :mod:`tacpat.coordinates`: a pattern at pose (0, 0, 0)
 is centred with its x along image columns and y along image rows. A real sensor's mounting is
 corrected by its driver before a frame is made.
 """
@@ -34,7 +34,7 @@ import numpy as np
 
 from tacpat.atomic import atomic_save_npz
 from tacpat.errors import TacpatError
-from tacpat.frames import mm_from_px
+from tacpat.coordinates import mm_from_px
 
 REQUIRED_KEYS = ("rgb", "depth_mm", "mm_per_px", "timestamp_s", "sensor_id")
 TRUTH_KEYS = ("true_pattern_id", "true_x_mm", "true_y_mm", "true_theta_deg")

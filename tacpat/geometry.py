@@ -1,6 +1,6 @@
 """Pattern geometry: the engraving solid and its STL, the 2D mask, the registration point cloud.
 
-Everything here is in the pattern frame (:mod:`tacpat.frames`): x/y in the part face, z into the
+Everything here is in the pattern frame (:mod:`tacpat.coordinates`): x/y in the part face, z into the
 part (the direction the tactile sensor looks), origin at the pattern's area centroid. ``z = 0`` is
 the part face and the recess bottoms at ``z = +depth_mm``.
 
@@ -116,7 +116,7 @@ def pattern_mask(pattern: Pattern, mm_per_px: float, shape_hw: tuple[int, int],
                  x_mm: float = 0.0, y_mm: float = 0.0, theta_deg: float = 0.0) -> np.ndarray:
     """Boolean mask (H, W) of the pattern at pose (x_mm, y_mm, theta_deg) in the sensor frame.
 
-    Any pixel pitch ``mm_per_px``; pixel conventions are those of :mod:`tacpat.frames`.
+    Any pixel pitch ``mm_per_px``; pixel conventions are those of :mod:`tacpat.coordinates`.
     """
     if mm_per_px <= 0:
         raise TacpatError(f"mm_per_px must be > 0, got {mm_per_px}")

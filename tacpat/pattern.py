@@ -1,7 +1,7 @@
 """The pattern type shared by the library, geometry, the sensor simulator and perception.
 
 A pattern is a set of non-overlapping triangles in the pattern frame (millimetres, origin at the
-pattern's area centroid; see :mod:`tacpat.frames`). The library (:mod:`tacpat.library`) creates
+pattern's area centroid; see :mod:`tacpat.coordinates`). The library (:mod:`tacpat.library`) creates
 and stores them; everything downstream only needs ``triangles_mm``.
 """
 
@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from tacpat.frames import pose_points_mm, px_from_mm
+from tacpat.coordinates import pose_points_mm, px_from_mm
 
 # cv2.fillPoly takes fixed-point vertices: 8 fractional bits give 1/256 px vertex precision.
 _FILL_SHIFT_BITS = 8
@@ -59,7 +59,7 @@ def rasterize_mask(triangles_mm: np.ndarray, mm_per_px: float, shape_hw: tuple[i
     """Boolean mask (H, W) of the pattern at a pose in the sensor frame.
 
     A pixel is set when its centre lies inside a triangle (OpenCV's fill rule with 1/256 px vertex
-    precision); the mask follows the sensor-frame convention of :mod:`tacpat.frames`.
+    precision); the mask follows the sensor-frame convention of :mod:`tacpat.coordinates`.
     """
     if mm_per_px <= 0:
         raise ValueError(f"mm_per_px must be > 0, got {mm_per_px}")

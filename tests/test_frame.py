@@ -3,7 +3,7 @@ import pytest
 
 from tacpat.errors import TacpatError
 from tacpat.frame import GroundTruth, TactileFrame, load_frame, save_frame
-from tacpat.frames import mm_from_px, px_from_mm
+from tacpat.coordinates import mm_from_px, px_from_mm
 from tacpat.pattern import rasterize_mask
 
 

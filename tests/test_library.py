@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from tacpat.errors import TacpatError
-from tacpat.frames import pose_points_mm
+from tacpat.coordinates import pose_points_mm
 from tacpat.library import (
     DispersionIndex,
     build_library,

@@ -16,7 +16,7 @@ import pytest
 from tacpat.config import load_line_config
 from tacpat.errors import TacpatError
 from tacpat.frame import TactileFrame, save_frame
-from tacpat.frames import pose_points_mm
+from tacpat.coordinates import pose_points_mm
 from tacpat.library import PatternLibrary, load_library, save_library
 from tacpat.pattern import Pattern, rasterize_mask
 from tacpat.perception.classify import IndexParams, build_index, load_index, save_index

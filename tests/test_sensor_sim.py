@@ -6,7 +6,7 @@ import pytest
 from tacpat.config import load_line_config
 from tacpat.errors import TacpatError
 from tacpat.frame import load_frame, save_frame
-from tacpat.frames import px_from_mm
+from tacpat.coordinates import px_from_mm
 from tacpat.pattern import Pattern, rasterize_mask, triangle_areas_mm2
 from tacpat.sensor.base import TactileSensor
 from tacpat.sensor.sim import (

@@ -12,7 +12,7 @@ from tacpat.pattern import Pattern
 from tacpat.sensor.sim import Contact, SimParams, SimulatedGelSight, render_pattern_press
 
 PARAMS = SimParams()
-# The part frame is the pattern frame (tacpat.frames: z into the part), and the face lies on the gel.
+# The part frame is the pattern frame (tacpat.coordinates: z into the part), and the face lies on the gel.
 T_SENSOR_PART = np.eye(4)
 
 

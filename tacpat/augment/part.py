@@ -6,7 +6,7 @@ Part frame: the STL's own frame, mm, with +z up as the part will sit when the gr
 
 Face frame of a facet, looking at it from outside: z = outward normal, y = "up" (part +z projected
 onto the face; part +y for faces looking up or down), x = y cross z (to the right); placement works
-in this frame. The pattern frame (:mod:`tacpat.frames`) is the face frame moved to the pattern
+in this frame. The pattern frame (:mod:`tacpat.coordinates`) is the face frame moved to the pattern
 centre and turned 180 deg about x, so that its z points into the part and its y down the face (x
 stays to the right), then turned by ``rotation_deg`` about its z: that is how the tactile sensor
 touching the face sees it, so library masks match imprints without a mirror.

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from tacpat.config import load_line_config
-from tacpat.frames import mm_from_px
+from tacpat.coordinates import mm_from_px
 from tacpat.pattern import rasterize_mask
 
 SIZES = (30, 1095, 10_000, 100_000)

@@ -278,7 +278,7 @@ def closest_pairs_png(lib: PatternLibrary, report: dict, n_pairs: int = 8) -> by
     import matplotlib.pyplot as plt
     from matplotlib.collections import PolyCollection
 
-    from tacpat.frames import pose_points_mm
+    from tacpat.coordinates import pose_points_mm
     pairs = report["iou"]["closest_best_aligned"][:n_pairs]
     n = max(1, len(pairs))
     fig, axes = plt.subplots(n, 3, figsize=(7.5, 2.5 * n), squeeze=False)

@@ -30,7 +30,7 @@ import numpy as np
 
 from tacpat.atomic import atomic_save_npz
 from tacpat.errors import TacpatError
-from tacpat.frames import mm_from_px, rotation_2d
+from tacpat.coordinates import mm_from_px, rotation_2d
 from tacpat.pattern import Pattern, rasterize_mask
 
 CACHE_FORMAT = 4  # bump when the cached arrays change meaning
@@ -85,7 +85,7 @@ def polar_profile(mask: np.ndarray, centre_uv: np.ndarray, mm_per_px: float,
                   params: IndexParams) -> np.ndarray:
     """(n_rings, n_angles) float32: the mask, smoothed, sampled on rings around ``centre_uv`` (px).
 
-    Angle a_k = 2 pi k / n_angles measured from +x towards +y, as in :func:`tacpat.frames.rotation_2d`,
+    Angle a_k = 2 pi k / n_angles measured from +x towards +y, as in :func:`tacpat.coordinates.rotation_2d`,
     so a pattern turned by theta shifts its profile by theta along the angle axis.
     """
     sigma_px = max(0.5, 0.5 * params.ring_mm / mm_per_px)

@@ -354,7 +354,7 @@ def plot_worst(df: pd.DataFrame, library, config: LineConfig, resolution: str, p
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from tacpat.frames import pose_points_mm, px_from_mm
+    from tacpat.coordinates import pose_points_mm, px_from_mm
     from tacpat.perception.pipeline import identify_frame
     from tacpat.sensor.sim import SimParams
 

@@ -26,7 +26,7 @@ import numpy as np
 from tacpat.config import LineConfig, PerceptionConfig, load_line_config
 from tacpat.errors import TacpatError
 from tacpat.frame import TactileFrame
-from tacpat.frames import px_from_mm
+from tacpat.coordinates import px_from_mm
 from tacpat.perception.classify import (
     IndexParams,
     LibraryIndex,

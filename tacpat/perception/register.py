@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from tacpat.errors import TacpatError
-from tacpat.frames import T_from_pose_2d
+from tacpat.coordinates import T_from_pose_2d
 
 METHODS = ("filterreg", "icp_point", "icp_generalized", "contour")
 

@@ -250,7 +250,7 @@ def imprint_contour_mm(frame: TactileFrame, seg: Segmentation, edge_fraction: fl
     """
     from skimage.measure import find_contours
 
-    from tacpat.frames import mm_from_px
+    from tacpat.coordinates import mm_from_px
 
     v, u = np.nonzero(seg.mask)
     h, w = seg.mask.shape

@@ -9,7 +9,7 @@ from tacpat.frame import TactileFrame
 
 @runtime_checkable
 class TactileSensor(Protocol):
-    """A tactile sensor that yields frames obeying the convention of :mod:`tacpat.frames`."""
+    """A tactile sensor that yields frames obeying the convention of :mod:`tacpat.coordinates`."""
 
     sensor_id: str
 

@@ -11,7 +11,7 @@ The GelSight Mini is a plain UVC camera whose video4linux name is "GelSight Mini
    left and right, then ``cv2.resize`` to 320x240; we leave out its extra 2-row offset). The
    resulting pixel pitch is the configured ``sensor.mm_per_px`` (0.0634 mm/px at 320x240);
 4. applies the mounting correction (flips, then a clockwise rotation by a multiple of 90 deg)
-   so that every frame obeys :mod:`tacpat.frames` (pattern x along columns, y along rows);
+   so that every frame obeys :mod:`tacpat.coordinates` (pattern x along columns, y along rows);
 5. averages ``background_frames`` frames at start (nothing may touch the gel then) as the
    background, and computes each frame's ``depth_mm`` from its colour change against it with the
    colour calibration (:mod:`tacpat.sensor.calibration`, :mod:`tacpat.sensor.reconstruct`).

@@ -9,7 +9,7 @@ forward and one inverse DST solve it exactly in O(N log N) (the "fast Poisson so
 GelSight's own reconstruction code).
 
 Gradients here are dimensionless: ``gx = d(depth_mm)/d(x_mm) = d(depth_px)/d(u_px)``, with x along
-image columns and y along image rows (:mod:`tacpat.frames`). Depth is the indentation into the gel,
+image columns and y along image rows (:mod:`tacpat.coordinates`). Depth is the indentation into the gel,
 positive where pressed.
 """
 

@@ -6,7 +6,7 @@ simulation model for GelSight tactile sensors") with the real GelSight Mini cali
 ``docs/sensor_sim.md``.
 
 1. Part surface under the gel, as a map ``surface_z_mm`` of the part's z in the sensor frame
-   (:mod:`tacpat.frames`: z from the camera towards the part, gel surface at rest at z = 0, so the
+   (:mod:`tacpat.coordinates`: z from the camera towards the part, gel surface at rest at z = 0, so the
    part intrudes into the gel where z < 0). It comes either from the pattern geometry (a planar face
    larger than the sensor with the pattern engraved ``pattern.depth_mm`` deep, optionally tilted) or
    from a part mesh by ray casting (:func:`surface_z_from_mesh`).
@@ -42,7 +42,7 @@ import numpy as np
 
 from tacpat.errors import TacpatError
 from tacpat.frame import GroundTruth, TactileFrame
-from tacpat.frames import T_from_pose_2d, pose_points_mm, px_from_mm
+from tacpat.coordinates import T_from_pose_2d, pose_points_mm, px_from_mm
 from tacpat.sensor.taxim_data import (
     GelSightMiniCalibration,
     load_gelsight_mini_calibration,
@@ -286,7 +286,7 @@ def T_sensor_part_face_on_gel(T_part_pattern: np.ndarray, x_mm: float = 0.0, y_m
                               theta_deg: float = 0.0) -> np.ndarray:
     """Rigid pose of a part whose engraved face lies on the gel with its pattern at a 2D pose.
 
-    The pattern frame (:mod:`tacpat.frames`: z into the part, y down the face) is the sensor frame
+    The pattern frame (:mod:`tacpat.coordinates`: z into the part, y down the face) is the sensor frame
     of a sensor touching the face, so the pattern origin goes to (x_mm, y_mm, 0), its z along the
     sensor's +z (away from the camera, into the part) and its x to angle ``theta_deg``: the imprint
     then equals ``render_pattern_press`` of the same pattern at the same pose (tested).
@@ -633,7 +633,7 @@ def render_pattern_press(pattern: Pattern, x_mm: float = 0.0, y_mm: float = 0.0,
     pattern : Pattern
         Triangles in the pattern frame (mm), engraved ``pattern.depth_mm`` deep.
     x_mm, y_mm, theta_deg : float
-        Pose of the pattern in the sensor frame (:mod:`tacpat.frames`); (0, 0, 0) is centred with the
+        Pose of the pattern in the sensor frame (:mod:`tacpat.coordinates`); (0, 0, 0) is centred with the
         pattern's x along image columns and y along image rows. A pattern partly or wholly outside
         the view is allowed (the face still presses the gel).
     params : SimParams

@@ -13,7 +13,7 @@
 - ``gelmap.npy`` (the undeformed gel surface; flat for the Mini) and ``shadowTable.npz`` (not used).
 
 Only numpy reads these files; taxim's torch/jax code is never imported. Everything here is returned
-in RGB order and the sensor-frame pixel convention of :mod:`tacpat.frames` (u = column, v = row).
+in RGB order and the sensor-frame pixel convention of :mod:`tacpat.coordinates` (u = column, v = row).
 """
 
 from __future__ import annotations

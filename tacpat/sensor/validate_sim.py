@@ -93,7 +93,7 @@ def downsample_press(press: BallPress, factor: int) -> BallPress:
     """A real press area-averaged by an integer factor, its labels scaled to the coarser pixels."""
     h, w = press.rgb.shape[:2]
     rgb = cv2.resize(press.rgb, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
-    centre = (np.asarray(press.centre_px, float) + 0.5) / factor - 0.5  # pixel centres, tacpat.frames
+    centre = (np.asarray(press.centre_px, float) + 0.5) / factor - 0.5  # pixel centres, tacpat.coordinates
     return BallPress(rgb=rgb, centre_px=centre, radius_px=press.radius_px / factor)
 
 

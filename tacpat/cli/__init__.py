@@ -48,13 +48,13 @@ def demo(out: str = typer.Option("out/demo", "--out", help="folder for everythin
 
 def _register_subcommands() -> None:
     """Each area of the line owns its sub-command module; they are attached here."""
-    from tacpat import cli_augment, cli_library, cli_perception, cli_sensor, cli_sim
+    from tacpat.cli import augment, library, perception, sensor, sim
 
-    app.add_typer(cli_library.app, name="library")
-    app.add_typer(cli_augment.app, name="augment")
-    app.add_typer(cli_sensor.app, name="sensor")
-    app.add_typer(cli_sim.app, name="sim")
-    cli_perception.register(app)  # `tacpat identify` and `tacpat evaluate ...`
+    app.add_typer(library.app, name="library")
+    app.add_typer(augment.app, name="augment")
+    app.add_typer(sensor.app, name="sensor")
+    app.add_typer(sim.app, name="sim")
+    perception.register(app)  # `tacpat identify` and `tacpat evaluate ...`
 
 
 _register_subcommands()
