@@ -65,7 +65,8 @@ perception:                   # docs/perception.md
 augment:                      # build-job augmentation, docs/augment.md
   offset_from_top_mm: 1.0     # gap from the face's top edge to the pattern (paper: 1 mm)
   margin_mm: 0.5              # planar face needed around the pattern
-  lease_db: catalogs/leases.sqlite
+  lease_db: catalogs/leases.sqlite  # SQLite file, or a SQLAlchemy URL for several machines,
+                              # e.g. postgresql+psycopg://tacpat@db-host/tacpat (docs/reliability.md)
   overshoot_mm: 0.2           # cutter height above the face
   sensor_side: auto           # auto (gripper closes across the narrowest side, sensor at -) | +x | -x | +y | -y
   max_face_tilt_deg: 10.0

@@ -113,7 +113,7 @@ class AugmentConfig(_Section):
 
     offset_from_top_mm: float = Field(1.0, ge=0)    # gap between the face's top edge and the pattern
     margin_mm: float = Field(0.5, ge=0)             # planar face needed all around the pattern
-    lease_db: Path = Path("catalogs/leases.sqlite")
+    lease_db: str = Field("catalogs/leases.sqlite", min_length=1)  # SQLite path or SQLAlchemy URL
     overshoot_mm: float = Field(0.2, gt=0)          # cutter height above the face: a clean cut
     sensor_side: Literal["auto", "+x", "-x", "+y", "-y"] = "auto"  # face the tactile finger touches
     max_face_tilt_deg: float = Field(10.0, ge=0, lt=90)  # side face normal vs the sensor side

@@ -10,7 +10,7 @@ One part: :func:`load_part_mesh`, :func:`find_placement`, :func:`carve` (``tacpa
 """
 
 from tacpat.augment.job import CATALOG_NAME, CATALOG_SCHEMA, JobReport, augment_job, read_catalog
-from tacpat.augment.leases import Lease, LeaseStore
+from tacpat.augment.leases import Lease, LeaseStore, lease_store_from_config
 from tacpat.augment.manifest import JobManifest, PartInstance, load_manifest
 from tacpat.augment.part import (
     CarveResult,
@@ -22,7 +22,23 @@ from tacpat.augment.part import (
     load_part_mesh,
 )
 
-__all__ = ["CATALOG_NAME", "CATALOG_SCHEMA", "CarveResult", "CarveSettings", "FaceChoice",
-           "JobManifest", "JobReport", "Lease", "LeaseStore", "PartInstance", "Placement",
-           "augment_job", "carve", "find_placement", "load_manifest", "load_part_mesh",
-           "read_catalog"]
+__all__ = [
+    "CATALOG_NAME",
+    "CATALOG_SCHEMA",
+    "CarveResult",
+    "CarveSettings",
+    "FaceChoice",
+    "JobManifest",
+    "JobReport",
+    "Lease",
+    "LeaseStore",
+    "PartInstance",
+    "Placement",
+    "augment_job",
+    "carve",
+    "find_placement",
+    "lease_store_from_config",
+    "load_manifest",
+    "load_part_mesh",
+    "read_catalog",
+]

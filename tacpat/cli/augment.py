@@ -47,14 +47,14 @@ def run(manifest: Path = typer.Argument(..., help="job manifest (.yaml or .csv)"
     Exit status 0 when every part was augmented, 1 when some failed (see the report), 2 on a
     problem with the manifest, config or library as a whole.
     """
-    from tacpat.augment import CarveSettings, LeaseStore, augment_job, load_manifest
+    from tacpat.augment import CarveSettings, augment_job, lease_store_from_config, load_manifest
     from tacpat.library import load_library
 
     cfg = _load(config)
     job = load_manifest(manifest)
     lib = load_library(cfg.resolve(cfg.library.catalog))
     usable = [p for p in lib.patterns if p.meta.get("status") != "retired"]
-    store = LeaseStore(cfg.resolve(cfg.augment.lease_db))
+    store = lease_store_from_config(cfg)
     report = augment_job(job, out, usable, lib.version, store,
                          CarveSettings.from_config(cfg.augment),
                          workers=workers or cfg.augment.workers, write_3mf=not no_3mf,
@@ -81,12 +81,12 @@ def release(job: str = typer.Option(None, "--job", help="job id"),
             reason: str = typer.Option("released by hand", "--reason"),
             config: str = _CONFIG, as_json: bool = _JSON) -> None:
     """Release pattern leases (e.g. parts packed, scrapped or never printed)."""
-    from tacpat.augment import LeaseStore
+    from tacpat.augment import lease_store_from_config
 
     if part and job is None:
         raise TacpatError("--part needs --job (part ids are unique only within a job)")
     cfg = _load(config)
-    store = LeaseStore(cfg.resolve(cfg.augment.lease_db))
+    store = lease_store_from_config(cfg)
     released = store.release(job, part or None, pattern or None, reason)
     if as_json:
         typer.echo(json.dumps([r.__dict__ for r in released], indent=2))
@@ -100,10 +100,10 @@ def release(job: str = typer.Option(None, "--job", help="job id"),
 def leases(job: str = typer.Option(None, "--job", help="only this job"),
            config: str = _CONFIG, as_json: bool = _JSON) -> None:
     """List the pattern leases currently held."""
-    from tacpat.augment import LeaseStore
+    from tacpat.augment import lease_store_from_config
 
     cfg = _load(config)
-    held = LeaseStore(cfg.resolve(cfg.augment.lease_db)).active(job)
+    held = lease_store_from_config(cfg).active(job)
     if as_json:
         typer.echo(json.dumps([r.__dict__ for r in held], indent=2))
         return
