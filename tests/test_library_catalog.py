@@ -68,13 +68,15 @@ def test_unknown_id_names_the_id(lib):
 
 
 def test_status_change_changes_version_and_survives_saving(lib, tmp_path):
-    leased = lib.with_status([3, 4], "leased")
-    assert leased.version != lib.version and lib.by_id(3).meta["status"] == "available"
-    save_library(leased, tmp_path / "c.parquet")
+    retired = lib.with_status([3, 4], "retired")
+    assert retired.version != lib.version and lib.by_id(3).meta["status"] == "available"
+    save_library(retired, tmp_path / "c.parquet")
     back = load_library(tmp_path / "c.parquet")
-    assert back.by_id(4).meta["status"] == "leased" and back.version == leased.version
+    assert back.by_id(4).meta["status"] == "retired" and back.version == retired.version
     with pytest.raises(TacpatError, match="status"):
         lib.with_status([3], "lost")
+    with pytest.raises(TacpatError, match="lease store"):  # leases are not a catalog status
+        lib.with_status([3], "leased")
 
 
 def test_interrupted_write_leaves_previous_catalog_intact(lib, saved, monkeypatch):

@@ -2,7 +2,9 @@
 
 Columns (see docs/library.md for the full description)
     pattern_id             int64    stable id, never reused or renumbered
-    status                 string   available | leased | retired
+    status                 string   available | retired (retired: never leased again). Which
+                                    pattern is leased is recorded only in the lease store
+                                    (augment.lease_db, tacpat.augment.leases), not here
     n_triangles            int32    N
     target_connectivity    int32    drawn from [N - 2, N]
     achieved_connectivity  int32    largest edge-connected group reached by annealing
@@ -45,7 +47,7 @@ from tacpat.pattern import Pattern
 CATALOG_FORMAT = "tacpat.pattern_catalog"
 FORMAT_VERSION = 1
 META_KEY = b"tacpat"
-STATUSES = ("available", "leased", "retired")
+STATUSES = ("available", "retired")
 HU_COLS = [f"hu_{m}" for m in range(1, 8)]
 HU_LOG_COLS = [f"hu_log_{m}" for m in range(1, 8)]
 
@@ -184,9 +186,11 @@ class PatternLibrary:
         return Pattern(int(r["pattern_id"]), tri, float(r["depth_mm"]), meta)
 
     def with_status(self, pattern_ids, status: str) -> PatternLibrary:
-        """A copy with the given patterns' status changed (available / leased / retired)."""
+        """A copy with the given patterns' status changed (available / retired)."""
         if status not in STATUSES:
-            raise TacpatError(f"status {status!r}: must be one of {', '.join(STATUSES)}")
+            hint = (" (leases live only in the lease store, tacpat.augment.leases)"
+                    if status == "leased" else "")
+            raise TacpatError(f"status {status!r}: must be one of {', '.join(STATUSES)}{hint}")
         rows = [self._row_of_id.get(int(i)) for i in np.atleast_1d(pattern_ids)]
         missing = [int(i) for i, r in zip(np.atleast_1d(pattern_ids), rows) if r is None]
         if missing:
@@ -297,8 +301,10 @@ def _validate_table(table: pd.DataFrame, where: str) -> None:
         raise TacpatError(f"{where}: pattern ids must be unique and >= 0; the catalog is corrupt")
     bad_status = set(table["status"]) - set(STATUSES)
     if bad_status:
+        hint = (" ('leased' is not a catalog status: leases live only in the lease store, "
+                "augment.lease_db; set those rows to available)" if "leased" in bad_status else "")
         raise TacpatError(f"{where}: unknown status values {sorted(bad_status)}; allowed: "
-                          f"{', '.join(STATUSES)}")
+                          f"{', '.join(STATUSES)}{hint}")
     n_vals = table["triangles_mm"].map(len).to_numpy()
     if np.any(n_vals != 6 * table["n_triangles"].to_numpy()):
         raise TacpatError(f"{where}: triangles_mm must hold 6 numbers per triangle "
