@@ -73,5 +73,14 @@ augment:                      # build-job augmentation, docs/augment.md
   workers: 2                  # parts carved in parallel
   cache_dir: catalogs/cache/geometry
 
+limits:                       # untrusted input (customer files), docs/reliability.md
+  max_stl_mb: 256             # STL file size, checked before the mesh is parsed
+  max_triangles: 5000000      # triangles per STL (binary header), checked before parsing
+  max_manifest_kb: 1024       # job manifest file size
+  max_parts_per_job: 10000    # part instances in one job, after quantities
+  part_timeout_s: 600         # one part's checks + carve; past it that part fails, the job goes on
+  input_dirs: []              # job STLs must lie in the manifest's folder or one of these (no
+                              # path traversal, no symlinks out)
+
 cell:
   backend: sim                # sim | real (UR5e + Hand-E via ur-rtde)

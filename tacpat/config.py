@@ -121,6 +121,17 @@ class AugmentConfig(_Section):
     cache_dir: Path = Path("catalogs/cache/geometry")  # derived pattern artefacts per library version
 
 
+class LimitsConfig(_Section):
+    """Limits on untrusted input (customer files); see docs/reliability.md and tacpat/limits.py."""
+
+    max_stl_mb: float = Field(256.0, gt=0)          # STL file size, checked before parsing
+    max_triangles: int = Field(5_000_000, ge=4)     # triangles per STL, from the binary header
+    max_manifest_kb: float = Field(1024.0, gt=0)    # job manifest file size
+    max_parts_per_job: int = Field(10_000, ge=1)    # part instances after quantities
+    part_timeout_s: float | None = Field(600.0, gt=0)  # one part's carve; null: no limit
+    input_dirs: list[Path] = []                     # extra folders job STLs may come from
+
+
 class CellConfig(_Section):
     """Robot cell: robot, gripper, 3D camera (simulated by default)."""
 
@@ -133,6 +144,7 @@ class LineConfig(_Section):
     perception: PerceptionConfig = PerceptionConfig()
     augment: AugmentConfig = AugmentConfig()
     cell: CellConfig = CellConfig()
+    limits: LimitsConfig = LimitsConfig()
     source: Path | None = Field(None, exclude=True)
 
     def resolve(self, path: Path) -> Path:

@@ -44,6 +44,7 @@ import hashlib
 import io
 import json
 import os
+import signal
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -71,8 +72,10 @@ from tacpat.augment.part import (
 )
 from tacpat.errors import TacpatError
 from tacpat.geometry import GeometryCache
+from tacpat.limits import InputLimits
 from tacpat.pattern import Pattern
 from tacpat.progress import progress_bar
+from tacpat.security import is_inside
 
 CATALOG_NAME = "job_catalog.parquet"
 CATALOG_SCHEMA = pa.schema([
@@ -123,7 +126,7 @@ class JobReport:
 def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[Pattern],
                 library_version: str, leases: LeaseStore, settings: CarveSettings | None = None,
                 workers: int = 2, show_progress: bool = True, write_3mf: bool = True,
-                cache_dir: str | Path | None = None) -> JobReport:
+                cache_dir: str | Path | None = None, limits: InputLimits | None = None) -> JobReport:
     """Augment every part of a job (see the module docstring for the outputs).
 
     Parameters
@@ -142,11 +145,20 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
         Parts carved in parallel (processes); 1 runs in this process.
     cache_dir : path, optional
         Geometry cache root (``augment.cache_dir``): pattern solids are reused across parts/jobs.
+    limits : InputLimits, optional
+        Input size limits and ``part_timeout_s`` (``limits:`` in line_config.yaml). With a time
+        limit every part runs in a worker process, which the kernel stops when the part runs
+        past it (SIGALRM): that part fails with the reason, the job goes on. None: the default
+        size limits and no time limit.
     """
     t0 = time.perf_counter()
     settings = settings or CarveSettings()
+    limits = limits or InputLimits(part_timeout_s=None)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if (out_dir / "stl").exists() and not is_inside(out_dir / "stl", out_dir):
+        raise TacpatError(f"{out_dir / 'stl'} is a link to {(out_dir / 'stl').resolve()}, outside "
+                          f"the output folder; remove it (outputs are written only inside --out)")
     by_id = {int(p.pattern_id): p for p in patterns}
     previous = _read_previous(out_dir, manifest.job)
     job = manifest.job
@@ -195,12 +207,13 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
         rows[inst.part].update(pattern_id=pid, library_version=library_version)
         tasks.append((inst.part, str(inst.stl_path), sha, by_id[pid], inst.choice, settings,
                       str(out_dir / out_rel), out_rel,
-                      (str(cache_dir), library_version) if cache_dir is not None else None))
+                      (str(cache_dir), library_version) if cache_dir is not None else None,
+                      limits))
 
     t_carve = time.perf_counter()
     carved: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # part -> (vertices, faces) for the 3MF
     with progress_bar(f"augment {job}", len(tasks), enabled=show_progress) as advance:
-        for part, result in _run(tasks, workers, advance):
+        for part, result in _run(tasks, workers, advance, limits.part_timeout_s):
             mesh = result.pop("_mesh", None)
             if mesh is not None:
                 carved[part] = mesh
@@ -268,10 +281,10 @@ def _row(job: str, inst: PartInstance) -> dict:
 
 def _augment_one(task) -> tuple[str, dict]:
     """Carve one part (runs in a worker). Never raises: a failure is a row with its reason."""
-    part, stl, sha, pattern, choice, settings, out_path, out_rel, cache_key = task
+    part, stl, sha, pattern, choice, settings, out_path, out_rel, cache_key, limits = task
     try:
         cache = _worker_cache(cache_key)
-        mesh = load_part_mesh_cached(stl, sha)
+        mesh = load_part_mesh_cached(stl, sha, limits)
         placement = find_placement(mesh, pattern, settings, choice)
         result = carve(mesh, pattern, placement, settings.overshoot_mm, cache)
         out_sha = write_stl(result.mesh, out_path)
@@ -304,39 +317,65 @@ def _worker_cache(key: tuple[str, str] | None) -> GeometryCache | None:
     return _CACHES[key]
 
 
-def _run(tasks: list, workers: int, advance):
-    if workers <= 1 or len(tasks) <= 1:
+def _augment_timed(task) -> tuple[str, dict]:
+    """:func:`_augment_one` in a worker process, stopped by the kernel past the part's time limit.
+
+    SIGALRM with its default action ends the process even inside a native boolean, where no
+    Python-level timeout could interrupt it; the pool then sees a dead worker (see _run).
+    """
+    timeout_s = task[-1].part_timeout_s
+    if timeout_s is None:
+        return _augment_one(task)
+    signal.signal(signal.SIGALRM, signal.SIG_DFL)
+    signal.setitimer(signal.ITIMER_REAL, timeout_s)
+    try:
+        return _augment_one(task)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+
+
+def _run(tasks: list, workers: int, advance, timeout_s: float | None = None):
+    if timeout_s is None and (workers <= 1 or len(tasks) <= 1):
         for task in tasks:
             yield _augment_one(task)
             advance()
         return
+    if not tasks:
+        return
     import pymeshlab  # noqa: F401 - imported once here, inherited by forked workers
 
-    workers = min(workers, len(tasks))
+    workers = max(1, min(workers, len(tasks)))
     # Largest source files first (longest-processing-time-first scheduling), one task at a time:
     # a few big freeform parts must not end up queued behind each other in one worker.
     order = sorted(tasks, key=lambda t: -_file_size(t[1]))
     unfinished = {t[0]: t for t in order}
     try:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            for fut in as_completed([pool.submit(_augment_one, t) for t in order]):
+            for fut in as_completed([pool.submit(_augment_timed, t) for t in order]):
                 part, result = fut.result()
                 del unfinished[part]
                 yield part, result
                 advance()
     except BrokenProcessPool:
-        # A worker died (e.g. a native crash on a pathological mesh). Which part did it is
-        # unknown, so each part still open runs alone in a fresh process: only the culprit fails.
+        # A worker died (a native crash on a pathological mesh, or a part past its time limit).
+        # Which part did it is unknown, so each part still open runs alone in a fresh process:
+        # only the culprit fails.
         for task in list(unfinished.values()):
             yield _run_isolated(task)
             advance()
 
 
 def _run_isolated(task) -> tuple[str, dict]:
+    t0 = time.monotonic()
+    timeout_s = task[-1].part_timeout_s
     try:
         with ProcessPoolExecutor(max_workers=1) as pool:
-            return pool.submit(_augment_one, task).result()
+            return pool.submit(_augment_timed, task).result()
     except BrokenProcessPool:
+        if timeout_s is not None and time.monotonic() - t0 >= timeout_s:
+            return task[0], {"status": "failed", "reason": (
+                f"carving this part took longer than its time limit of {timeout_s:g} s "
+                f"(limits.part_timeout_s) and was stopped; simplify the mesh or raise the limit")}
         return task[0], {"status": "failed", "reason": (
             "the carving process crashed on this part (native error in the mesh libraries); "
             "repair or re-export the STL")}
@@ -362,7 +401,10 @@ def _still_valid(prev: dict, sha: str, out_dir: Path) -> bool:
     if prev.get("status") != "augmented" or prev.get("source_sha256") != sha:
         return False
     out = prev.get("output_stl")
-    if not out or not (out_dir / out).is_file():
+    # The catalog is a file in the output folder, not trusted: it may name only a regular file
+    # in stl/ (no "..", no link out), else the part is carved again.
+    if (not out or not (out_dir / out).is_file() or (out_dir / out).is_symlink()
+            or not is_inside(out_dir / out, out_dir / "stl")):
         return False
     try:
         return sha256_file(out_dir / out) == prev.get("output_sha256")

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import csv
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +36,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from tacpat.augment.part import SIDES, FaceChoice
 from tacpat.errors import TacpatError
+from tacpat.limits import DEFAULT_LIMITS, InputLimits, check_file_size
+from tacpat.security import resolve_inside
 
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
 MAX_QUANTITY = 10_000
@@ -97,11 +100,18 @@ class JobManifest:
     parts: list[PartInstance]
 
 
-def load_manifest(path: str | Path) -> JobManifest:
-    """Read and validate a job manifest (``.yaml``/``.yml`` or ``.csv``)."""
+def load_manifest(path: str | Path, limits: InputLimits = DEFAULT_LIMITS,
+                  input_dirs: Sequence[str | Path] = ()) -> JobManifest:
+    """Read and validate a job manifest (``.yaml``/``.yml`` or ``.csv``).
+
+    STL paths must resolve (``..`` and symlinks followed) into the manifest's folder or one of
+    ``input_dirs`` (``limits.input_dirs``); an entry pointing elsewhere fails with the reason.
+    The file size and the number of part instances are bounded by ``limits``.
+    """
     path = Path(path)
     if not path.is_file():
         raise TacpatError(f"{path}: no such job manifest; pass the path of a .yaml or .csv file")
+    check_file_size(path, limits.max_manifest_kb / 1000, "the job manifest", "max_manifest_kb")
     suffix = path.suffix.lower()
     if suffix in (".yaml", ".yml"):
         job, raw_entries = _read_yaml(path)
@@ -115,12 +125,17 @@ def load_manifest(path: str | Path) -> JobManifest:
         raise TacpatError(f"{path}: the job has no parts; list them under 'parts'")
     instances: list[PartInstance] = []
     seen: dict[str, int] = {}
+    roots = [path.parent, *input_dirs]
     for number, raw in enumerate(raw_entries, start=1):
-        instances += _expand(path, number, raw, seen)
+        instances += _expand(path, number, raw, seen, roots)
+        if len(instances) > limits.max_parts_per_job:
+            raise TacpatError(f"{path}: more than {limits.max_parts_per_job} parts (limits."
+                              f"max_parts_per_job, reached at entry {number}); split the job")
     return JobManifest(job=job, source=path.resolve(), parts=instances)
 
 
-def _expand(path: Path, number: int, raw, seen: dict[str, int]) -> list[PartInstance]:
+def _expand(path: Path, number: int, raw, seen: dict[str, int],
+            roots: list) -> list[PartInstance]:
     label = raw.get("id") if isinstance(raw, dict) else None
     name = str(label) if label not in (None, "") else f"entry-{number}"
     where = f"{path.name} entry {number}"
@@ -139,6 +154,11 @@ def _expand(path: Path, number: int, raw, seen: dict[str, int]) -> list[PartInst
     seen[entry.id] = number
     stl = Path(entry.stl)
     stl = stl if stl.is_absolute() else (path.parent / stl)
+    try:
+        stl = resolve_inside(stl, roots, f"{where}: stl", "put the STL in the manifest's folder "
+                             "or add its folder to limits.input_dirs")
+    except TacpatError as exc:
+        return [_failed(entry.id, str(exc))]
     choice = FaceChoice(entry.face, entry.center_mm, entry.rotation_deg)
     ids = [entry.id] if entry.quantity == 1 else [f"{entry.id}-{k}" for k in range(1, entry.quantity + 1)]
     out = []
@@ -148,7 +168,7 @@ def _expand(path: Path, number: int, raw, seen: dict[str, int]) -> list[PartInst
                                f"part id {part!r} (entry {seen[part]}); rename one of them"))
             continue
         seen.setdefault(part, number)
-        out.append(PartInstance(part, entry.id, stl.resolve(), entry.order, entry.destination, choice))
+        out.append(PartInstance(part, entry.id, stl, entry.order, entry.destination, choice))
     return out
 
 

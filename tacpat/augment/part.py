@@ -33,6 +33,7 @@ import trimesh
 from tacpat.atomic import atomic_write_bytes
 from tacpat.errors import TacpatError
 from tacpat.geometry import GeometryCache, pattern_region, pattern_solid
+from tacpat.limits import DEFAULT_LIMITS, InputLimits, check_file_size
 from tacpat.pattern import Pattern
 
 SIDES = {"+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0),
@@ -108,27 +109,39 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def load_part_mesh(path: str | Path) -> trimesh.Trimesh:
+def load_part_mesh(path: str | Path, limits: InputLimits = DEFAULT_LIMITS) -> trimesh.Trimesh:
     """Read a part STL (mm) and check it can be carved.
+
+    Size limits (``limits.max_stl_mb``, ``limits.max_triangles``) are checked before parsing.
+    Repaired, because nothing is lost: zero-area triangles are dropped, an inside-out mesh is
+    turned right side out.
 
     Raises
     ------
     TacpatError
-        Unreadable, empty, not watertight, self-intersecting, or not plausibly in millimetres;
-        the message says what to fix. An inside-out mesh is turned right side out.
+        Over a limit, truncated, unreadable, empty, NaN/infinite coordinates, not watertight,
+        inconsistent winding, self-intersecting, or not plausibly in millimetres; the message
+        says what to fix.
     """
     path = Path(path)
     if not path.is_file():
         raise TacpatError(f"{path}: no such STL file; check the path in the job manifest")
-    try:
-        mesh = trimesh.load_mesh(path, file_type="stl")
-    except Exception as exc:  # noqa: BLE001 - trimesh raises many types for a bad file
-        raise TacpatError(f"{path}: unreadable STL ({type(exc).__name__}: {exc}); export it "
-                          f"again as binary or ASCII STL") from None
+    mesh = _read_stl(path, limits)
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise TacpatError(f"{path}: empty STL (no triangles); export the part again")
+    if len(mesh.faces) > limits.max_triangles:
+        raise TacpatError(f"{path}: {len(mesh.faces)} triangles, over the limit of "
+                          f"{limits.max_triangles} (limits.max_triangles); simplify the mesh")
     if not np.all(np.isfinite(mesh.vertices)):
         raise TacpatError(f"{path}: STL has NaN or infinite coordinates; export it again")
+    # Zero-area triangles (slivers with coincident corners) enclose nothing: drop them.
+    mesh = trimesh.Trimesh(mesh.vertices, mesh.faces)  # merge the STL's triangle soup
+    keep = mesh.nondegenerate_faces()
+    if not keep.all():
+        mesh.update_faces(keep)
+        mesh.remove_unreferenced_vertices()
+    if len(mesh.faces) == 0:
+        raise TacpatError(f"{path}: every triangle has zero area; export the part again")
     if not mesh.is_watertight:
         open_edges = _open_edge_count(mesh)
         raise TacpatError(f"{path}: not watertight ({open_edges} open or non-manifold edges); "
@@ -360,6 +373,34 @@ def _to_manifold(mesh: trimesh.Trimesh) -> manifold3d.Manifold:
     return m
 
 
+def _read_stl(path: Path, limits: InputLimits) -> trimesh.Trimesh:
+    """Parse an STL as a triangle soup, refusing oversized and truncated files before parsing."""
+    size = check_file_size(path, limits.max_stl_mb, "the STL", "max_stl_mb")
+    if size == 0:
+        raise TacpatError(f"{path}: empty STL (0 bytes); export the part again")
+    with open(path, "rb") as fh:
+        head = fh.read(84)
+    n_binary = int.from_bytes(head[80:84], "little") if len(head) == 84 else -1
+    is_binary = n_binary >= 0 and size == 84 + 50 * n_binary
+    if is_binary and n_binary > limits.max_triangles:
+        raise TacpatError(f"{path}: {n_binary} triangles, over the limit of "
+                          f"{limits.max_triangles} (limits.max_triangles); simplify the mesh")
+    if not is_binary and not head.lstrip().lower().startswith(b"solid"):
+        detail = (f"{size} bytes, shorter than the 84-byte binary STL header" if n_binary < 0 else
+                  f"its header says {n_binary} triangles ({84 + 50 * n_binary} bytes), the file "
+                  f"has {size} bytes")
+        raise TacpatError(f"{path}: unreadable STL: truncated or not an STL ({detail}); export it "
+                          f"again as binary or ASCII STL")
+    try:
+        mesh = trimesh.load_mesh(path, file_type="stl", process=False)
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many types for a bad file
+        raise TacpatError(f"{path}: unreadable STL ({type(exc).__name__}: {exc}); export it "
+                          f"again as binary or ASCII STL") from None
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise TacpatError(f"{path}: empty STL (no triangles); export the part again")
+    return mesh
+
+
 def _open_edge_count(mesh: trimesh.Trimesh) -> int:
     edges = mesh.edges_sorted
     _, counts = np.unique(edges, axis=0, return_counts=True)
@@ -381,6 +422,7 @@ def _fmt3(v) -> str:
 
 
 @functools.lru_cache(maxsize=4)
-def load_part_mesh_cached(path: str, sha256: str) -> trimesh.Trimesh:
+def load_part_mesh_cached(path: str, sha256: str,
+                          limits: InputLimits = DEFAULT_LIMITS) -> trimesh.Trimesh:
     """:func:`load_part_mesh` memoised per process by content hash (quantity > 1 of one STL)."""
-    return load_part_mesh(path)
+    return load_part_mesh(path, limits)

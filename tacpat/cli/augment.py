@@ -49,16 +49,18 @@ def run(manifest: Path = typer.Argument(..., help="job manifest (.yaml or .csv)"
     """
     from tacpat.augment import CarveSettings, augment_job, lease_store_from_config, load_manifest
     from tacpat.library import load_library
+    from tacpat.limits import InputLimits
 
     cfg = _load(config)
-    job = load_manifest(manifest)
+    limits = InputLimits.from_config(cfg)
+    job = load_manifest(manifest, limits, [cfg.resolve(d) for d in cfg.limits.input_dirs])
     lib = load_library(cfg.resolve(cfg.library.catalog))
     usable = [p for p in lib.patterns if p.meta.get("status") != "retired"]
     store = lease_store_from_config(cfg)
     report = augment_job(job, out, usable, lib.version, store,
                          CarveSettings.from_config(cfg.augment),
                          workers=workers or cfg.augment.workers, write_3mf=not no_3mf,
-                         cache_dir=cfg.resolve(cfg.augment.cache_dir))
+                         cache_dir=cfg.resolve(cfg.augment.cache_dir), limits=limits)
     summary = report.summary()
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
