@@ -62,9 +62,9 @@ def _blank(h=240, w=320, value=0, depth=0.0):
 
 
 def _with(frame, **kw):
-    d = dict(rgb=frame.rgb, depth_mm=frame.depth_mm, mm_per_px=frame.mm_per_px,
-             timestamp_s=frame.timestamp_s, sensor_id=frame.sensor_id,
-             background_rgb=frame.background_rgb)
+    d = {"rgb": frame.rgb, "depth_mm": frame.depth_mm, "mm_per_px": frame.mm_per_px,
+             "timestamp_s": frame.timestamp_s, "sensor_id": frame.sensor_id,
+             "background_rgb": frame.background_rgb}
     d.update(kw)
     return TactileFrame(**d)
 
@@ -86,7 +86,7 @@ def test_black_saturated_and_empty_frames_are_rejected(small):
 
 
 def test_nan_depth_and_mismatched_arrays_are_refused_or_rejected(small):
-    lib, cfg, index, tmp = small
+    lib, cfg, index, _tmp = small
     good = render_pattern_press(lib.patterns[3], 0.3, -0.2, 1.0, seed=2)
 
     def nan_depth():
@@ -105,7 +105,7 @@ def test_nan_depth_and_mismatched_arrays_are_refused_or_rejected(small):
              "zero pixel pitch": lambda: _with(good, mm_per_px=0.0),
              "NaN pixel pitch": lambda: _with(good, mm_per_px=float("nan"))}
     for name, make in cases.items():
-        status, r = _outcome(make, lib, cfg, index)
+        status, _r = _outcome(make, lib, cfg, index)
         assert status in ("refused", "rejected"), f"{name}: {status}"
 
 
@@ -127,7 +127,7 @@ def test_half_a_pattern_is_rejected_or_right(small, x_mm):
     lib, cfg, index, _ = small
     for k in (1, 22):
         pat = lib.patterns[k]
-        status, r = _outcome(lambda: render_pattern_press(pat, x_mm, 0.0, 0.0, seed=k), lib, cfg, index)
+        status, r = _outcome(lambda p=pat, k=k: render_pattern_press(p, x_mm, 0.0, 0.0, seed=k), lib, cfg, index)
         assert status in ("refused", "rejected") or r.pattern_id == pat.pattern_id, \
             f"pattern {pat.pattern_id} half out of view identified as {r.pattern_id}"
 
