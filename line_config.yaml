@@ -65,12 +65,25 @@ perception:                   # docs/perception.md
 augment:                      # build-job augmentation, docs/augment.md
   offset_from_top_mm: 1.0     # gap from the face's top edge to the pattern (paper: 1 mm)
   margin_mm: 0.5              # planar face needed around the pattern
-  lease_db: catalogs/leases.sqlite
+  lease_db: out/line/leases.sqlite  # pattern leases (production: durable storage, or PostgreSQL)
   overshoot_mm: 0.2           # cutter height above the face
   sensor_side: auto           # auto (gripper closes across the narrowest side, sensor at -) | +x | -x | +y | -y
   max_face_tilt_deg: 10.0
   workers: 2                  # parts carved in parallel
-  cache_dir: catalogs/cache/geometry
+  cache_dir: out/cache/geometry   # pattern solids per library version (regenerated on demand)
 
 cell:
   backend: sim                # sim | real (UR5e + Hand-E via ur-rtde)
+
+flows:                        # the line as Prefect flows, docs/flows.md and docs/logs.md
+  jobs_dir: out/line/jobs             # augmented jobs: <jobs_dir>/<job id>/ (catalog, STLs, 3MF)
+  outcomes_dir: out/line/outcomes     # Parquet outcome log, date=YYYY-MM-DD/job=<id>/ partitions
+  recordings_dir: out/line/recordings # one MCAP recording per sort-and-pack run
+  state_dir: out/line/state           # the simulated cell's world per job, the cell locks
+  reports_dir: out/line/reports       # library expansion reports (JSON, contact sheet)
+  task_runner: threads        # threads | dask: where augmentation parts and expansion reports run
+  threads: 2                  # thread pool size for task_runner: threads
+  dask_address: null          # tcp://scheduler:8786 for task_runner: dask (null: a LocalCluster)
+  expand_k_max: 100000        # largest K one expansion run may add (validated parameter)
+  record_point_clouds: true   # store the camera's point cloud of each detection in the MCAP
+  max_rounds: 3               # detect-and-pack rounds per run (parts a fault left on the table)

@@ -113,12 +113,12 @@ class AugmentConfig(_Section):
 
     offset_from_top_mm: float = Field(1.0, ge=0)    # gap between the face's top edge and the pattern
     margin_mm: float = Field(0.5, ge=0)             # planar face needed all around the pattern
-    lease_db: Path = Path("catalogs/leases.sqlite")
+    lease_db: Path = Path("out/line/leases.sqlite")  # generated state stays out of tracked folders
     overshoot_mm: float = Field(0.2, gt=0)          # cutter height above the face: a clean cut
     sensor_side: Literal["auto", "+x", "-x", "+y", "-y"] = "auto"  # face the tactile finger touches
     max_face_tilt_deg: float = Field(10.0, ge=0, lt=90)  # side face normal vs the sensor side
     workers: int = Field(2, ge=1, le=64)            # parts carved in parallel (processes)
-    cache_dir: Path = Path("catalogs/cache/geometry")  # derived pattern artefacts per library version
+    cache_dir: Path = Path("out/cache/geometry")  # derived pattern artefacts per library version
 
 
 class CellConfig(_Section):
@@ -127,12 +127,32 @@ class CellConfig(_Section):
     backend: Literal["sim", "real"] = "sim"
 
 
+class FlowsConfig(_Section):
+    """The line as Prefect flows: where runs keep their state and logs, how work is spread.
+
+    See docs/flows.md (flows, deployments, several machines) and docs/logs.md (outcome log, MCAP).
+    """
+
+    jobs_dir: Path = Path("out/line/jobs")              # augmented jobs, one folder per job id
+    outcomes_dir: Path = Path("out/line/outcomes")      # Parquet outcome log (docs/logs.md)
+    recordings_dir: Path = Path("out/line/recordings")  # one MCAP per sort-and-pack run
+    state_dir: Path = Path("out/line/state")            # cell world state and cell locks
+    reports_dir: Path = Path("out/line/reports")        # library expansion reports
+    task_runner: Literal["threads", "dask"] = "threads"  # how parts are spread (augment, expand)
+    threads: int = Field(2, ge=1, le=64)                # thread pool size (task_runner: threads)
+    dask_address: str | None = None                     # tcp://host:8786 (task_runner: dask)
+    expand_k_max: int = Field(100_000, ge=1)            # largest K one expansion run may add
+    record_point_clouds: bool = True                    # camera point clouds in the MCAP
+    max_rounds: int = Field(3, ge=1, le=100)            # detect-and-pack rounds per run
+
+
 class LineConfig(_Section):
     library: LibraryConfig = LibraryConfig()
     sensor: SensorConfig = SensorConfig()
     perception: PerceptionConfig = PerceptionConfig()
     augment: AugmentConfig = AugmentConfig()
     cell: CellConfig = CellConfig()
+    flows: FlowsConfig = FlowsConfig()
     source: Path | None = Field(None, exclude=True)
 
     def resolve(self, path: Path) -> Path:

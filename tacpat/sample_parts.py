@@ -9,6 +9,12 @@ Heights the paper does not give are assumptions: stairs 3 steps of 10 mm (10/20/
 cylinder has a 0.6 mm deep gripping flat on its -y side (8.4 mm wide, the diameter across it is
 29.6 mm, so it still fits the paper's D31.5 hole). ``cylinder(flat_depth_mm=0)`` is the plain
 cylinder, on which the default rule fails with its reason.
+
+The sample job (``catalogs/sample_job``) commits all four STLs, so ``tacpat augment
+catalogs/sample_job/job.yaml --out DIR`` works on a fresh checkout and nothing is generated into a
+tracked folder. Its vane is the same design with fewer airfoil sections (4,706 faces, 235 kB:
+``SAMPLE_JOB_PARTS``); the ~100k-face vane (5 MB) is made on the fly where its size matters (the
+augmentation benchmark, ``write_sample_parts``).
 """
 
 from __future__ import annotations
@@ -99,6 +105,9 @@ def vane(n_faces_target: int = 100_000, chord_mm: float = 36.0, span_mm: float =
 
 
 SAMPLE_PARTS = {"stairs": stairs, "cylinder": cylinder, "cube": cube, "vane": vane}
+SAMPLE_JOB_VANE_FACES = 4_000
+# The committed STLs of catalogs/sample_job/parts (regenerate with write_sample_job_parts).
+SAMPLE_JOB_PARTS = {**SAMPLE_PARTS, "vane": lambda: vane(n_faces_target=SAMPLE_JOB_VANE_FACES)}
 
 
 def write_sample_parts(folder: str | Path, names: list[str] | None = None) -> dict[str, Path]:
@@ -109,6 +118,15 @@ def write_sample_parts(folder: str | Path, names: list[str] | None = None) -> di
         path = folder / f"{name}.stl"
         atomic_write_bytes(path, SAMPLE_PARTS[name]().export(file_type="stl"))
         out[name] = path
+    return out
+
+
+def write_sample_job_parts(folder: str | Path) -> dict[str, Path]:
+    """Write the sample job's STLs (``SAMPLE_JOB_PARTS``, the small vane) atomically."""
+    folder = Path(folder)
+    out = {}
+    for name, make in SAMPLE_JOB_PARTS.items():
+        out[name] = atomic_write_bytes(folder / f"{name}.stl", make().export(file_type="stl"))
     return out
 
 

@@ -1,6 +1,6 @@
-# Sample build job: the paper's three parts (§IV-C) and a freeform vane (~100k faces).
-# The STLs are made by `tacpat augment sample-parts catalogs/sample_job/parts` (see docs/augment.md);
-# stairs, cylinder and cube are small and committed, vane.stl (~5 MB) is generated.
+# Sample build job: the paper's three parts (§IV-C) and a freeform guide vane (4,706 faces).
+# All four STLs are committed (tacpat.sample_parts.write_sample_job_parts made them), so
+# `tacpat augment catalogs/sample_job/job.yaml --out DIR` works on a fresh checkout.
 job: SAMPLE-0001
 parts:
   - id: stairs
