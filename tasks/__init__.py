@@ -1,0 +1,1 @@
+"""Thin Prefect tasks over tacpat's functions (retries, names, artifacts); the work is in tacpat/."""

@@ -123,7 +123,7 @@ class JobReport:
 def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[Pattern],
                 library_version: str, leases: LeaseStore, settings: CarveSettings | None = None,
                 workers: int = 2, show_progress: bool = True, write_3mf: bool = True,
-                cache_dir: str | Path | None = None) -> JobReport:
+                cache_dir: str | Path | None = None, run_parts=None) -> JobReport:
     """Augment every part of a job (see the module docstring for the outputs).
 
     Parameters
@@ -142,6 +142,10 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
         Parts carved in parallel (processes); 1 runs in this process.
     cache_dir : path, optional
         Geometry cache root (``augment.cache_dir``): pattern solids are reused across parts/jobs.
+    run_parts : callable, optional
+        ``run_parts(specs, advance)`` yields ``(part, result)`` for every spec, each from
+        :func:`carve_part` (in any order, wherever it runs: the flows hand the parts to their task
+        runner, threads or a Dask cluster). Default: ``workers`` local processes.
     """
     t0 = time.perf_counter()
     settings = settings or CarveSettings()
@@ -200,7 +204,8 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
     t_carve = time.perf_counter()
     carved: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # part -> (vertices, faces) for the 3MF
     with progress_bar(f"augment {job}", len(tasks), enabled=show_progress) as advance:
-        for part, result in _run(tasks, workers, advance):
+        parts = run_parts(tasks, advance) if run_parts is not None else _run(tasks, workers, advance)
+        for part, result in parts:
             mesh = result.pop("_mesh", None)
             if mesh is not None:
                 carved[part] = mesh
@@ -291,6 +296,9 @@ def _augment_one(task) -> tuple[str, dict]:
         "augmented_at": datetime.now(UTC).isoformat(timespec="seconds"),
     }
 
+
+# Public name for the unit of work: a spec (tuple) in, (part, result row fields) out, never raises.
+carve_part = _augment_one
 
 _CACHES: dict[tuple[str, str], GeometryCache] = {}
 
