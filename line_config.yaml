@@ -72,5 +72,90 @@ augment:                      # build-job augmentation, docs/augment.md
   workers: 2                  # parts carved in parallel
   cache_dir: catalogs/cache/geometry
 
-cell:
-  backend: sim                # sim | real (UR5e + Hand-E via ur-rtde)
+cell:                         # the robot cell, docs/cell.md (all poses in the robot base frame, mm, deg)
+  id: cell-1                  # names the cell in outcome logs
+  backend: sim                # sim: simulated world (needs robot: sim, gripper: sim) | real: the table is the table
+  robot: sim                  # sim | ur_rtde (UR5e through ur-rtde, cell.ur_rtde)
+  gripper: sim                # sim | hand_e (Robotiq Hand-E through the URCap socket, cell.hand_e)
+  base_in_world_mm: [0.0, 0.0, 0.0]  # robot base in the cell's world frame (informational)
+  table:
+    height_mm: 0.0            # z of the table top
+    x_range_mm: [250.0, 550.0]  # where parts may lie (base x)
+    y_range_mm: [-250.0, 50.0]  # (base y)
+  tool:                       # TCP between the finger pads: x closing axis, y along the pad (the paper's Y), z approach
+    tcp_offset_mm: [0.0, 0.0, 150.0]  # TCP in the flange frame (Hand-E body + fingers)
+    max_opening_mm: 50.0      # Hand-E stroke between the pads
+  sensor_mount:               # the GelSight Mini on its finger; fixes the sign of the paper's Y
+    finger: "-x"              # -x: image columns (sensor x) = +Y (tool +y); +x: sensor x = -Y
+    centre_y_mm: 0.0          # gel centre along tool y
+    centre_z_mm: 0.0          # gel centre along tool z (approach)
+    press_depth_mm: 0.5       # nominal indentation when the gripper closes on a part
+  boxes:                      # shadow boxes; `id` is the job catalog's destination, `part` the model it takes
+    - id: BOX-CUBE            # paper Table I / IV-C: 30.2 mm cube into a 31.6 mm hole
+      part: cube
+      hole: {shape: rect, size_mm: [31.6, 31.6]}
+      depth_mm: 20.0          # how far the part must go in
+      chamfer_mm: 0.0         # lead-in chamfer width (the paper's holes: none stated; 0 = plain edge)
+      position_mm: [300.0, 150.0, 40.0]  # centre of the opening, base frame
+      yaw_deg: 0.0
+    - id: BOX-CUBE-TIGHT      # paper Table I: the 30.7 mm hole
+      part: cube
+      hole: {shape: rect, size_mm: [30.7, 30.7]}
+      depth_mm: 20.0
+      chamfer_mm: 0.0
+      position_mm: [360.0, 150.0, 40.0]
+      yaw_deg: 0.0
+    - id: BOX-CYLINDER        # paper IV-C: D30.2 cylinder into a D31.5 hole
+      part: cylinder
+      hole: {shape: circle, diameter_mm: 31.5}
+      depth_mm: 15.0
+      chamfer_mm: 0.0
+      position_mm: [420.0, 150.0, 40.0]
+      yaw_deg: 0.0
+    - id: BOX-STAIRS          # paper IV-C: 46.2 x 20.3 stairs into a 48.5 x 22.3 hole
+      part: stairs
+      hole: {shape: rect, size_mm: [48.5, 22.3]}
+      depth_mm: 8.0           # the lowest step is 10 mm tall
+      chamfer_mm: 0.0
+      position_mm: [490.0, 150.0, 40.0]
+      yaw_deg: 0.0
+    - id: BOX-VANE            # sample job: the vane's 40 x 16 mm root block into a 42 x 18 mm slot
+      part: vane
+      hole: {shape: rect, size_mm: [42.0, 18.0]}
+      depth_mm: 10.0          # the root block is 12 mm tall
+      chamfer_mm: 0.5
+      position_mm: [560.0, 150.0, 40.0]
+      yaw_deg: 0.0
+  reject_bin:
+    position_mm: [250.0, 260.0, 80.0]  # drop point above the reject bin
+  workspace:                  # every target is checked against this before it reaches any backend
+    x_range_mm: [150.0, 650.0]
+    y_range_mm: [-450.0, 350.0]
+    z_range_mm: [0.5, 450.0]
+    max_tilt_deg: 15.0        # tool approach axis against straight down
+  speeds:
+    travel_mm_s: 250.0        # free-space moves
+    approach_mm_s: 50.0       # the last hover_mm down to a grasp or into a box
+    accel_mm_s2: 1200.0
+    hover_mm: 30.0            # clearance above the table / box before descending
+  max_correction_mm: 6.0      # a tactile correction larger than this is implausible: reject bin
+  max_correction_deg: 8.0
+  grasp_sim:                  # simulated grasp physics, docs/cell.md "grasp model"
+    squaring_pivot: contact_corner  # contact_corner (part turns about the first finger contact) | centre
+    residual_rotation_deg: 1.0      # +- rotation in the pad plane after lifting, unknown to the robot
+    residual_yaw_deg: 0.0           # +- about the approach left after squaring (the sensor cannot see it)
+    robot_repeatability_mm: 0.03    # per move, per axis (UR5e datasheet +-0.03 mm)
+    max_yaw_deg: 20.0               # more yaw than this between part and fingers: the grasp fails
+  detector:                   # until the 3D camera lands: true pose + camera-like error
+    xy_sigma_mm: 1.0
+    yaw_sigma_deg: 1.0
+  ur_rtde:
+    host: 192.168.1.10        # UR controller (RTDE)
+  hand_e:
+    host: 192.168.1.10        # UR controller running the Robotiq URCap
+    port: 63352               # the URCap's gripper socket
+    speed: 255                # SET SPE 0..255
+    force: 100                # SET FOR 0..255
+    timeout_s: 5.0            # a command or move taking longer is a fault
+    open_pos: 0               # GET POS when fully open (calibrate per gripper)
+    closed_pos: 255           # GET POS when fully closed

@@ -121,10 +121,176 @@ class AugmentConfig(_Section):
     cache_dir: Path = Path("catalogs/cache/geometry")  # derived pattern artefacts per library version
 
 
-class CellConfig(_Section):
-    """Robot cell: robot, gripper, 3D camera (simulated by default)."""
+Vec3 = tuple[float, float, float]
+Vec2 = tuple[float, float]
 
-    backend: Literal["sim", "real"] = "sim"
+
+class TableConfig(_Section):
+    """The table the parts lie on: its top face in the base frame."""
+
+    height_mm: float = 0.0                       # z of the table top in the base frame
+    x_range_mm: Vec2 = (250.0, 550.0)            # table extent (base x), where parts may lie
+    y_range_mm: Vec2 = (-250.0, 50.0)            # table extent (base y)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> TableConfig:
+        for name in ("x_range_mm", "y_range_mm"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"{name}: min {lo} must be < max {hi}")
+        return self
+
+
+class WorkspaceConfig(_Section):
+    """Every robot target is checked against these before it reaches any backend."""
+
+    x_range_mm: Vec2 = (150.0, 650.0)            # allowed TCP position, base frame
+    y_range_mm: Vec2 = (-450.0, 350.0)
+    z_range_mm: Vec2 = (0.5, 450.0)              # above the table top, below the camera
+    max_tilt_deg: float = Field(15.0, ge=0, le=180)  # tool approach axis vs straight down
+
+    @model_validator(mode="after")
+    def _ranges(self) -> WorkspaceConfig:
+        for name in ("x_range_mm", "y_range_mm", "z_range_mm"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"{name}: min {lo} must be < max {hi}")
+        return self
+
+
+class HoleConfig(_Section):
+    """A shadow box's hole outline in the box frame (origin at the opening's centre, z up)."""
+
+    shape: Literal["rect", "circle", "polygon"]
+    size_mm: Vec2 | None = None                  # rect: length along box x, width along box y
+    diameter_mm: float | None = Field(None, gt=0)  # circle
+    points_mm: list[Vec2] | None = None          # polygon: vertices in the box's xy, mm
+
+    @model_validator(mode="after")
+    def _shape(self) -> HoleConfig:
+        need = {"rect": "size_mm", "circle": "diameter_mm", "polygon": "points_mm"}[self.shape]
+        if getattr(self, need) is None:
+            raise ValueError(f"shape {self.shape} needs {need}")
+        if self.shape == "rect" and min(self.size_mm) <= 0:
+            raise ValueError(f"size_mm {self.size_mm} must be positive")
+        if self.shape == "polygon" and len(self.points_mm) < 3:
+            raise ValueError("points_mm needs at least 3 vertices")
+        return self
+
+
+class BoxConfig(_Section):
+    """One shadow box: the hole, where it is, and the part it takes."""
+
+    id: str = Field(min_length=1)                # the job catalog's `destination`
+    part: str = Field(min_length=1)              # model (job manifest entry id) it is made for
+    hole: HoleConfig
+    depth_mm: float = Field(20.0, gt=0)          # how far the part must go in
+    chamfer_mm: float = Field(0.0, ge=0)         # lead-in chamfer width at the opening
+    position_mm: Vec3                            # the opening's centre, base frame
+    yaw_deg: float = 0.0                         # box x axis against base x
+
+
+class RejectBinConfig(_Section):
+    position_mm: Vec3 = (300.0, 250.0, 60.0)     # drop point above the bin, base frame
+
+
+class ToolConfig(_Section):
+    """The tool frame (TCP) between the Hand-E's finger pads; see docs/cell.md for the axes."""
+
+    tcp_offset_mm: Vec3 = (0.0, 0.0, 150.0)      # TCP in the flange frame (Hand-E + fingers)
+    max_opening_mm: float = Field(50.0, gt=0)    # Hand-E stroke: 0..50 mm between the pads
+
+
+class SensorMountConfig(_Section):
+    """The GelSight on the finger: fixes the sign of the paper's Y (see docs/cell.md).
+
+    The paper's Y is the tool's +y axis, once and for all. The image rows (sensor y) run down the
+    part's face (tool +z, the approach); the sensor looks from its finger towards the other, so
+    ``finger`` alone decides how image columns (sensor x) map to the paper's Y:
+    finger -x -> sensor x = +Y; finger +x -> sensor x = -Y.
+    """
+
+    finger: Literal["-x", "+x"] = "-x"           # which finger (side of the closing axis) holds the gel
+    centre_y_mm: float = 0.0                     # gel centre along tool y
+    centre_z_mm: float = 0.0                     # gel centre along tool z (approach)
+    press_depth_mm: float = Field(0.5, ge=0)     # nominal indentation when closed on a part
+
+
+class SpeedsConfig(_Section):
+    travel_mm_s: float = Field(250.0, gt=0, le=1000)  # moves in free space
+    approach_mm_s: float = Field(50.0, gt=0, le=1000)  # last few mm to grasp / insert
+    accel_mm_s2: float = Field(1200.0, gt=0, le=5000)
+    hover_mm: float = Field(30.0, gt=0)          # clearance above the table / box before descending
+
+
+class GraspSimConfig(_Section):
+    """Simulated grasp physics (docs/cell.md, "grasp model")."""
+
+    squaring_pivot: Literal["contact_corner", "centre"] = "contact_corner"  # what the part turns about
+    residual_rotation_deg: float = Field(1.0, ge=0, le=10)  # +- in the pad plane after lifting (uniform)
+    residual_yaw_deg: float = Field(0.0, ge=0, le=5)    # +- about the approach left after squaring
+    robot_repeatability_mm: float = Field(0.03, ge=0)   # UR5e: +-0.03 mm, per move (uniform per axis)
+    max_yaw_deg: float = Field(20.0, gt=0, le=45)       # larger yaw at closing: the grasp fails
+
+
+class TruthDetectorConfig(_Section):
+    """Until the 3D camera lands: the world's true pose plus a camera-like error (docs/cell.md)."""
+
+    xy_sigma_mm: float = Field(1.0, ge=0)        # Gaussian, per axis
+    yaw_sigma_deg: float = Field(1.0, ge=0)
+
+
+class URConfig(_Section):
+    host: str = "192.168.1.10"                   # UR controller address (RTDE)
+
+
+class HandEConfig(_Section):
+    host: str = "192.168.1.10"                   # UR controller running the Robotiq URCap
+    port: int = Field(63352, ge=1, le=65535)     # URCap gripper socket
+    speed: int = Field(255, ge=0, le=255)        # SET SPE
+    force: int = Field(100, ge=0, le=255)        # SET FOR
+    timeout_s: float = Field(5.0, gt=0)          # a command or a move longer than this is a fault
+    open_pos: int = Field(0, ge=0, le=255)       # GET POS at full opening (calibrate per gripper)
+    closed_pos: int = Field(255, ge=0, le=255)   # GET POS fully closed
+
+
+class CellConfig(_Section):
+    """Robot cell: table, robot, Hand-E, tactile mounting, shadow boxes, limits (docs/cell.md)."""
+
+    id: str = Field("cell-1", min_length=1)
+    backend: Literal["sim", "real"] = "sim"      # legacy switch: real = ur_rtde + hand_e
+    robot: Literal["sim", "ur_rtde"] = "sim"
+    gripper: Literal["sim", "hand_e"] = "sim"
+    base_in_world_mm: Vec3 = (0.0, 0.0, 0.0)     # robot base origin in the cell's world frame
+    table: TableConfig = TableConfig()
+    tool: ToolConfig = ToolConfig()
+    sensor_mount: SensorMountConfig = SensorMountConfig()
+    boxes: list[BoxConfig] = Field(default_factory=list)
+    reject_bin: RejectBinConfig = RejectBinConfig()
+    workspace: WorkspaceConfig = WorkspaceConfig()
+    speeds: SpeedsConfig = SpeedsConfig()
+    max_correction_mm: float = Field(6.0, gt=0)  # larger tactile correction: implausible, reject
+    max_correction_deg: float = Field(8.0, gt=0)
+    grasp_sim: GraspSimConfig = GraspSimConfig()
+    detector: TruthDetectorConfig = TruthDetectorConfig()
+    ur_rtde: URConfig = URConfig()
+    hand_e: HandEConfig = HandEConfig()
+
+    @model_validator(mode="after")
+    def _boxes(self) -> CellConfig:
+        if self.backend == "sim" and (self.robot != "sim" or self.gripper != "sim"):
+            raise ValueError(f"backend: sim simulates the whole cell; robot: {self.robot} / gripper: "
+                             f"{self.gripper} need backend: real")
+        ids = [b.id for b in self.boxes]
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        if dup:
+            raise ValueError(f"boxes: duplicate box id(s) {dup}")
+        if "REJECT" in ids:
+            raise ValueError("boxes: 'REJECT' names the reject bin; choose another box id")
+        return self
+
+    def box(self, box_id: str) -> BoxConfig | None:
+        return next((b for b in self.boxes if b.id == box_id), None)
 
 
 class LineConfig(_Section):

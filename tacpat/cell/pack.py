@@ -1,0 +1,259 @@
+"""One part, start to finish: pick, feel, identify, refine, move over its box, insert or reject.
+
+:func:`pack_part` is what the sort-and-pack flow calls per detection. It never raises for a fault
+of one part (a grasp that missed, a move refused by the workspace guard, a device fault): the
+part's :class:`PartResult` says ``status="fault"`` or ``"rejected"`` with the reason, and the part
+goes to the reject bin when it is in the gripper. Only :class:`~tacpat.cell.robot.CellStopped`
+(protective stop, lost connection) escapes: the cell cannot go on.
+
+Refinement (paper §IV-B, all degrees of freedom the cell can correct): the imprint's pose in the
+sensor frame (x, y, theta), the sensor's mounting (:mod:`tacpat.cell.mounting`) and the job
+catalog's ``T_part_pattern`` give the part's pose in the gripper, ``T_gripper_part_estimated``;
+the tool's pose over the box is computed from it, so the correction covers the paper's Y (along
+the pads), the height along the approach, and the rotation in the pad plane; along the closing
+axis the part is centred by the fingers. ``refinement_mm_deg`` = (x, y, theta) of that correction
+in the tool frame: x along the closing axis, y the paper's Y (= ``y_ref_mm``), theta about the
+closing axis. The paper's own correction (Y only) is ``y_ref_mm``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tacpat.cell.cell import Cell, T_base_box
+from tacpat.cell.mounting import T_tool_part_from_imprint, closing_width_mm, paper_y_ref_mm
+from tacpat.cell.robot import CellStopped, DeviceFault, WorkspaceViolation
+from tacpat.cell.transforms import angle_about_deg, inv, translation
+from tacpat.errors import TacpatError
+
+REJECT = "REJECT"
+STAGES = ("detect", "pick", "tactile", "identify", "move", "insert")
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the cell needs to grasp a model before knowing which part it is."""
+
+    model: str
+    T_part_pattern: np.ndarray
+    source_stl: str
+    width_mm: float
+    z_min_mm: float
+
+
+@dataclass(frozen=True)
+class JobContext:
+    """One augmented job as the cell needs it (from its folder and the pattern library)."""
+
+    job_id: str
+    job_dir: Path
+    rows: list[dict]                    # augmented catalog rows
+    candidates: list[int]               # leased pattern ids
+    library_version: str
+    models: dict[str, ModelInfo]
+
+    @classmethod
+    def from_job_dir(cls, job_dir: str | Path, library) -> JobContext:
+        import trimesh
+
+        from tacpat.augment.job import CATALOG_NAME, read_catalog
+
+        job_dir = Path(job_dir)
+        rows = [r for r in read_catalog(job_dir / CATALOG_NAME) if r["status"] == "augmented"]
+        if not rows:
+            raise TacpatError(f"{job_dir / CATALOG_NAME}: no augmented part in the job; augment it first "
+                              "(tacpat augment JOB.yaml --out DIR)")
+        versions = {r["library_version"] for r in rows}
+        if str(library.version) not in versions:
+            raise TacpatError(f"{job_dir}: the job's patterns come from library {sorted(versions)}, not "
+                              f"{library.version}; load the library the job was augmented with")
+        models = {}
+        for r in rows:
+            if r["line"] in models:
+                continue
+            T = np.asarray(r["T_part_pattern"], float).reshape(4, 4)
+            v = np.asarray(trimesh.load(job_dir / r["output_stl"], force="mesh").vertices, float)
+            models[r["line"]] = ModelInfo(r["line"], T, r["source_stl"], closing_width_mm(v, T), float(v[:, 2].min()))
+        return cls(rows[0]["job"], job_dir, rows, sorted({int(r["pattern_id"]) for r in rows}),
+                   str(library.version), models)
+
+    def row_for_pattern(self, pattern_id: int) -> dict | None:
+        return next((r for r in self.rows if int(r["pattern_id"]) == int(pattern_id)), None)
+
+    def model_meshes(self) -> dict:
+        """Source meshes per model, for the 3D camera's registration."""
+        import trimesh
+
+        return {m: trimesh.load(info.source_stl, force="mesh") for m, info in self.models.items()}
+
+
+@dataclass(frozen=True)
+class PerceptionContext:
+    library: object
+    index: object
+    config: object
+
+    @classmethod
+    def create(cls, library, config) -> PerceptionContext:
+        from tacpat.perception.pipeline import get_index
+
+        index = get_index(library, config.sensor.mm_per_px, config.perception,
+                          cache_dir=config.resolve(config.perception.cache_dir), show_progress=False)
+        return cls(library, index, config)
+
+
+@dataclass(frozen=True)
+class PartResult:
+    part: str | None
+    detected_model: str
+    box: str
+    expected_pattern: int | None
+    identified_pattern: int | None
+    status: str                          # inserted | rejected | fault
+    reason: str | None
+    iou_loss: float | None = None
+    margin: float | None = None
+    x_mm: float | None = None
+    y_mm: float | None = None
+    theta_deg: float | None = None
+    y_ref_mm: float | None = None
+    fitness: float | None = None
+    inserted: bool = False
+    insertion_reason: str | None = None
+    durations_ms: dict[str, float] = field(default_factory=dict)
+    frame: object | None = field(default=None, repr=False, compare=False)
+    poses: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+    refinement_mm_deg: tuple[float, float, float] | None = None
+
+
+def nominal_grasp(model: ModelInfo, mount) -> np.ndarray:
+    """T_part_tool of the planned grasp: pattern centred on the gel, part centred between the pads."""
+    return inv(T_tool_part_from_imprint(mount, model.T_part_pattern, model.width_mm))
+
+
+def place_pose(box, T_tool_part: np.ndarray, z_min_mm: float) -> np.ndarray:
+    """Tool pose with the part fully in ``box`` (bottom ``depth_mm`` below the opening, upright)."""
+    T_base_part = T_base_box(box) @ translation(0.0, 0.0, -box.depth_mm - z_min_mm)
+    return T_base_part @ inv(T_tool_part)
+
+
+def correction(T_tool_part_nominal: np.ndarray, T_tool_part: np.ndarray) -> np.ndarray:
+    """The tool's correction, in its own frame: T_place_refined = T_place_nominal @ correction."""
+    return T_tool_part_nominal @ inv(T_tool_part)
+
+
+def pack_part(cell: Cell, detection, job: JobContext, perception: PerceptionContext, events=None,
+              correct: str = "full") -> PartResult:
+    """Pick, identify, refine and insert one detected part (see the module doc).
+
+    ``correct``: "full" (x, y, theta, height: the default), "paper_y" (the paper's Y only) or
+    "none" (trust the nominal grasp); the last two exist for the experiments.
+    """
+    from tacpat.perception.pipeline import identify_frame
+
+    emit = events or (lambda stage, info: None)
+    cc = cell.cfg
+    mount = cc.sensor_mount
+    durations: dict[str, float] = {"detect": float(cell.last_detect_ms)}
+    poses: dict[str, np.ndarray] = {"T_base_part_camera": np.asarray(detection.T_base_part, float)}
+    truth_part = cell.world.part(detection.truth_name) if (cell.simulated and detection.truth_name) else None
+    expected = int(truth_part.pattern_id) if truth_part is not None and truth_part.pattern_id is not None else None
+    base = {"detected_model": detection.model, "expected_pattern": expected}
+
+    def result(status, reason, **kw) -> PartResult:
+        emit("done", {"status": status, "reason": reason})
+        return PartResult(**{**base, "part": kw.pop("part", None), "box": kw.pop("box", REJECT),
+                             "identified_pattern": kw.pop("identified_pattern", None), "status": status,
+                             "reason": reason, "durations_ms": durations, "poses": poses, **kw})
+
+    def timed(stage):
+        class _T:
+            def __enter__(self):
+                self.t0 = time.perf_counter()
+                emit(stage, {})
+
+            def __exit__(self, *exc):
+                durations[stage] = durations.get(stage, 0.0) + 1000 * (time.perf_counter() - self.t0)
+        return _T()
+
+    def reject(reason, **kw) -> PartResult:
+        try:
+            cell.to_reject_bin()
+        except (DeviceFault, WorkspaceViolation) as exc:
+            return result("fault", f"{reason}; and the reject bin could not be reached: {exc}", **kw)
+        return result("rejected", reason, **kw)
+
+    model = job.models.get(detection.model)
+    if model is None:
+        return result("fault", f"detected model {detection.model!r} is not in job {job.job_id} "
+                               f"(models: {sorted(job.models)})")
+    T_tool_part_nominal = inv(nominal_grasp(model, mount))
+    T_base_tool_grasp = poses["T_base_part_camera"] @ nominal_grasp(model, mount)
+    try:
+        with timed("pick"):
+            refused = cell.check_moves(cell.hover(T_base_tool_grasp), T_base_tool_grasp)
+            if refused:
+                return result("fault", f"grasp refused before moving: {refused}")
+            grip = cell.pick(T_base_tool_grasp)
+        if cell.simulated and cell.T_tool_part_true is not None:
+            poses["T_gripper_part_true"] = cell.T_tool_part_true.copy()
+        with timed("tactile"):
+            frame = cell.capture_tactile()
+        with timed("identify"):
+            ident = identify_frame(frame, perception.library, candidates=job.candidates,
+                                   config=perception.config, index=perception.index)
+        idk = {"frame": frame, "iou_loss": ident.iou_loss, "margin": ident.margin, "fitness": ident.fitness,
+                   "identified_pattern": ident.pattern_id}
+        if not ident.identified:
+            return reject(f"not identified: {ident.reason}", **idk)
+        row = job.row_for_pattern(ident.pattern_id)
+        if row is None:  # identify_frame only answers among the candidates; a guard all the same
+            return reject(f"pattern {ident.pattern_id} is not leased to job {job.job_id}", **idk)
+        idk.update(part=row["part"], x_mm=ident.x_mm, y_mm=ident.y_mm, theta_deg=ident.theta_deg)
+        if row["line"] != detection.model:
+            return reject(f"the imprint says {row['part']} ({row['line']}) but the camera saw a "
+                          f"{detection.model}", **idk)
+        T_part_pattern = np.asarray(row["T_part_pattern"], float).reshape(4, 4)
+        T_tool_part_est = T_tool_part_from_imprint(mount, T_part_pattern, grip.width_mm, ident.x_mm,
+                                                   ident.y_mm, ident.theta_deg)
+        poses["T_gripper_part_estimated"] = T_tool_part_est
+        corr = correction(T_tool_part_nominal, T_tool_part_est)
+        y_ref = paper_y_ref_mm(T_tool_part_nominal, T_tool_part_est)
+        refinement = (float(corr[0, 3]), float(corr[1, 3]), angle_about_deg(corr, 0))
+        idk.update(y_ref_mm=y_ref, refinement_mm_deg=refinement)
+        shift = float(np.linalg.norm(corr[:3, 3]))
+        turn = float(np.degrees(np.arccos(np.clip((np.trace(corr[:3, :3]) - 1) / 2, -1, 1))))
+        if shift > cc.max_correction_mm or turn > cc.max_correction_deg:
+            return reject(f"implausible correction {shift:.2f} mm / {turn:.2f} deg (limits "
+                          f"{cc.max_correction_mm} mm / {cc.max_correction_deg} deg)", **idk)
+        box = cc.box(row["destination"])
+        if box is None:
+            return reject(f"no shadow box {row['destination']!r} in cell.boxes", **idk)
+        if box.part != row["line"]:
+            return reject(f"box {box.id} is made for {box.part}, not {row['line']}", **idk)
+        T_tool_part_used = {"full": T_tool_part_est, "none": T_tool_part_nominal,
+                            "paper_y": translation(0.0, -y_ref, 0.0) @ T_tool_part_nominal}[correct]
+        T_place = place_pose(box, T_tool_part_used, model.z_min_mm)
+        poses["T_base_tool_place"] = T_place
+        with timed("move"):
+            refused = cell.check_moves(cell.hover(T_place), T_place)
+            if refused:
+                return reject(f"place over {box.id} refused: {refused}", **idk)
+        with timed("insert"):
+            ins = cell.place(T_place, box)
+        if not ins.inserted:
+            return reject(f"insertion into {box.id} failed", insertion_reason=ins.reason, **idk)
+        return result("inserted", None, box=box.id, inserted=True, insertion_reason=ins.reason, **idk)
+    except CellStopped:
+        raise
+    except (DeviceFault, WorkspaceViolation) as exc:
+        if cell.held is not None:
+            try:
+                cell.to_reject_bin()
+            except (DeviceFault, WorkspaceViolation):
+                pass
+        return result("fault", str(exc))
