@@ -142,7 +142,7 @@ cell:                         # the robot cell, docs/cell.md (all poses in the r
   max_correction_deg: 8.0
   grasp_sim:                  # simulated grasp physics, docs/cell.md "grasp model"
     squaring_pivot: contact_corner  # contact_corner (part turns about the first finger contact) | centre
-    residual_rotation_deg: 1.0      # +- rotation in the pad plane after lifting, unknown to the robot
+    residual_rotation_deg: 0.2      # +- rotation in the pad plane after lifting, unknown to the robot (docs/cell.md)
     residual_yaw_deg: 0.0           # +- about the approach left after squaring (the sensor cannot see it)
     robot_repeatability_mm: 0.03    # per move, per axis (UR5e datasheet +-0.03 mm)
     max_yaw_deg: 20.0               # more yaw than this between part and fingers: the grasp fails

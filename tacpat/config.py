@@ -227,7 +227,7 @@ class GraspSimConfig(_Section):
     """Simulated grasp physics (docs/cell.md, "grasp model")."""
 
     squaring_pivot: Literal["contact_corner", "centre"] = "contact_corner"  # what the part turns about
-    residual_rotation_deg: float = Field(1.0, ge=0, le=10)  # +- in the pad plane after lifting (uniform)
+    residual_rotation_deg: float = Field(0.2, ge=0, le=10)  # +- in the pad plane after lifting (uniform)
     residual_yaw_deg: float = Field(0.0, ge=0, le=5)    # +- about the approach left after squaring
     robot_repeatability_mm: float = Field(0.03, ge=0)   # UR5e: +-0.03 mm, per move (uniform per axis)
     max_yaw_deg: float = Field(20.0, gt=0, le=45)       # larger yaw at closing: the grasp fails

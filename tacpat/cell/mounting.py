@@ -8,8 +8,8 @@ tool (TCP)
     defined here once. The part's Y offset in the gripper is its position along tool +y.
 sensor
     On the finger ``sensor_mount.finger`` (-x or +x), looking across to the other finger (sensor z
-    along +x or -x), image rows (sensor y) down the part's face = tool +z, so image columns are
-    sensor x = y cross z... : finger -x gives sensor x = tool +y (= +Y), finger +x gives
+    along +x or -x), image rows (sensor y) down the part's face = tool +z, so image columns
+    (sensor x = sensor y cross sensor z) are: finger -x: sensor x = tool +y (= +Y); finger +x:
     sensor x = tool -y (= -Y). A real GelSight's own flips/rotation (``sensor.gelsight_mini``)
     must bring its image to this orientation.
 
@@ -79,11 +79,13 @@ def closing_width_mm(vertices_part_mm: np.ndarray, T_part_pattern: np.ndarray) -
     return float(d.max() - d.min())
 
 
-def paper_y_ref_mm(T_tool_part_nominal: np.ndarray, T_tool_part: np.ndarray) -> float:
+def paper_y_ref_mm(T_tool_part_nominal: np.ndarray, T_tool_part: np.ndarray, T_part_pattern: np.ndarray) -> float:
     """The paper's Y refinement: how far the tool must move along its +y (the paper's Y).
 
-    The part sits ``dy`` along tool +y from where the nominal grasp puts it, so the tool must go
-    ``-dy`` along its y for the part to land where planned: a gripper displaced by +Y at the grasp
-    (part at -Y in the gripper) gives Y_ref = +Y, as in the paper's Table II.
+    Measured where the paper measures it, at the pattern (the registration's translation): the
+    pattern centre sits ``dy`` along tool +y from where the nominal grasp puts it, so the tool
+    must go ``-dy`` along its y for the part to land where planned. A gripper displaced by +Y at
+    the grasp (part at -Y in the gripper) gives Y_ref = +Y, as in the paper's Table II.
     """
-    return float(T_tool_part_nominal[1, 3] - T_tool_part[1, 3])
+    c = np.asarray(T_part_pattern, float)[:, 3]
+    return float((T_tool_part_nominal @ c)[1] - (T_tool_part @ c)[1])

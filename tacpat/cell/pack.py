@@ -222,7 +222,7 @@ def pack_part(cell: Cell, detection, job: JobContext, perception: PerceptionCont
                                                    ident.y_mm, ident.theta_deg)
         poses["T_gripper_part_estimated"] = T_tool_part_est
         corr = correction(T_tool_part_nominal, T_tool_part_est)
-        y_ref = paper_y_ref_mm(T_tool_part_nominal, T_tool_part_est)
+        y_ref = paper_y_ref_mm(T_tool_part_nominal, T_tool_part_est, T_part_pattern)
         refinement = (float(corr[0, 3]), float(corr[1, 3]), angle_about_deg(corr, 0))
         idk.update(y_ref_mm=y_ref, refinement_mm_deg=refinement)
         shift = float(np.linalg.norm(corr[:3, 3]))

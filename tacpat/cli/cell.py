@@ -1,0 +1,76 @@
+"""`tacpat cell show / run`: the robot cell's model, and packing a job in the simulated cell."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(help="The robot cell (docs/cell.md).", no_args_is_help=True)
+ConfigOpt = Annotated[str | None, typer.Option("--config", help="path to line_config.yaml")]
+
+
+@app.command("show")
+def show(config: ConfigOpt = None) -> None:
+    """Print the cell model from line_config.yaml: devices, mounting, boxes, limits."""
+    from tacpat.cell.mounting import paper_y_sign_in_image
+    from tacpat.config import load_line_config
+
+    c = load_line_config(config).cell
+    sign = "+" if paper_y_sign_in_image(c.sensor_mount.finger) > 0 else "-"
+    typer.echo(f"cell {c.id}: backend {c.backend}, robot {c.robot}, gripper {c.gripper}")
+    typer.echo(f"tactile sensor on finger {c.sensor_mount.finger}: image columns (sensor x) = {sign}Y "
+               f"(the paper's Y = tool +y)")
+    w = c.workspace
+    typer.echo(f"workspace x {w.x_range_mm} y {w.y_range_mm} z {w.z_range_mm} mm, tilt <= {w.max_tilt_deg} deg; "
+               f"corrections <= {c.max_correction_mm} mm / {c.max_correction_deg} deg")
+    for b in c.boxes:
+        h = b.hole
+        if h.shape == "rect":
+            size = f"{h.size_mm[0]} x {h.size_mm[1]}"
+        elif h.shape == "circle":
+            size = f"D{h.diameter_mm}"
+        else:
+            size = f"polygon of {len(h.points_mm)} vertices"
+        typer.echo(f"  {b.id:<16} {b.part:<10} hole {size} mm, depth {b.depth_mm}, chamfer {b.chamfer_mm}, "
+                   f"at {b.position_mm}")
+    typer.echo(f"  REJECT           drop at {c.reject_bin.position_mm}")
+
+
+@app.command("run")
+def run(job_dir: Annotated[Path, typer.Argument(help="augmented job folder (with job_catalog.parquet)")],
+        world: Annotated[Path, typer.Option("--world", help="simulated world folder (resume: same folder)")] = Path(
+            "out/cell/world"),
+        seed: Annotated[int, typer.Option("--seed")] = 0,
+        as_json: Annotated[bool, typer.Option("--json", help="one JSON object per part")] = False,
+        config: ConfigOpt = None) -> None:
+    """Pack every part of an augmented job in the simulated cell (without Prefect); resumable."""
+    from tacpat.cell import JobContext, PerceptionContext, open_cell, pack_part
+    from tacpat.config import load_line_config
+    from tacpat.perception.pipeline import require_library
+
+    cfg = load_line_config(config)
+    lib = require_library(None, cfg)
+    job = JobContext.from_job_dir(job_dir, lib)
+    perception = PerceptionContext.create(lib, cfg)
+    tried: dict[str, int] = {}
+    with open_cell(cfg, seed=seed, world_dir=world) as cell:
+        cell.load_job(job_dir)
+        while True:
+            dets = [d for d in cell.detect() if tried.get(d.truth_name or "", 0) < 2]
+            if not dets:
+                break
+            d = dets[0]
+            tried[d.truth_name or ""] = tried.get(d.truth_name or "", 0) + 1
+            r = pack_part(cell, d, job, perception)
+            if as_json:
+                typer.echo(json.dumps({"part": r.part, "detected_model": r.detected_model, "box": r.box,
+                                       "status": r.status, "reason": r.reason, "y_ref_mm": r.y_ref_mm,
+                                       "refinement_mm_deg": r.refinement_mm_deg,
+                                       "insertion_reason": r.insertion_reason}))
+            else:
+                ref = "" if r.refinement_mm_deg is None else \
+                    "correction x {:+.2f} y {:+.2f} mm theta {:+.2f} deg".format(*r.refinement_mm_deg)
+                typer.echo(f"{r.detected_model:<10} -> {r.box:<14} {r.status:<9} {ref} {r.reason or r.insertion_reason}")

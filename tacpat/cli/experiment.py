@@ -1,0 +1,90 @@
+"""`tacpat experiment table1 / table2 / pack`: the paper's experiments in the simulated cell."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from tacpat.errors import TacpatError
+
+app = typer.Typer(help="The paper's experiments (Tables I, II, §IV-C) in the simulated cell; docs/experiments.md.",
+                  no_args_is_help=True)
+
+OutOpt = Annotated[Path, typer.Option("--out", help="results folder (markdown, CSV, JSON)")]
+SeedOpt = Annotated[int, typer.Option("--seed", help="seed of perturbations, grasp physics and sensor noise")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object on stdout")]
+ConfigOpt = Annotated[str | None, typer.Option("--config", help="path to line_config.yaml")]
+GraspOpt = Annotated[list[str] | None, typer.Option("--grasp", help="override a cell.grasp_sim key, KEY=VALUE "
+                                                                    "(repeatable), to vary the simulator's assumptions")]
+
+
+def _config(path: str | None, grasp: list[str] | None):
+    from pydantic import ValidationError
+
+    from tacpat.config import GraspSimConfig, load_line_config
+
+    cfg = load_line_config(path)
+    if not grasp:
+        return cfg
+    values = cfg.cell.grasp_sim.model_dump()
+    for item in grasp:
+        key, sep, value = item.partition("=")
+        if not sep or key not in values:
+            raise TacpatError(f"--grasp {item!r}: give KEY=VALUE with KEY one of {sorted(values)}")
+        values[key] = value
+    try:
+        g = GraspSimConfig.model_validate(values)
+    except ValidationError as exc:
+        bad = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise TacpatError(f"--grasp: invalid cell.grasp_sim value ({bad})") from None
+    return cfg.model_copy(update={"cell": cfg.cell.model_copy(update={"grasp_sim": g})})
+
+
+def _say(as_json: bool):
+    return None if as_json else typer.echo
+
+
+@app.command("table1")
+def table1(trials: Annotated[int, typer.Option("--trials", min=1, help="grasps (each tried in both holes)")] = 1000,
+           seed: SeedOpt = 0, as_json: JsonOpt = False, out: OutOpt = Path("out/experiments"),
+           grasp: GraspOpt = None, config: ConfigOpt = None) -> None:
+    """Table I: insertion of the 30.2 mm cube into the 31.6 / 30.7 mm holes, with and without refinement."""
+    from tacpat.cell.experiments import run_table1
+
+    res = run_table1(_config(config, grasp), trials, seed, out, echo=_say(as_json))
+    if as_json:
+        typer.echo(json.dumps(res, default=float))
+        return
+    typer.echo((out / "table1.md").read_text())
+
+
+@app.command("table2")
+def table2(seed: SeedOpt = 0, repeats: Annotated[int, typer.Option("--repeats", min=1, help="grasps per offset")] = 5,
+           as_json: JsonOpt = False, out: OutOpt = Path("out/experiments"), grasp: GraspOpt = None,
+           config: ConfigOpt = None) -> None:
+    """Table II: Y offsets of +-1, +-2, +-3 mm alone; the estimated Y_ref and its error."""
+    from tacpat.cell.experiments import run_table2
+
+    res = run_table2(_config(config, grasp), seed, out, repeats=repeats, echo=_say(as_json))
+    if as_json:
+        typer.echo(json.dumps(res, default=float))
+        return
+    typer.echo((out / "table2.md").read_text())
+
+
+@app.command("pack")
+def pack(seed: SeedOpt = 0, as_json: JsonOpt = False, out: OutOpt = Path("out/experiments"),
+         grasp: GraspOpt = None, config: ConfigOpt = None) -> None:
+    """§IV-C: stairs, cylinder and cube at random positions, identified against the whole library, packed."""
+    from tacpat.cell.experiments import run_pack
+
+    res = run_pack(_config(config, grasp), seed, out, echo=_say(as_json))
+    if as_json:
+        typer.echo(json.dumps(res, default=float))
+    else:
+        typer.echo((out / "pack.md").read_text())
+    if res["wrong_box"]:
+        raise typer.Exit(1)
