@@ -9,7 +9,7 @@ pose and lowered straight down along the box's -z. Assumptions (docs/cell.md, "i
   (exact polygon geometry with manifold3d: the mesh trimmed at the depth, projected; shapely is
   not installed and not needed).
 * Without a chamfer (``chamfer_mm: 0``) the part goes in iff its silhouette lies inside the hole's
-  outline (an area outside of at most ``AREA_TOL_MM2``, numerical noise). Any overlap is a crash
+  outline (an area outside of at most ``AREA_TOL_MM2``: numerical noise, about 1 um of protrusion). Any overlap is a crash
   on the box's top edge: no compliance, no search motion, as in the paper's Table I.
 * With a chamfer of width c the opening is the hole grown by c (rounded corners): a silhouette
   inside that mouth touches the chamfer and is pushed sideways (the gel and the Hand-E's fingers
@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import manifold3d
 import numpy as np
 
-AREA_TOL_MM2 = 1e-3
-_CIRCLE_SEGMENTS = 720
+AREA_TOL_MM2 = 1e-5   # mm2 outside the hole still counted as inside (numerical; ~1 um of protrusion)
+_CIRCLE_SEGMENTS = 360    # circumscribed: the polygon lies at most 0.6 um outside a D31.5 circle
 _SEARCH_MAX_MM = 20.0
 
 
@@ -81,7 +81,7 @@ def _margin_mm(s: manifold3d.CrossSection, h: manifold3d.CrossSection) -> float:
     """Signed distance: largest d with s inside h shrunk by d (> 0), or -(smallest d with s in h grown)."""
     inside = _outside(s, h) <= AREA_TOL_MM2
     lo, hi = 0.0, _SEARCH_MAX_MM
-    for _ in range(24):
+    for _ in range(16):       # 20 mm / 2^16: 0.3 um
         mid = 0.5 * (lo + hi)
         grown = h.offset(-mid if inside else mid, manifold3d.JoinType.Miter if inside else manifold3d.JoinType.Round)
         ok = _outside(s, grown) <= AREA_TOL_MM2
