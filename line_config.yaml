@@ -74,3 +74,50 @@ augment:                      # build-job augmentation, docs/augment.md
 
 cell:
   backend: sim                # sim | real (UR5e + Hand-E via ur-rtde)
+  camera:                     # 3D camera above the table (Intel RealSense L515 in the paper), docs/camera.md
+    backend: sim              # sim | realsense (pip install 'tacpat[realsense]')
+    camera_id: l515
+    position_mm: [400.0, 0.0, 600.0]  # optical centre in the robot base frame (hand-eye calibration)
+    rpy_deg: [180.0, 0.0, 0.0]        # roll, pitch, yaw about fixed x, y, z of the optical frame
+                                      # (x right, y down, z along the view): 180, 0, 0 looks straight down
+    width_px: 1024            # L515 depth: 1024 x 768 or 640 x 480
+    height_px: 768
+    fov_h_deg: 70.0           # L515 depth field of view 70 x 55 deg; K from it unless fx_px... given
+    fov_v_deg: 55.0
+    fx_px: null               # calibrated intrinsics (px) override the field of view
+    fy_px: null
+    cx_px: null               # null: the image centre
+    cy_px: null
+    min_range_mm: 250.0       # L515 working range 0.25-9 m; returns outside it are dropped
+    max_range_mm: 9000.0
+    depth_unit_mm: 0.25       # depth quantisation (L515: Z16 units of 0.25 mm)
+    noise:                    # the simulated camera's nuisances (sources in docs/camera.md)
+      depth_std_at_1m_mm: 2.5         # depth noise std, 95 % reflective target head on, at 1 m (L515 spec)
+      depth_std_range_exponent: 0.83  # std grows as range^p (2.5 mm at 1 m, 15.5 mm at 9 m)
+      depth_bias_at_1m_mm: 5.0        # per-camera depth scale error, uniform within +-this at 1 m (spec: < 5 mm)
+      part_reflectivity: 0.5          # IR reflectivity of the printed parts (noise ~ 1/sqrt(reflectivity x cos))
+      table_reflectivity: 0.8         # ... of the table top
+      max_incidence_deg: 80.0         # no return from surfaces seen more obliquely than this
+      dropout_fraction: 0.01          # random missing returns
+      edge_jump_mm: 5.0               # a depth step larger than this makes both sides edge pixels
+      edge_dropout_fraction: 0.5      # edge pixels with no return ...
+      flying_pixel_fraction: 0.3      # ... and with a depth mixed between the two sides (sum <= 1)
+      extrinsic_error_mm: 0.0         # hand-eye calibration error the camera does not know (std per axis)
+      extrinsic_error_deg: 0.0        # ... of the rotation (std per axis)
+    detect:                   # parts from the depth image (docs/camera.md)
+      stride_px: 1            # use every n-th row and column
+      plane_distance_mm: 6.0  # RANSAC inlier distance to the table plane
+      min_height_mm: 5.0      # points this far above the table belong to parts
+      cluster_eps_mm: 4.0     # DBSCAN neighbour distance
+      cluster_min_points: 10  # DBSCAN neighbours of a core point
+      min_cluster_points: 150 # smaller clusters are noise, not parts
+      max_size_error_mm: 8.0  # a cluster matches a model if height and footprint agree this well
+      icp_max_distance_mm: 4.0  # ICP correspondence distance (final rounds)
+      yaw_step_deg: 30.0      # initial yaws tried for square or round footprints
+      model_points: 6000      # points sampled on each model mesh for the registration
+      min_fitness: 0.6        # detections whose fitted share of points is lower are dropped
+    realsense:                # backend: realsense
+      serial: null            # null: the first device found
+      fps: 30
+      warmup_frames: 10       # frames dropped at start
+      timeout_ms: 5000        # wait for a frame at most this long

@@ -121,10 +121,90 @@ class AugmentConfig(_Section):
     cache_dir: Path = Path("catalogs/cache/geometry")  # derived pattern artefacts per library version
 
 
+class CameraNoiseConfig(_Section):
+    """Nuisances of the simulated depth camera (Intel RealSense L515); see docs/camera.md."""
+
+    depth_std_at_1m_mm: float = Field(2.5, ge=0)       # L515 spec: depth error std 2.5 mm at 1 m
+    depth_std_range_exponent: float = Field(0.83, ge=0, le=3)  # std ~ range^p; 15.5 mm at 9 m gives 0.83
+    depth_bias_at_1m_mm: float = Field(5.0, ge=0)      # per-camera scale error bound (spec: < 5 mm at 1 m)
+    part_reflectivity: float = Field(0.5, gt=0, le=1)  # IR reflectivity of the printed parts (PA12 grey)
+    table_reflectivity: float = Field(0.8, gt=0, le=1)  # ... of the table top
+    max_incidence_deg: float = Field(80.0, gt=0, le=90)  # no return beyond this angle to the normal
+    dropout_fraction: float = Field(0.01, ge=0, lt=1)  # random missing returns
+    edge_jump_mm: float = Field(5.0, gt=0)             # depth step that makes a pixel an edge pixel
+    edge_dropout_fraction: float = Field(0.5, ge=0, le=1)  # edge pixels with no return
+    flying_pixel_fraction: float = Field(0.3, ge=0, le=1)  # edge pixels with a mixed depth
+    extrinsic_error_mm: float = Field(0.0, ge=0)       # hand-eye calibration error (std, per axis)
+    extrinsic_error_deg: float = Field(0.0, ge=0)      # ... rotation (std, per axis)
+
+    @model_validator(mode="after")
+    def _edge_fractions(self) -> CameraNoiseConfig:
+        if self.edge_dropout_fraction + self.flying_pixel_fraction > 1:
+            raise ValueError(f"edge_dropout_fraction ({self.edge_dropout_fraction}) + "
+                             f"flying_pixel_fraction ({self.flying_pixel_fraction}) > 1")
+        return self
+
+
+class CameraDetectConfig(_Section):
+    """Part detection in the depth image (plane removal, clustering, registration)."""
+
+    stride_px: int = Field(1, ge=1, le=8)               # use every n-th pixel (rows and columns)
+    plane_distance_mm: float = Field(6.0, gt=0)         # RANSAC inlier distance to the table plane
+    min_height_mm: float = Field(5.0, gt=0)             # points this far above the table are parts
+    cluster_eps_mm: float = Field(4.0, gt=0)            # DBSCAN neighbour distance
+    cluster_min_points: int = Field(10, ge=1)           # DBSCAN core point neighbours
+    min_cluster_points: int = Field(150, ge=1)          # smaller clusters are not parts
+    max_size_error_mm: float = Field(8.0, gt=0)         # footprint / height mismatch to a model
+    icp_max_distance_mm: float = Field(4.0, gt=0)       # ICP correspondence distance (final)
+    yaw_step_deg: float = Field(30.0, gt=0, le=180)     # yaw candidates for round footprints
+    model_points: int = Field(6000, ge=500)             # points sampled on each model mesh
+    min_fitness: float = Field(0.6, ge=0, le=1)         # detections below are dropped
+
+
+class RealSenseConfig(_Section):
+    """A real RealSense camera (backend: realsense, `pip install tacpat[realsense]`)."""
+
+    serial: str | None = None                           # None: the first device found
+    fps: int = Field(30, ge=1)
+    warmup_frames: int = Field(10, ge=0)                # dropped at start (laser and exposure settle)
+    timeout_ms: int = Field(5000, ge=1)
+
+
+class CameraConfig(_Section):
+    """The 3D camera above the table (Intel RealSense L515 in the paper); see docs/camera.md."""
+
+    backend: Literal["sim", "realsense"] = "sim"
+    camera_id: str = "l515"
+    position_mm: tuple[float, float, float] = (400.0, 0.0, 600.0)  # optical centre in the robot base
+    rpy_deg: tuple[float, float, float] = (180.0, 0.0, 0.0)  # roll, pitch, yaw (fixed x-y-z) of
+    #                                                          the optical frame (x right, y down, z out)
+    width_px: int = Field(1024, ge=16)                  # L515 depth: 1024 x 768 or 640 x 480
+    height_px: int = Field(768, ge=16)
+    fov_h_deg: float = Field(70.0, gt=1, lt=170)        # L515 depth field of view 70 x 55 deg
+    fov_v_deg: float = Field(55.0, gt=1, lt=170)
+    fx_px: float | None = Field(None, gt=0)             # intrinsics override (calibrated); None: from the FOV
+    fy_px: float | None = Field(None, gt=0)
+    cx_px: float | None = None
+    cy_px: float | None = None
+    min_range_mm: float = Field(250.0, gt=0)            # L515 working range 0.25-9 m
+    max_range_mm: float = Field(9000.0, gt=0)
+    depth_unit_mm: float = Field(0.25, gt=0)            # L515 depth unit (Z16 x 0.25 mm)
+    noise: CameraNoiseConfig = CameraNoiseConfig()
+    detect: CameraDetectConfig = CameraDetectConfig()
+    realsense: RealSenseConfig = RealSenseConfig()
+
+    @model_validator(mode="after")
+    def _range(self) -> CameraConfig:
+        if self.min_range_mm >= self.max_range_mm:
+            raise ValueError(f"min_range_mm ({self.min_range_mm}) >= max_range_mm ({self.max_range_mm})")
+        return self
+
+
 class CellConfig(_Section):
     """Robot cell: robot, gripper, 3D camera (simulated by default)."""
 
     backend: Literal["sim", "real"] = "sim"
+    camera: CameraConfig = CameraConfig()
 
 
 class LineConfig(_Section):

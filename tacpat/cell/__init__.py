@@ -1,0 +1,1 @@
+"""The robot cell: 3D camera, robot, gripper, shadow boxes (simulated by default)."""

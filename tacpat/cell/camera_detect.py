@@ -1,0 +1,302 @@
+"""Parts on the table from one depth image: plane removal, clustering, registration (Open3D).
+
+1. Back-project the depth image to points in the robot base (the image's calibrated pose).
+2. Table: the dominant plane by RANSAC (``segment_plane``), refined by least squares on its
+   inliers; points higher than ``min_height_mm`` above it are part points.
+3. Parts: DBSCAN clusters of the part points; clusters smaller than ``min_cluster_points`` are
+   noise (flying pixels, specks).
+4. Which model: the cluster's height above the table and the extents of its footprint along its
+   principal axes, against each model's, within ``max_size_error_mm``.
+5. Pose: the part is assumed to rest upright on the table, on the face its part frame stands on
+   (the lowest z of its mesh), so only x, y, yaw are unknown and z comes from the table.
+   Global initialisation: the footprint's centre and principal axis (both directions for an
+   elongated footprint, every ``yaw_step_deg`` for a square or round one); each initial pose
+   gets a coarse point-to-plane ICP (Tukey-robust) of the voxel-thinned cluster against points
+   sampled on the model's mesh with the mesh's normals; the best two are refined on the whole
+   cluster. Every ICP result is projected back onto the upright poses (yaw about the table
+   normal, base on the table) before the next round.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from tacpat.cell.camera_types import DepthImage, Detection
+from tacpat.errors import TacpatError
+
+_PROJECT_ROUNDS = 3          # ICP -> project onto upright poses, repeated
+_SYMMETRY_TOL_MM = 0.3       # a turn that moves no surface point farther than this is a symmetry
+_COARSE_VOXEL_MM = 2.0       # cluster thinned to this for the coarse search over initial poses
+_REFINED = 2                 # coarse results refined on the full cluster
+_RECT_STEP_DEG = 1.0        # side directions tried for the footprint's rectangle
+_PLANE_SUBSAMPLE = 4         # RANSAC on every n-th point; inliers then from all points
+
+
+@dataclass(frozen=True)
+class _Model:
+    points: np.ndarray        # (N, 3) on the mesh, part frame, mm
+    normals: np.ndarray       # (N, 3) outward face normals
+    z_min_mm: float           # lowest point: the face the part stands on
+    height_mm: float
+    footprint_mm: tuple[float, float]   # outline extents along its principal axes, long first
+    axis_deg: float           # principal (long) axis of the footprint in the part frame
+    centre_xy_mm: np.ndarray  # footprint centre in the part frame (box centre along the axes)
+    elongated: bool
+    symmetry_deg: float       # 360: none; 0: any turn (round)
+
+
+def _footprint(xy: np.ndarray, robust: bool) -> tuple[np.ndarray, float, tuple[float, float]]:
+    """Minimum-area bounding rectangle of a footprint: centre, long-axis angle (deg), extents.
+
+    The rectangle's sides are searched every ``_RECT_STEP_DEG`` (principal axes are undefined for
+    a square or round footprint); ``robust`` uses the 1st/99th percentiles instead of min/max so
+    that a few flying pixels do not widen it.
+    """
+    angles = np.deg2rad(np.arange(0.0, 90.0, _RECT_STEP_DEG))
+    c, s = np.cos(angles), np.sin(angles)
+    proj_x = xy @ np.vstack([c, s])           # (N, A): along each candidate axis
+    proj_y = xy @ np.vstack([-s, c])
+    if robust:
+        lo_x, hi_x = np.percentile(proj_x, [1, 99], axis=0)
+        lo_y, hi_y = np.percentile(proj_y, [1, 99], axis=0)
+    else:
+        lo_x, hi_x, lo_y, hi_y = proj_x.min(0), proj_x.max(0), proj_y.min(0), proj_y.max(0)
+    k = int(np.argmin((hi_x - lo_x) * (hi_y - lo_y)))
+    ex, ey = float(hi_x[k] - lo_x[k]), float(hi_y[k] - lo_y[k])
+    mx, my = (lo_x[k] + hi_x[k]) / 2, (lo_y[k] + hi_y[k]) / 2
+    centre = np.array([c[k] * mx - s[k] * my, s[k] * mx + c[k] * my])
+    angle = float(np.degrees(angles[k]))
+    if ey > ex:
+        ex, ey, angle = ey, ex, angle + 90.0
+    return centre, angle, (ex, ey)
+
+
+def _mesh_key(mesh) -> str:
+    v = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64))
+    f = np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.int64))
+    return hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()
+
+
+_MESHES: dict[str, object] = {}
+
+
+@lru_cache(maxsize=64)
+def _model_cached(key: str, n_points: int) -> _Model:
+    import open3d as o3d
+
+    mesh = _MESHES.pop(key)
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
+    om.compute_triangle_normals()
+    o3d.utility.random.seed(0)
+    pcd = om.sample_points_uniformly(number_of_points=n_points, use_triangle_normal=True)
+    pts, nrm = np.asarray(pcd.points), np.asarray(pcd.normals)
+    centre, axis_deg, ext = _footprint(v[:, :2], robust=False)  # the outline seen from above
+    return _Model(points=pts, normals=nrm, z_min_mm=float(v[:, 2].min()),
+                  height_mm=float(v[:, 2].max() - v[:, 2].min()), footprint_mm=ext,
+                  axis_deg=axis_deg, centre_xy_mm=centre, elongated=ext[0] > 1.15 * ext[1],
+                  symmetry_deg=_yaw_symmetry_deg(om, pts, centre))
+
+
+def _yaw_symmetry_deg(o3d_mesh, points: np.ndarray, centre_xy: np.ndarray) -> float:
+    """Smallest turn about the vertical through the footprint centre that maps the mesh onto itself."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d_mesh))
+    sub = points[:: max(1, len(points) // 3000)]
+
+    def maps_onto_itself(angle_deg: float) -> bool:
+        a = np.deg2rad(angle_deg)
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        p = sub.copy()
+        p[:, :2] = (p[:, :2] - centre_xy) @ R.T + centre_xy
+        d = scene.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
+        return float(d.max()) < _SYMMETRY_TOL_MM
+
+    if maps_onto_itself(37.0) and maps_onto_itself(90.0):
+        return 0.0
+    for angle in (90.0, 120.0, 180.0):
+        if maps_onto_itself(angle):
+            return angle
+    return 360.0
+
+
+def model_info(mesh, n_points: int = 6000) -> _Model:
+    """The model's sampled points, size and symmetry (cached per mesh content)."""
+    v = np.asarray(getattr(mesh, "vertices", None), dtype=float)
+    f = np.asarray(getattr(mesh, "faces", None))
+    if v.ndim != 2 or v.shape[1:] != (3,) or f.ndim != 2 or len(f) == 0:
+        raise TacpatError("a model must be a triangle mesh (trimesh.Trimesh) in mm")
+    key = _mesh_key(mesh)
+    _MESHES[key] = mesh
+    info = _model_cached(key, int(n_points))
+    _MESHES.pop(key, None)
+    return info
+
+
+def _plane_frame(points: np.ndarray, camera_pos: np.ndarray) -> np.ndarray:
+    """T_base_table from the table's points: least-squares plane, z its normal towards the camera,
+    origin below the camera."""
+    c = points.mean(axis=0)
+    _, _, vt = np.linalg.svd(points - c, full_matrices=False)
+    n = vt[2]
+    if np.dot(camera_pos - c, n) < 0:
+        n = -n
+    origin = camera_pos - np.dot(camera_pos - c, n) * n
+    x = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    if np.linalg.norm(x) < 1e-6:
+        x = np.array([0.0, 1.0, 0.0]) - n[1] * n
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(n, x), n])
+    T[:3, 3] = origin
+    return T
+
+
+def _upright(T_table_part: np.ndarray, model: _Model) -> np.ndarray:
+    """The nearest upright pose: yaw about the table normal only, the base face on the table."""
+    R = T_table_part[:3, :3]
+    yaw = np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])  # the rotation about z closest to R
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T[:2, 3] = T_table_part[:2, 3]
+    T[2, 3] = -model.z_min_mm
+    return T
+
+
+def _refine(src, tgt, T: np.ndarray, model: _Model, distances, max_iteration: int) -> np.ndarray:
+    """Point-to-plane ICP rounds, each result projected back onto the upright poses."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    for d in distances:
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
+        res = reg.registration_icp(src, tgt, d, np.linalg.inv(T), est,
+                                   reg.ICPConvergenceCriteria(max_iteration=max_iteration))
+        T = _upright(np.linalg.inv(res.transformation), model)
+    return T
+
+
+def _candidates(cluster_table: np.ndarray, model: _Model, cfg) -> list[np.ndarray]:
+    """Initial upright poses: footprint centre and principal axis, turned as the footprint allows."""
+    centre, axis_deg, _ = _footprint(cluster_table[:, :2], robust=True)
+    if model.elongated:
+        yaws = [axis_deg - model.axis_deg + k for k in (0.0, 180.0)]
+    else:
+        yaws = list(axis_deg - model.axis_deg + np.arange(0.0, 360.0, cfg.yaw_step_deg))
+    out = []
+    for yaw_deg in yaws:
+        a = np.deg2rad(yaw_deg)
+        R2 = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        T = np.eye(4)
+        T[:2, :2] = R2
+        T[:2, 3] = centre - R2 @ model.centre_xy_mm
+        T[2, 3] = -model.z_min_mm
+        out.append(T)
+    return out
+
+
+def _match(cluster_table: np.ndarray, models: dict[str, _Model], cfg):
+    """Best (name, T_table_part, fitness, rmse_mm) among the size-compatible models, or None."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    d_final = cfg.icp_max_distance_mm
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cluster_table))
+    coarse_src = src.voxel_down_sample(_COARSE_VOXEL_MM)
+    targets, coarse = {}, []
+    for name, m in models.items():
+        tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(m.points))
+        tgt.normals = o3d.utility.Vector3dVector(m.normals)
+        targets[name] = tgt
+        for T0 in _candidates(cluster_table, m, cfg):
+            T = _refine(coarse_src, tgt, T0, m, (2.5 * d_final, d_final), max_iteration=10)
+            ev = reg.evaluate_registration(coarse_src, tgt, d_final, np.linalg.inv(T))
+            coarse.append((ev.fitness, -ev.inlier_rmse, name, T))
+    best = None
+    for _, _, name, T in sorted(coarse, key=lambda c: (c[0], c[1]), reverse=True)[:_REFINED]:
+        m = models[name]
+        T = _refine(src, targets[name], T, m, (d_final,) * _PROJECT_ROUNDS, max_iteration=15)
+        ev = reg.evaluate_registration(src, targets[name], d_final, np.linalg.inv(T))
+        if best is None or (ev.fitness, -ev.inlier_rmse) > (best[2], -best[3]):
+            best = (name, T, float(ev.fitness), float(ev.inlier_rmse))
+    return best
+
+
+def detect_parts(image: DepthImage, models: dict[str, object], cfg) -> list[Detection]:
+    """Every part on the table in ``image``, matched to one of ``models`` (name -> mesh in mm).
+
+    ``cfg`` is ``cell.camera`` (its ``detect`` section is used). Returns the detections with
+    fitness >= ``detect.min_fitness``, largest cluster first. A cluster that matches no model by
+    size is left out (it is not one of the job's parts).
+    """
+    import open3d as o3d
+
+    if not isinstance(image, DepthImage):
+        raise TacpatError(f"detect_parts needs a DepthImage, got {type(image).__name__}")
+    if not models:
+        raise TacpatError("detect_parts needs at least one model (name -> mesh)")
+    dc = cfg.detect
+    infos = {name: model_info(mesh, dc.model_points) for name, mesh in models.items()}
+    pts_cam, pix = image.points_camera_mm(dc.stride_px)
+    if len(pts_cam) < 3 * dc.min_cluster_points:
+        return []
+    T_bc = np.asarray(image.T_base_camera, dtype=float)
+    pts = pts_cam @ T_bc[:3, :3].T + T_bc[:3, 3]
+
+    o3d.utility.random.seed(0)
+    sub = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[::_PLANE_SUBSAMPLE]))
+    plane, sub_inliers = sub.segment_plane(distance_threshold=dc.plane_distance_mm, ransac_n=3,
+                                           num_iterations=300)
+    if len(sub_inliers) < 0.2 * len(sub.points):
+        return []  # no table in view
+    normal = np.asarray(plane[:3])
+    on_plane = np.abs(pts @ normal + plane[3]) < dc.plane_distance_mm * np.linalg.norm(normal)
+    T_base_table = _plane_frame(pts[on_plane], T_bc[:3, 3])
+    T_table_base = np.linalg.inv(T_base_table)
+    pts_t = pts @ T_table_base[:3, :3].T + T_table_base[:3, 3]
+
+    max_h = max(m.height_mm for m in infos.values()) + 3 * dc.max_size_error_mm
+    idx = np.nonzero((pts_t[:, 2] > dc.min_height_mm) & (pts_t[:, 2] < max_h))[0]
+    if len(idx) < dc.min_cluster_points:
+        return []
+    part_pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_t[idx]))
+    labels = np.asarray(part_pcd.cluster_dbscan(eps=dc.cluster_eps_mm, min_points=dc.cluster_min_points))
+    clusters = [np.nonzero(labels == k)[0] for k in range(labels.max() + 1)] if labels.size else []
+    detections = []
+    for members in sorted(clusters, key=len, reverse=True):
+        if len(members) < dc.min_cluster_points:
+            continue
+        cl = pts_t[idx[members]]
+        height = float(np.percentile(cl[:, 2], 90))  # top faces dominate; robust to noise
+        _, _, ext = _footprint(cl[:, :2], robust=True)
+        scored = []
+        for name, m in infos.items():
+            err = max(abs(height - m.height_mm), abs(ext[0] - m.footprint_mm[0]),
+                      abs(ext[1] - m.footprint_mm[1]))
+            if err <= dc.max_size_error_mm:
+                scored.append((err, name))
+        if not scored:
+            continue
+        best = _match(cl, {name: infos[name] for _, name in sorted(scored)[:3]}, dc)
+        if best is None or best[2] < dc.min_fitness:
+            continue
+        name, T_table_part, fit, rmse = best
+        truth_name = None
+        if image.truth is not None:  # evaluation only: which simulated part these pixels saw
+            v, u = pix[idx[members]].T
+            lab = image.truth.labels[v, u]
+            lab = lab[lab >= 0]
+            if lab.size:
+                truth_name = image.truth.names[int(np.bincount(lab).argmax())]
+        detections.append(Detection(model=name, T_base_part=T_base_table @ T_table_part,
+                                    fitness=fit, rmse_mm=rmse, n_points=len(members),
+                                    truth_name=truth_name,
+                                    yaw_symmetry_deg=infos[name].symmetry_deg))
+    return detections
