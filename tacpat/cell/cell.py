@@ -92,6 +92,9 @@ class Cell:
         self.gripper.activate()
         self.sensor = open_sensor(config, seed=seed)
         self.world = World.open(world_dir) if self.simulated else None
+        self.camera = None
+        self.models: dict[str, str] = {}          # model (manifest entry id) -> source STL
+        self._source_meshes: dict[str, object] = {}
 
     # --- lifecycle ---------------------------------------------------------------------------
     def __enter__(self) -> Self:
@@ -102,7 +105,10 @@ class Cell:
 
     def close(self) -> None:
         errors = []
-        for f in (self.sensor.close, self.gripper.close_connection, self.robot.close):
+        closers = [self.sensor.close, self.gripper.close_connection, self.robot.close]
+        if self.camera is not None:
+            closers.append(self.camera.close)
+        for f in closers:
             try:
                 f()
             except Exception as exc:  # noqa: BLE001 - one device failing to close must not keep another open
@@ -130,14 +136,16 @@ class Cell:
         Parts already in the world (a resumed run) keep their place; a part gets a random
         position on the table with its footprint ``_TABLE_GAP_MM`` clear of the others, and a
         yaw in +-``yaw_range_deg`` (its engraved face towards the robot's sensor side). On a
-        real cell the table is the table: nothing to do.
+        real cell the table is the table: only the job's models are noted (for the camera).
         """
-        if not self.simulated:
-            return 0
         from tacpat.augment.job import CATALOG_NAME, read_catalog
 
         job_dir = Path(job_dir)
         rows = [r for r in read_catalog(job_dir / CATALOG_NAME) if r["status"] == "augmented"]
+        for r in rows:
+            self.models.setdefault(r["line"], r["source_stl"])
+        if not self.simulated:
+            return 0
         known = {p.name for p in self.world.parts}
         self.world.job = self.world.job or (rows[0]["job"] if rows else None)
         added = 0
@@ -170,13 +178,45 @@ class Cell:
         self.world.move(name, "table", T_base_part)
 
     def detect(self, models: dict | None = None) -> list:
-        """Every part still on the table, as the 3D camera sees it (simulator: truth + error)."""
+        """Every part still on the table, as the 3D camera sees it.
+
+        ``models``: model name -> source mesh (default: the models of the loaded job). Simulator:
+        the simulated depth camera renders the carved parts where the world has them and
+        :func:`tacpat.cell.camera.detect_parts` finds them (``cell.detector.source: camera``), or
+        the world's truth with a camera-like error (``source: truth``).
+        """
         t0 = time.perf_counter()
-        if not self.simulated:
-            raise TacpatError("cell.backend: real needs the 3D camera (tacpat/cell/camera.py), not yet in this branch")
-        dets = detect_from_truth(self.world.on_table(), self.cfg.detector, self.rng)
+        if self.simulated and self.cfg.detector.source == "truth":
+            dets = detect_from_truth(self.world.on_table(), self.cfg.detector, self.rng)
+        else:
+            from tacpat.cell.camera import detect_parts
+
+            models = models if models is not None else self.model_meshes()
+            if not models:
+                raise TacpatError("detect: no part models; call cell.load_job(job_dir) first or pass models")
+            camera = self._open_camera()
+            if self.simulated:
+                camera.set_scene([(p.name, self.geometry(p.stl).mesh, p.pose) for p in self.world.on_table()])
+            dets = detect_parts(camera.capture(), models, self.cfg.camera)
         self.last_detect_ms = 1000 * (time.perf_counter() - t0)
         return dets
+
+    def _open_camera(self):
+        if self.camera is None:
+            from tacpat.cell.camera import open_camera
+
+            t = self.cfg.table
+            self.camera = (open_camera(self.cfg.camera, self.rng, table_z_mm=t.height_mm,
+                                       table_extent_mm=(*t.x_range_mm, *t.y_range_mm))
+                           if self.cfg.camera.backend == "sim" else open_camera(self.cfg.camera))
+        return self.camera
+
+    def model_meshes(self) -> dict:
+        """Source mesh per model of the loaded job (what the camera registers)."""
+        import trimesh
+
+        return {m: self._source_meshes.setdefault(m, trimesh.load(stl, force="mesh"))
+                for m, stl in self.models.items()}
 
     # --- moves -------------------------------------------------------------------------------
     def hover(self, T_base_tool: np.ndarray) -> np.ndarray:

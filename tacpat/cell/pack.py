@@ -27,7 +27,7 @@ import numpy as np
 from tacpat.cell.cell import Cell, T_base_box
 from tacpat.cell.mounting import T_tool_part_from_imprint, closing_width_mm, paper_y_ref_mm
 from tacpat.cell.robot import CellStopped, DeviceFault, WorkspaceViolation
-from tacpat.cell.transforms import angle_about_deg, inv, translation
+from tacpat.cell.transforms import angle_about_deg, inv, rot_z, translation
 from tacpat.errors import TacpatError
 
 REJECT = "REJECT"
@@ -141,6 +141,32 @@ def place_pose(box, T_tool_part: np.ndarray, z_min_mm: float) -> np.ndarray:
     return T_base_part @ inv(T_tool_part)
 
 
+def resolve_symmetry(T_base_part: np.ndarray, symmetry_deg: float, layout_yaw_deg: float = 0.0,
+                     tolerance_deg: float = 20.0) -> np.ndarray:
+    """The camera's pose turned, within the part's yaw symmetry, to the yaw nearest the layout's.
+
+    The camera cannot see a 1 mm engraving from above: a cube's pose is known up to 90 deg, a
+    round part's yaw not at all (``symmetry_deg`` 0). Parts are laid with their engraved face
+    towards the sensor side at ``layout_yaw_deg`` (+-15 deg), so the grasp takes the equivalent
+    yaw closest to it (for a round part: the layout yaw itself; the fingers square the part). A
+    yaw still more than ``tolerance_deg`` from the layout is not believed: the layout yaw is used.
+    """
+    T = np.asarray(T_base_part, float)
+    yaw = np.degrees(np.arctan2(T[1, 0], T[0, 0]))
+    if symmetry_deg <= 0.0:
+        turn = layout_yaw_deg - yaw
+    elif symmetry_deg < 360.0:
+        turn = symmetry_deg * np.round((layout_yaw_deg - yaw) / symmetry_deg)
+    else:
+        turn = 0.0
+    off = (yaw + turn - layout_yaw_deg + 180.0) % 360.0 - 180.0
+    if abs(off) > tolerance_deg:
+        # the camera's yaw contradicts the layout (e.g. a flat too shallow for it to see):
+        # the layout is what holds, and the fingers square the part
+        turn = layout_yaw_deg - yaw
+    return T @ rot_z(float(turn))
+
+
 def correction(T_tool_part_nominal: np.ndarray, T_tool_part: np.ndarray) -> np.ndarray:
     """The tool's correction, in its own frame: T_place_refined = T_place_nominal @ correction."""
     return T_tool_part_nominal @ inv(T_tool_part)
@@ -192,7 +218,9 @@ def pack_part(cell: Cell, detection, job: JobContext, perception: PerceptionCont
         return result("fault", f"detected model {detection.model!r} is not in job {job.job_id} "
                                f"(models: {sorted(job.models)})")
     T_tool_part_nominal = inv(nominal_grasp(model, mount))
-    T_base_tool_grasp = poses["T_base_part_camera"] @ nominal_grasp(model, mount)
+    T_base_part_grasp = resolve_symmetry(poses["T_base_part_camera"], getattr(detection, "yaw_symmetry_deg", 360.0),
+                                         cc.detector.layout_yaw_deg, cc.grasp_sim.max_yaw_deg)
+    T_base_tool_grasp = T_base_part_grasp @ nominal_grasp(model, mount)
     try:
         with timed("pick"):
             refused = cell.check_moves(cell.hover(T_base_tool_grasp), T_base_tool_grasp)

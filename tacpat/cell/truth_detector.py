@@ -1,29 +1,19 @@
-"""Stand-in for the 3D camera until ``tacpat/cell/camera.py`` lands: the world's truth plus an error.
+"""A fast stand-in for the 3D camera (``cell.detector.source: truth``): the world's truth plus an error.
 
 The simulated world knows every part's pose; this detector returns it with a camera-like error
 (Gaussian in x and y with ``cell.detector.xy_sigma_mm``, in yaw with ``yaw_sigma_deg``; height
-and tilt exact because the part stands on the known table), which is the error class the paper's
-tactile refinement exists for (millimetres). It never sees a real scene: on a real cell the
-camera branch's ``detect_parts`` is the only detector. ``Detection`` has the camera's fields.
+and tilt exact because the part stands on the known table), the error class the paper's tactile
+refinement exists for (millimetres). The default is the simulated 3D camera and
+:func:`tacpat.cell.camera.detect_parts`; this is for fast tests and for separating camera errors
+from the rest. It never sees a real scene.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from tacpat.cell.camera_types import Detection
 from tacpat.cell.transforms import rot_z, translation
-
-
-@dataclass(frozen=True)
-class Detection:
-    model: str
-    T_base_part: np.ndarray
-    fitness: float
-    rmse_mm: float
-    n_points: int
-    truth_name: str | None = None
 
 
 def detect_from_truth(parts, cfg, rng: np.random.Generator) -> list[Detection]:
