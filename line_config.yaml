@@ -72,8 +72,143 @@ augment:                      # build-job augmentation, docs/augment.md
   workers: 2                  # parts carved in parallel
   cache_dir: out/cache/geometry   # pattern solids per library version (regenerated on demand)
 
-cell:
-  backend: sim                # sim | real (UR5e + Hand-E via ur-rtde)
+cell:                         # the robot cell, docs/cell.md (all poses in the robot base frame, mm, deg)
+  id: cell-1                  # names the cell in outcome logs
+  backend: sim                # sim: simulated world (needs robot: sim, gripper: sim) | real: the table is the table
+  robot: sim                  # sim | ur_rtde (UR5e through ur-rtde, cell.ur_rtde)
+  gripper: sim                # sim | hand_e (Robotiq Hand-E through the URCap socket, cell.hand_e)
+  base_in_world_mm: [0.0, 0.0, 0.0]  # robot base in the cell's world frame (informational)
+  table:
+    height_mm: 0.0            # z of the table top
+    x_range_mm: [250.0, 550.0]  # where parts may lie (base x)
+    y_range_mm: [-250.0, 50.0]  # (base y)
+  tool:                       # TCP between the finger pads: x closing axis, y along the pad (the paper's Y), z approach
+    tcp_offset_mm: [0.0, 0.0, 150.0]  # TCP in the flange frame (Hand-E body + fingers)
+    max_opening_mm: 50.0      # Hand-E stroke between the pads
+  sensor_mount:               # the GelSight Mini on its finger; fixes the sign of the paper's Y
+    finger: "-x"              # -x: image columns (sensor x) = +Y (tool +y); +x: sensor x = -Y
+    centre_y_mm: 0.0          # gel centre along tool y
+    centre_z_mm: 0.0          # gel centre along tool z (approach)
+    press_depth_mm: 0.5       # nominal indentation when the gripper closes on a part
+  boxes:                      # shadow boxes; `id` is the job catalog's destination, `part` the model it takes
+    - id: BOX-CUBE            # paper Table I / IV-C: 30.2 mm cube into a 31.6 mm hole
+      part: cube
+      hole: {shape: rect, size_mm: [31.6, 31.6]}
+      depth_mm: 20.0          # how far the part must go in
+      chamfer_mm: 0.0         # lead-in chamfer width (the paper's holes: none stated; 0 = plain edge)
+      position_mm: [300.0, 150.0, 40.0]  # centre of the opening, base frame
+      yaw_deg: 0.0
+    - id: BOX-CUBE-TIGHT      # paper Table I: the 30.7 mm hole
+      part: cube
+      hole: {shape: rect, size_mm: [30.7, 30.7]}
+      depth_mm: 20.0
+      chamfer_mm: 0.0
+      position_mm: [360.0, 150.0, 40.0]
+      yaw_deg: 0.0
+    - id: BOX-CYLINDER        # paper IV-C: D30.2 cylinder into a D31.5 hole
+      part: cylinder
+      hole: {shape: circle, diameter_mm: 31.5}
+      depth_mm: 15.0
+      chamfer_mm: 0.0
+      position_mm: [420.0, 150.0, 40.0]
+      yaw_deg: 0.0
+    - id: BOX-STAIRS          # paper IV-C: 46.2 x 20.3 stairs into a 48.5 x 22.3 hole
+      part: stairs
+      hole: {shape: rect, size_mm: [48.5, 22.3]}
+      depth_mm: 8.0           # the lowest step is 10 mm tall
+      chamfer_mm: 0.0
+      position_mm: [490.0, 150.0, 40.0]
+      yaw_deg: 0.0
+    - id: BOX-VANE            # sample job: the vane's 40 x 16 mm root block into a 42 x 18 mm slot
+      part: vane
+      hole: {shape: rect, size_mm: [42.0, 18.0]}
+      depth_mm: 10.0          # the root block is 12 mm tall
+      chamfer_mm: 0.5
+      position_mm: [560.0, 150.0, 40.0]
+      yaw_deg: 0.0
+  reject_bin:
+    position_mm: [250.0, 260.0, 80.0]  # drop point above the reject bin
+  workspace:                  # every target is checked against this before it reaches any backend
+    x_range_mm: [150.0, 650.0]
+    y_range_mm: [-450.0, 350.0]
+    z_range_mm: [0.5, 450.0]
+    max_tilt_deg: 15.0        # tool approach axis against straight down
+  speeds:
+    travel_mm_s: 250.0        # free-space moves
+    approach_mm_s: 50.0       # the last hover_mm down to a grasp or into a box
+    accel_mm_s2: 1200.0
+    hover_mm: 30.0            # clearance above the table / box before descending
+  max_correction_mm: 6.0      # a tactile correction larger than this is implausible: reject bin
+  max_correction_deg: 8.0
+  grasp_sim:                  # simulated grasp physics, docs/cell.md "grasp model"
+    squaring_pivot: contact_corner  # contact_corner (part turns about the first finger contact) | centre
+    residual_rotation_deg: 0.2      # +- rotation in the pad plane after lifting, unknown to the robot (docs/cell.md)
+    residual_yaw_deg: 0.0           # +- about the approach left after squaring (the sensor cannot see it)
+    robot_repeatability_mm: 0.03    # per move, per axis (UR5e datasheet +-0.03 mm)
+    max_yaw_deg: 20.0               # more yaw than this between part and fingers: the grasp fails
+  camera:                     # 3D camera above the table (Intel RealSense L515 in the paper), docs/camera.md
+    backend: sim              # sim | realsense (pip install 'tacpat[realsense]')
+    camera_id: l515
+    position_mm: [400.0, 0.0, 600.0]  # optical centre in the robot base frame (hand-eye calibration)
+    rpy_deg: [180.0, 0.0, 0.0]        # roll, pitch, yaw about fixed x, y, z of the optical frame
+                                      # (x right, y down, z along the view): 180, 0, 0 looks straight down
+    width_px: 1024            # L515 depth: 1024 x 768 or 640 x 480
+    height_px: 768
+    fov_h_deg: 70.0           # L515 depth field of view 70 x 55 deg; K from it unless fx_px... given
+    fov_v_deg: 55.0
+    fx_px: null               # calibrated intrinsics (px) override the field of view
+    fy_px: null
+    cx_px: null               # null: the image centre
+    cy_px: null
+    min_range_mm: 250.0       # L515 working range 0.25-9 m; returns outside it are dropped
+    max_range_mm: 9000.0
+    depth_unit_mm: 0.25       # depth quantisation (L515: Z16 units of 0.25 mm)
+    noise:                    # the simulated camera's nuisances (sources in docs/camera.md)
+      depth_std_at_1m_mm: 2.5         # depth noise std, 95 % reflective target head on, at 1 m (L515 spec)
+      depth_std_range_exponent: 0.83  # std grows as range^p (2.5 mm at 1 m, 15.5 mm at 9 m)
+      depth_bias_at_1m_mm: 5.0        # per-camera depth scale error, uniform within +-this at 1 m (spec: < 5 mm)
+      part_reflectivity: 0.5          # IR reflectivity of the printed parts (noise ~ 1/sqrt(reflectivity x cos))
+      table_reflectivity: 0.8         # ... of the table top
+      max_incidence_deg: 80.0         # no return from surfaces seen more obliquely than this
+      dropout_fraction: 0.01          # random missing returns
+      edge_jump_mm: 5.0               # a depth step larger than this makes both sides edge pixels
+      edge_dropout_fraction: 0.5      # edge pixels with no return ...
+      flying_pixel_fraction: 0.3      # ... and with a depth mixed between the two sides (sum <= 1)
+      extrinsic_error_mm: 0.0         # hand-eye calibration error the camera does not know (std per axis)
+      extrinsic_error_deg: 0.0        # ... of the rotation (std per axis)
+    detect:                   # parts from the depth image (docs/camera.md)
+      stride_px: 1            # use every n-th row and column
+      plane_distance_mm: 6.0  # RANSAC inlier distance to the table plane
+      min_height_mm: 5.0      # points this far above the table belong to parts
+      cluster_eps_mm: 4.0     # DBSCAN neighbour distance
+      cluster_min_points: 10  # DBSCAN neighbours of a core point
+      min_cluster_points: 150 # smaller clusters are noise, not parts
+      max_size_error_mm: 8.0  # a cluster matches a model if height and footprint agree this well
+      icp_max_distance_mm: 4.0  # ICP correspondence distance (final rounds)
+      yaw_step_deg: 30.0      # initial yaws tried for square or round footprints
+      model_points: 6000      # points sampled on each model mesh for the registration
+      min_fitness: 0.6        # detections whose fitted share of points is lower are dropped
+    realsense:                # backend: realsense
+      serial: null            # null: the first device found
+      fps: 30
+      warmup_frames: 10       # frames dropped at start
+      timeout_ms: 5000        # wait for a frame at most this long
+  detector:                   # initial part poses in the simulated cell, docs/cell.md "detection"
+    source: camera            # camera: simulated depth image + detect_parts (docs/camera.md) | truth: world pose + error (fast)
+    xy_sigma_mm: 1.0          # truth only: Gaussian error per axis
+    yaw_sigma_deg: 1.0        # truth only: yaw error
+    layout_yaw_deg: 0.0       # parts are laid with their engraved face towards base -y, turned by this (+-15 deg);
+                              # for symmetric parts the camera's yaw is taken modulo the symmetry nearest to it
+  ur_rtde:
+    host: 192.168.1.10        # UR controller (RTDE)
+  hand_e:
+    host: 192.168.1.10        # UR controller running the Robotiq URCap
+    port: 63352               # the URCap's gripper socket
+    speed: 255                # SET SPE 0..255
+    force: 100                # SET FOR 0..255
+    timeout_s: 5.0            # a command or move taking longer is a fault
+    open_pos: 0               # GET POS when fully open (calibrate per gripper)
+    closed_pos: 255           # GET POS when fully closed
 
 flows:                        # the line as Prefect flows, docs/flows.md and docs/logs.md
   jobs_dir: out/line/jobs             # augmented jobs: <jobs_dir>/<job id>/ (catalog, STLs, 3MF)
