@@ -113,12 +113,227 @@ class AugmentConfig(_Section):
 
     offset_from_top_mm: float = Field(1.0, ge=0)    # gap between the face's top edge and the pattern
     margin_mm: float = Field(0.5, ge=0)             # planar face needed all around the pattern
-    lease_db: str = Field("catalogs/leases.sqlite", min_length=1)  # SQLite path or SQLAlchemy URL
+    lease_db: str = Field("out/line/leases.sqlite", min_length=1)  # SQLite path or SQLAlchemy URL
     overshoot_mm: float = Field(0.2, gt=0)          # cutter height above the face: a clean cut
     sensor_side: Literal["auto", "+x", "-x", "+y", "-y"] = "auto"  # face the tactile finger touches
     max_face_tilt_deg: float = Field(10.0, ge=0, lt=90)  # side face normal vs the sensor side
     workers: int = Field(2, ge=1, le=64)            # parts carved in parallel (processes)
-    cache_dir: Path = Path("catalogs/cache/geometry")  # derived pattern artefacts per library version
+    cache_dir: Path = Path("out/cache/geometry")  # derived pattern artefacts per library version
+
+
+Vec3 = tuple[float, float, float]
+Vec2 = tuple[float, float]
+
+
+class TableConfig(_Section):
+    """The table the parts lie on: its top face in the base frame."""
+
+    height_mm: float = 0.0                       # z of the table top in the base frame
+    x_range_mm: Vec2 = (250.0, 550.0)            # table extent (base x), where parts may lie
+    y_range_mm: Vec2 = (-250.0, 50.0)            # table extent (base y)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> TableConfig:
+        for name in ("x_range_mm", "y_range_mm"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"{name}: min {lo} must be < max {hi}")
+        return self
+
+
+class WorkspaceConfig(_Section):
+    """Every robot target is checked against these before it reaches any backend."""
+
+    x_range_mm: Vec2 = (150.0, 650.0)            # allowed TCP position, base frame
+    y_range_mm: Vec2 = (-450.0, 350.0)
+    z_range_mm: Vec2 = (0.5, 450.0)              # above the table top, below the camera
+    max_tilt_deg: float = Field(15.0, ge=0, le=180)  # tool approach axis vs straight down
+
+    @model_validator(mode="after")
+    def _ranges(self) -> WorkspaceConfig:
+        for name in ("x_range_mm", "y_range_mm", "z_range_mm"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"{name}: min {lo} must be < max {hi}")
+        return self
+
+
+class HoleConfig(_Section):
+    """A shadow box's hole outline in the box frame (origin at the opening's centre, z up)."""
+
+    shape: Literal["rect", "circle", "polygon"]
+    size_mm: Vec2 | None = None                  # rect: length along box x, width along box y
+    diameter_mm: float | None = Field(None, gt=0)  # circle
+    points_mm: list[Vec2] | None = None          # polygon: vertices in the box's xy, mm
+
+    @model_validator(mode="after")
+    def _shape(self) -> HoleConfig:
+        need = {"rect": "size_mm", "circle": "diameter_mm", "polygon": "points_mm"}[self.shape]
+        if getattr(self, need) is None:
+            raise ValueError(f"shape {self.shape} needs {need}")
+        if self.shape == "rect" and min(self.size_mm) <= 0:
+            raise ValueError(f"size_mm {self.size_mm} must be positive")
+        if self.shape == "polygon" and len(self.points_mm) < 3:
+            raise ValueError("points_mm needs at least 3 vertices")
+        return self
+
+
+class BoxConfig(_Section):
+    """One shadow box: the hole, where it is, and the part it takes."""
+
+    id: str = Field(min_length=1)                # the job catalog's `destination`
+    part: str = Field(min_length=1)              # model (job manifest entry id) it is made for
+    hole: HoleConfig
+    depth_mm: float = Field(20.0, gt=0)          # how far the part must go in
+    chamfer_mm: float = Field(0.0, ge=0)         # lead-in chamfer width at the opening
+    position_mm: Vec3                            # the opening's centre, base frame
+    yaw_deg: float = 0.0                         # box x axis against base x
+
+
+class RejectBinConfig(_Section):
+    position_mm: Vec3 = (300.0, 250.0, 60.0)     # drop point above the bin, base frame
+
+
+class ToolConfig(_Section):
+    """The tool frame (TCP) between the Hand-E's finger pads; see docs/cell.md for the axes."""
+
+    tcp_offset_mm: Vec3 = (0.0, 0.0, 150.0)      # TCP in the flange frame (Hand-E + fingers)
+    max_opening_mm: float = Field(50.0, gt=0)    # Hand-E stroke: 0..50 mm between the pads
+
+
+class SensorMountConfig(_Section):
+    """The GelSight on the finger: fixes the sign of the paper's Y (see docs/cell.md).
+
+    The paper's Y is the tool's +y axis, once and for all. The image rows (sensor y) run down the
+    part's face (tool +z, the approach); the sensor looks from its finger towards the other, so
+    ``finger`` alone decides how image columns (sensor x) map to the paper's Y:
+    finger -x -> sensor x = +Y; finger +x -> sensor x = -Y.
+    """
+
+    finger: Literal["-x", "+x"] = "-x"           # which finger (side of the closing axis) holds the gel
+    centre_y_mm: float = 0.0                     # gel centre along tool y
+    centre_z_mm: float = 0.0                     # gel centre along tool z (approach)
+    press_depth_mm: float = Field(0.5, ge=0)     # nominal indentation when closed on a part
+
+
+class SpeedsConfig(_Section):
+    travel_mm_s: float = Field(250.0, gt=0, le=1000)  # moves in free space
+    approach_mm_s: float = Field(50.0, gt=0, le=1000)  # last few mm to grasp / insert
+    accel_mm_s2: float = Field(1200.0, gt=0, le=5000)
+    hover_mm: float = Field(30.0, gt=0)          # clearance above the table / box before descending
+
+
+class GraspSimConfig(_Section):
+    """Simulated grasp physics (docs/cell.md, "grasp model")."""
+
+    squaring_pivot: Literal["contact_corner", "centre"] = "contact_corner"  # what the part turns about
+    residual_rotation_deg: float = Field(0.2, ge=0, le=10)  # +- in the pad plane after lifting (uniform)
+    residual_yaw_deg: float = Field(0.0, ge=0, le=5)    # +- about the approach left after squaring
+    robot_repeatability_mm: float = Field(0.03, ge=0)   # UR5e: +-0.03 mm, per move (uniform per axis)
+    max_yaw_deg: float = Field(20.0, gt=0, le=45)       # larger yaw at closing: the grasp fails
+
+
+class DetectorConfig(_Section):
+    """Where the simulated cell's initial part poses come from (docs/cell.md, "detection")."""
+
+    source: Literal["camera", "truth"] = "camera"  # camera: depth image + detect_parts; truth: see below
+    xy_sigma_mm: float = Field(1.0, ge=0)        # truth: the world's pose + Gaussian error, per axis
+    yaw_sigma_deg: float = Field(1.0, ge=0)      # truth: yaw error (Gaussian)
+    layout_yaw_deg: float = 0.0                  # how parts are laid out: engraved face towards base -y
+    #                                              at this yaw (the camera cannot see the engraving)
+
+
+class URConfig(_Section):
+    host: str = "192.168.1.10"                   # UR controller address (RTDE)
+
+
+class HandEConfig(_Section):
+    host: str = "192.168.1.10"                   # UR controller running the Robotiq URCap
+    port: int = Field(63352, ge=1, le=65535)     # URCap gripper socket
+    speed: int = Field(255, ge=0, le=255)        # SET SPE
+    force: int = Field(100, ge=0, le=255)        # SET FOR
+    timeout_s: float = Field(5.0, gt=0)          # a command or a move longer than this is a fault
+    open_pos: int = Field(0, ge=0, le=255)       # GET POS at full opening (calibrate per gripper)
+    closed_pos: int = Field(255, ge=0, le=255)   # GET POS fully closed
+
+
+class CameraNoiseConfig(_Section):
+    """Nuisances of the simulated depth camera (Intel RealSense L515); see docs/camera.md."""
+
+    depth_std_at_1m_mm: float = Field(2.5, ge=0)       # L515 spec: depth error std 2.5 mm at 1 m
+    depth_std_range_exponent: float = Field(0.83, ge=0, le=3)  # std ~ range^p; 15.5 mm at 9 m gives 0.83
+    depth_bias_at_1m_mm: float = Field(5.0, ge=0)      # per-camera scale error bound (spec: < 5 mm at 1 m)
+    part_reflectivity: float = Field(0.5, gt=0, le=1)  # IR reflectivity of the printed parts (PA12 grey)
+    table_reflectivity: float = Field(0.8, gt=0, le=1)  # ... of the table top
+    max_incidence_deg: float = Field(80.0, gt=0, le=90)  # no return beyond this angle to the normal
+    dropout_fraction: float = Field(0.01, ge=0, lt=1)  # random missing returns
+    edge_jump_mm: float = Field(5.0, gt=0)             # depth step that makes a pixel an edge pixel
+    edge_dropout_fraction: float = Field(0.5, ge=0, le=1)  # edge pixels with no return
+    flying_pixel_fraction: float = Field(0.3, ge=0, le=1)  # edge pixels with a mixed depth
+    extrinsic_error_mm: float = Field(0.0, ge=0)       # hand-eye calibration error (std, per axis)
+    extrinsic_error_deg: float = Field(0.0, ge=0)      # ... rotation (std, per axis)
+
+    @model_validator(mode="after")
+    def _edge_fractions(self) -> CameraNoiseConfig:
+        if self.edge_dropout_fraction + self.flying_pixel_fraction > 1:
+            raise ValueError(f"edge_dropout_fraction ({self.edge_dropout_fraction}) + "
+                             f"flying_pixel_fraction ({self.flying_pixel_fraction}) > 1")
+        return self
+
+
+class CameraDetectConfig(_Section):
+    """Part detection in the depth image (plane removal, clustering, registration)."""
+
+    stride_px: int = Field(1, ge=1, le=8)               # use every n-th pixel (rows and columns)
+    plane_distance_mm: float = Field(6.0, gt=0)         # RANSAC inlier distance to the table plane
+    min_height_mm: float = Field(5.0, gt=0)             # points this far above the table are parts
+    cluster_eps_mm: float = Field(4.0, gt=0)            # DBSCAN neighbour distance
+    cluster_min_points: int = Field(10, ge=1)           # DBSCAN core point neighbours
+    min_cluster_points: int = Field(150, ge=1)          # smaller clusters are not parts
+    max_size_error_mm: float = Field(8.0, gt=0)         # footprint / height mismatch to a model
+    icp_max_distance_mm: float = Field(4.0, gt=0)       # ICP correspondence distance (final)
+    yaw_step_deg: float = Field(30.0, gt=0, le=180)     # yaw candidates for round footprints
+    model_points: int = Field(6000, ge=500)             # points sampled on each model mesh
+    min_fitness: float = Field(0.6, ge=0, le=1)         # detections below are dropped
+
+
+class RealSenseConfig(_Section):
+    """A real RealSense camera (backend: realsense, `pip install tacpat[realsense]`)."""
+
+    serial: str | None = None                           # None: the first device found
+    fps: int = Field(30, ge=1)
+    warmup_frames: int = Field(10, ge=0)                # dropped at start (laser and exposure settle)
+    timeout_ms: int = Field(5000, ge=1)
+
+
+class CameraConfig(_Section):
+    """The 3D camera above the table (Intel RealSense L515 in the paper); see docs/camera.md."""
+
+    backend: Literal["sim", "realsense"] = "sim"
+    camera_id: str = "l515"
+    position_mm: tuple[float, float, float] = (400.0, 0.0, 600.0)  # optical centre in the robot base
+    rpy_deg: tuple[float, float, float] = (180.0, 0.0, 0.0)  # roll, pitch, yaw (fixed x-y-z) of
+    #                                                          the optical frame (x right, y down, z out)
+    width_px: int = Field(1024, ge=16)                  # L515 depth: 1024 x 768 or 640 x 480
+    height_px: int = Field(768, ge=16)
+    fov_h_deg: float = Field(70.0, gt=1, lt=170)        # L515 depth field of view 70 x 55 deg
+    fov_v_deg: float = Field(55.0, gt=1, lt=170)
+    fx_px: float | None = Field(None, gt=0)             # intrinsics override (calibrated); None: from the FOV
+    fy_px: float | None = Field(None, gt=0)
+    cx_px: float | None = None
+    cy_px: float | None = None
+    min_range_mm: float = Field(250.0, gt=0)            # L515 working range 0.25-9 m
+    max_range_mm: float = Field(9000.0, gt=0)
+    depth_unit_mm: float = Field(0.25, gt=0)            # L515 depth unit (Z16 x 0.25 mm)
+    noise: CameraNoiseConfig = CameraNoiseConfig()
+    detect: CameraDetectConfig = CameraDetectConfig()
+    realsense: RealSenseConfig = RealSenseConfig()
+
+    @model_validator(mode="after")
+    def _range(self) -> CameraConfig:
+        if self.min_range_mm >= self.max_range_mm:
+            raise ValueError(f"min_range_mm ({self.min_range_mm}) >= max_range_mm ({self.max_range_mm})")
+        return self
 
 
 class LimitsConfig(_Section):
@@ -133,9 +348,62 @@ class LimitsConfig(_Section):
 
 
 class CellConfig(_Section):
-    """Robot cell: robot, gripper, 3D camera (simulated by default)."""
+    """Robot cell: table, robot, Hand-E, tactile mounting, shadow boxes, limits (docs/cell.md)."""
 
-    backend: Literal["sim", "real"] = "sim"
+    id: str = Field("cell-1", min_length=1)
+    backend: Literal["sim", "real"] = "sim"      # legacy switch: real = ur_rtde + hand_e
+    robot: Literal["sim", "ur_rtde"] = "sim"
+    gripper: Literal["sim", "hand_e"] = "sim"
+    base_in_world_mm: Vec3 = (0.0, 0.0, 0.0)     # robot base origin in the cell's world frame
+    table: TableConfig = TableConfig()
+    tool: ToolConfig = ToolConfig()
+    sensor_mount: SensorMountConfig = SensorMountConfig()
+    boxes: list[BoxConfig] = Field(default_factory=list)
+    reject_bin: RejectBinConfig = RejectBinConfig()
+    workspace: WorkspaceConfig = WorkspaceConfig()
+    speeds: SpeedsConfig = SpeedsConfig()
+    max_correction_mm: float = Field(6.0, gt=0)  # larger tactile correction: implausible, reject
+    max_correction_deg: float = Field(8.0, gt=0)
+    grasp_sim: GraspSimConfig = GraspSimConfig()
+    detector: DetectorConfig = DetectorConfig()
+    ur_rtde: URConfig = URConfig()
+    hand_e: HandEConfig = HandEConfig()
+    camera: CameraConfig = CameraConfig()
+
+    @model_validator(mode="after")
+    def _boxes(self) -> CellConfig:
+        if self.backend == "sim" and (self.robot != "sim" or self.gripper != "sim"):
+            raise ValueError(f"backend: sim simulates the whole cell; robot: {self.robot} / gripper: "
+                             f"{self.gripper} need backend: real")
+        ids = [b.id for b in self.boxes]
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        if dup:
+            raise ValueError(f"boxes: duplicate box id(s) {dup}")
+        if "REJECT" in ids:
+            raise ValueError("boxes: 'REJECT' names the reject bin; choose another box id")
+        return self
+
+    def box(self, box_id: str) -> BoxConfig | None:
+        return next((b for b in self.boxes if b.id == box_id), None)
+
+
+class FlowsConfig(_Section):
+    """The line as Prefect flows: where runs keep their state and logs, how work is spread.
+
+    See docs/flows.md (flows, deployments, several machines) and docs/logs.md (outcome log, MCAP).
+    """
+
+    jobs_dir: Path = Path("out/line/jobs")              # augmented jobs, one folder per job id
+    outcomes_dir: Path = Path("out/line/outcomes")      # Parquet outcome log (docs/logs.md)
+    recordings_dir: Path = Path("out/line/recordings")  # one MCAP per sort-and-pack run
+    state_dir: Path = Path("out/line/state")            # cell world state and cell locks
+    reports_dir: Path = Path("out/line/reports")        # library expansion reports
+    task_runner: Literal["threads", "dask"] = "threads"  # how parts are spread (augment, expand)
+    threads: int = Field(2, ge=1, le=64)                # thread pool size (task_runner: threads)
+    dask_address: str | None = None                     # tcp://host:8786 (task_runner: dask)
+    expand_k_max: int = Field(100_000, ge=1)            # largest K one expansion run may add
+    record_point_clouds: bool = True                    # camera point clouds in the MCAP
+    max_rounds: int = Field(3, ge=1, le=100)            # detect-and-pack rounds per run
 
 
 class LineConfig(_Section):
@@ -144,6 +412,7 @@ class LineConfig(_Section):
     perception: PerceptionConfig = PerceptionConfig()
     augment: AugmentConfig = AugmentConfig()
     cell: CellConfig = CellConfig()
+    flows: FlowsConfig = FlowsConfig()
     limits: LimitsConfig = LimitsConfig()
     source: Path | None = Field(None, exclude=True)
 
