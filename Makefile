@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export MPLBACKEND := Agg
 
-.PHONY: demo test bench lint clean venv
+.PHONY: demo test bench lint clean venv reliability
 
 $(VENV)/.installed: requirements.lock pyproject.toml scripts/bootstrap.sh
 	@bash scripts/bootstrap.sh
@@ -20,6 +20,14 @@ test: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) -m tacpat.bench
+
+# Fault campaigns at full size (KILLS SIGKILLs per flow, default 50; seeds recorded) plus every
+# other reliability test; long, so outside `make test` (which runs 3 kills per flow).
+reliability: $(VENV)/.installed
+	rm -rf out/reliability
+	TACPAT_RELIABILITY_KILLS=$${KILLS:-50} TACPAT_RELIABILITY_REPORT=out/reliability \
+	  $(PY) -m pytest tests/reliability -q -s
+	$(PY) scripts/reliability_table.py out/reliability
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check tacpat tasks flows tests

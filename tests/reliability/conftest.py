@@ -8,9 +8,14 @@ full campaign. The seed of every campaign is printed and can be set with ``TACPA
 from __future__ import annotations
 
 import os
+import sys
+from pathlib import Path
 
 import pytest
 from pg_server import PgUnavailable, postgres_server
+
+# The shared test helpers in tests/ (e.g. logs_fixtures) for the tests in this folder.
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 @pytest.fixture(scope="session")

@@ -9,7 +9,9 @@ lease log (none lost), and the leases held now are exactly those the log says ar
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
+import os
 from collections import defaultdict
 from pathlib import Path
 
@@ -79,13 +81,23 @@ def _campaign(where: str) -> dict:
             "held": len(active)}
 
 
+def _save(name: str, stats: dict) -> None:
+    folder = os.environ.get("TACPAT_RELIABILITY_REPORT")
+    if folder:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        (Path(folder) / f"{name}.json").write_text(json.dumps(
+            {"name": name, "processes": N_PROCESSES, **stats, "double_leases": 0, "lost": 0}))
+
+
 def test_concurrent_leases_sqlite(tmp_path):
     stats = _campaign(str(tmp_path / "leases.sqlite"))
+    _save("leases_sqlite", stats)
     print(f"sqlite: {N_PROCESSES} processes, {stats}")
 
 
 def test_concurrent_leases_postgresql(postgres_url):
     stats = _campaign(postgres_url)
+    _save("leases_postgresql", stats)
     print(f"postgresql: {N_PROCESSES} processes, {stats}")
 
 
