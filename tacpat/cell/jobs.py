@@ -41,7 +41,9 @@ def prepare_job(out_dir: str | Path, config, library, parts: dict[str, int] | No
     manifest_path = out_dir / "job.yaml"
     atomic_write_text(manifest_path, yaml.safe_dump({"job": job_id, "parts": chosen}, sort_keys=False))
     job_dir = out_dir / "job"
-    report = augment_job(load_manifest(manifest_path), job_dir, library.patterns, library.version,
+    # The manifest names the sample parts where they are: that folder is an allowed input.
+    report = augment_job(load_manifest(manifest_path, input_dirs=[SAMPLE_JOB.parent]), job_dir,
+                         library.patterns, library.version,
                          LeaseStore(out_dir / "leases.sqlite"), CarveSettings.from_config(config.augment),
                          workers=workers, show_progress=False, write_3mf=False)
     if report.failed:

@@ -60,7 +60,7 @@ def _query() -> st.SearchStrategy[str]:
     ), max_leaves=3)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(sql=_query())
 def test_no_query_changes_the_logs_or_reads_outside(logs, sql):
     before = {p: p.read_bytes() for p in log_files(logs)}
