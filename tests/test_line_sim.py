@@ -1,8 +1,6 @@
 """The line end to end on the simulated cell: carve -> grasp the carved mesh -> identify."""
 
-import json
 
-import numpy as np
 import pytest
 
 from tacpat import sample_parts
@@ -43,17 +41,3 @@ def test_carved_cube_with_its_top_edge_in_view_is_identified(library, pattern_id
     assert abs(result.theta_deg - pose[2]) < 0.5
 
 
-def test_demo_runs_the_sample_job_and_sends_every_part_to_its_box(tmp_path):
-    from tacpat.demo import run_demo
-
-    lines = []
-    summary = run_demo(tmp_path, seed=1, echo=lines.append)
-    assert summary["job"]["augmented"] == 5 and summary["job"]["failed"] == 0
-    assert summary["wrong"] == 0
-    assert summary["identified_correctly"] == len(summary["grasps"]) == 5
-    on_disk = json.loads((tmp_path / "summary.json").read_text())
-    assert on_disk["identified_correctly"] == 5
-    assert (tmp_path / "job" / "job_catalog.parquet").is_file()
-    errs = [abs(g["x_error_mm"]) for g in summary["grasps"]] + [abs(g["y_error_mm"]) for g in summary["grasps"]]
-    assert np.max(errs) < 0.2
-    assert any("BOX-CUBE" in line for line in lines)

@@ -44,7 +44,7 @@ def test_each_row_is_its_own_file_in_its_date_and_job_partition_then_compacted(t
     rows = read_outcomes(tmp_path)
     assert [(r["part"], r["status"], r["schema_version"]) for r in rows] == [
         ("cube-1", "inserted", SCHEMA_VERSION), ("cube-2", "rejected", SCHEMA_VERSION)]
-    assert rows[0]["pick_ms"] == 100.0 and rows[0]["total_ms"] == 265.0
+    assert rows[0]["pick_ms"] == 100.0 and rows[0]["total_ms"] == 260.0  # detect is the round's
     assert packed_parts(tmp_path, "JOB-1").keys() == {"cube-1"}
 
 

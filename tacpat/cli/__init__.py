@@ -36,14 +36,15 @@ def show_config(config: str = typer.Option(None, "--config", help="path to line_
 
 @app.command("demo")
 def demo(out: str = typer.Option("out/demo", "--out", help="folder for everything the demo writes"),
-         seed: int = typer.Option(0, "--seed", help="seed of the simulated grasps and sensor noise"),
+         seed: int = typer.Option(0, "--seed", help="seed of the simulated cell (table layout, grasps, noise)"),
          config: str = typer.Option(None, "--config", help="path to line_config.yaml")) -> None:
-    """Run the line as far as it goes today on the simulated cell (library -> augment -> grasp -> identify)."""
-    from tacpat.config import load_line_config
-    from tacpat.demo import run_demo
-    summary = run_demo(out, load_line_config(config), seed=seed)
-    if summary["wrong"]:
-        raise typer.Exit(1)
+    """Run the whole line on the simulated cell through the flows (library -> augment -> sort and pack)."""
+    import importlib
+
+    # The orchestration lives in flows/ (tacpat itself never imports Prefect).
+    line = importlib.import_module("flows.line")
+    args = ["--out", out, "--seed", str(seed)] + (["--config", config] if config else [])
+    raise typer.Exit(line.main(args))
 
 
 def _register_subcommands() -> None:

@@ -48,7 +48,7 @@ SCHEMA = pa.schema(
      ("status", _str), ("reason", _str), ("iou_loss", _f64), ("margin", _f64),
      ("x_mm", _f64), ("y_mm", _f64), ("theta_deg", _f64), ("y_ref_mm", _f64), ("fitness", _f64),
      ("refine_x_mm", _f64), ("refine_y_mm", _f64), ("refine_theta_deg", _f64),
-     ("inserted", pa.bool_()), ("insertion_reason", _str), ("lease_released", pa.bool_())]
+     ("inserted", pa.bool_()), ("insertion_reason", _str)]
     + [(f"{s}_ms", _f64) for s in STAGES]
     + [("total_ms", _f64), ("library_version", _str), ("config_hash", _str),
        ("software_version", _str), ("started_at", _TS), ("finished_at", _TS)])
@@ -58,8 +58,7 @@ _RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
 
 def outcome_row(result, *, run_id: str, attempt: int, cell: str, job: str,
                 destination: str | None, part_type: str | None, library_version: str, config_hash: str,
-                software_version: str, started_at: datetime, finished_at: datetime,
-                lease_released: bool = False) -> dict:
+                software_version: str, started_at: datetime, finished_at: datetime) -> dict:
     """The log row of one attempt from a ``PartResult`` (tacpat.cell.pack; see CONTRACTS.md)."""
     durations = dict(getattr(result, "durations_ms", None) or {})
     refine = getattr(result, "refinement_mm_deg", None) or (None, None, None)
@@ -74,8 +73,8 @@ def outcome_row(result, *, run_id: str, attempt: int, cell: str, job: str,
         "theta_deg": result.theta_deg, "y_ref_mm": result.y_ref_mm, "fitness": result.fitness,
         "refine_x_mm": refine[0], "refine_y_mm": refine[1], "refine_theta_deg": refine[2],
         "inserted": bool(result.inserted), "insertion_reason": result.insertion_reason,
-        "lease_released": bool(lease_released),
-        "total_ms": float(sum(v for v in durations.values() if v is not None)),
+        # The part's own stages; detect_ms is the camera pass of its round (shared by its parts).
+        "total_ms": float(sum(v for k, v in durations.items() if k != "detect" and v is not None)),
         "library_version": library_version, "config_hash": config_hash,
         "software_version": software_version, "started_at": started_at, "finished_at": finished_at,
     }

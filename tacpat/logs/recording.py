@@ -76,6 +76,7 @@ class Recording:
                                   compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="tacpat")
         self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
         self._seq: dict[str, int] = {}
         self.messages = 0
         self.parts = 0
@@ -89,7 +90,10 @@ class Recording:
             raise TacpatError(f"{self.path}: the recording is closed")
         t_ns = time.time_ns() if t_ns is None else int(t_ns)
         if topic not in self._channels:
-            schema_id = register_schema(self._writer, type(message))
+            kind = type(message).DESCRIPTOR.full_name
+            if kind not in self._schemas:  # one schema record per message type
+                self._schemas[kind] = register_schema(self._writer, type(message))
+            schema_id = self._schemas[kind]
             self._channels[topic] = self._writer.register_channel(
                 topic=topic, message_encoding=MessageEncoding.Protobuf, schema_id=schema_id)
             self._seq[topic] = 0
@@ -165,10 +169,23 @@ class Recording:
                  level, t_ns=t_ns)
         self.end_part()
 
-    def end_part(self) -> None:
-        """Close the chunk in progress and make it durable (see the module docstring)."""
+    def record_depth(self, image, with_points: bool = True, t_ns: int | None = None) -> None:
+        """A 3D camera capture (``DepthImage``): depth image, camera pose, points in ``base``."""
+        t_ns = time.time_ns() if t_ns is None else t_ns
+        self.transform("base", "camera", image.T_base_camera, t_ns)
+        self.image_depth("/camera/depth", image.depth_mm, "camera", t_ns)
+        if with_points:
+            self.point_cloud("/camera/points", image.points_base_mm(), "base", t_ns)
+        self.flush()
+
+    def flush(self) -> None:
+        """Close the chunk in progress, write it and fsync the file."""
         self._writer.flush()
         os.fsync(self._fh.fileno())
+
+    def end_part(self) -> None:
+        """A part is complete: its messages go to disk in complete chunks (see the module doc)."""
+        self.flush()
         self.parts += 1
 
     def close(self) -> Path:
