@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export MPLBACKEND := Agg
 
-.PHONY: demo test bench lint clean venv
+.PHONY: demo test bench lint clean venv serve
 
 $(VENV)/.installed: requirements.lock pyproject.toml scripts/bootstrap.sh
 	@bash scripts/bootstrap.sh
@@ -31,3 +31,8 @@ clean:
 lock: $(VENV)/.installed
 	$(VENV)/bin/uv pip compile pyproject.toml --extra dev --python-version 3.11 \
 	  --python-platform x86_64-manylinux_2_35 -o requirements.lock
+
+# A local Prefect server (UI on http://127.0.0.1:4200) serving the line's three deployments
+# (prefect.yaml, nightly schedule included) until Ctrl-C; docs/flows.md.
+serve: $(VENV)/.installed
+	bash flows/serve.sh

@@ -32,8 +32,8 @@ def line_demo(out: str = "out/demo", seed: int = 0, config: str | None = None) -
 
 
 def main(argv=None) -> int:
-    from tasks.settings import quick_runs
     from tacpat.demo import format_summary
+    from tasks.settings import quick_runs
 
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", default="out/demo")

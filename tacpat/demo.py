@@ -49,19 +49,19 @@ def format_summary(summary: dict) -> str:
     """What the demo prints at the end."""
     lib, aug, pack = summary["library"], summary["augment"], summary["pack"]
     lines = [f"library   {lib['catalog']}: {lib['size']} patterns (version {lib['version']})",
-             f"augment   job {aug['job']}: {aug['augmented']} of {aug['parts']} parts carved, "
-             f"{aug['failed']} failed -> {aug['out_dir']}",
-             f"pack      run {pack['run_id']} on {pack['cell']}: {pack['done']} handled, "
+             (f"augment   job {aug['job']}: {aug['augmented']} of {aug['parts']} parts carved, "
+             f"{aug['failed']} failed -> {aug['out_dir']}"),
+             (f"pack      run {pack['run_id']} on {pack['cell']}: {pack['done']} handled, "
              f"{pack['inserted']} inserted, {pack['rejected']} rejected, {pack['faults']} faults, "
-             f"{pack['left_on_table']} left on the table", ""]
+             f"{pack['left_on_table']} left on the table"), ""]
     lines.append(f"  {'part':<12}{'status':<10}{'box':<14}{'Y_ref mm':>9}  reason")
     for p in pack["parts"]:
         y = "" if p["y_ref_mm"] is None else f"{p['y_ref_mm']:.3f}"
-        lines.append(f"  {str(p['part']):<12}{p['status']:<10}{p['box']:<14}{y:>9}  {p['reason'] or ''}")
+        lines.append(f"  {p['part']!s:<12}{p['status']:<10}{p['box']:<14}{y:>9}  {p['reason'] or ''}")
     lines += ["",
               f"outcome log  {pack['outcome_log']}   (tacpat qa report --logs {pack['outcomes_dir']})",
               f"recording    {pack['recording']}   (open in Foxglove)",
-              f"artifacts    {aug['out_dir']} (STLs, job.3mf, job_catalog.parquet, report.md); "
-              f"Prefect artifacts 'augmentation-*', 'sort-and-pack-*' on the Prefect server",
+              (f"artifacts    {aug['out_dir']} (STLs, job.3mf, job_catalog.parquet, report.md); "
+              f"Prefect artifacts 'augmentation-*', 'sort-and-pack-*' on the Prefect server"),
               f"config       {summary['config']}"]
     return "\n".join(lines)

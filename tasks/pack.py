@@ -55,8 +55,8 @@ def final_artifacts(summary: dict) -> None:
                           key=key + "-parts", description=f"run {summary['run_id']}: per-part results")
     md = "\n".join([
         f"# Sort-and-pack {summary['job']} on {summary['cell']}", "",
-        f"- run `{summary['run_id']}`: {summary['done']} parts handled of {summary['total']} to do "
-        f"({summary['already_packed']} packed by earlier runs)",
+        (f"- run `{summary['run_id']}`: {summary['done']} parts handled of {summary['total']} to do "
+        f"({summary['already_packed']} packed by earlier runs)"),
         f"- inserted {summary['inserted']}, rejected {summary['rejected']}, faults {summary['faults']}",
         f"- still on the table: {summary.get('left_on_table', 0)}",
         f"- outcome log: `{summary['outcome_log']}`", f"- recording (MCAP, Foxglove): `{summary['recording']}`"])

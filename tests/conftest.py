@@ -1,0 +1,22 @@
+"""Shared fixtures. ``prefect`` runs the flow tests under one Prefect test harness per test process
+(one per xdist worker with ``-n 2``): its temporary server starts once, not per test."""
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def prefect():
+    """A Prefect API for the whole session (flows run for real against it); heartbeats off."""
+    from prefect.testing.utilities import prefect_test_harness
+
+    from tasks.settings import quick_runs
+
+    # A loaded 2-core machine takes 30-60 s to start the temporary server: wait for it.
+    with prefect_test_harness(server_startup_timeout=600), quick_runs():
+        yield
+
+
+@pytest.fixture(scope="session")
+def perception_cache(tmp_path_factory):
+    """One perception index cache for the flow tests (it takes a while to build)."""
+    return tmp_path_factory.mktemp("perception-cache")
