@@ -1,0 +1,94 @@
+"""A real `prefect server`, the deployments served from prefect.yaml, one run triggered through the API.
+
+The lightest real path: the nightly expansion deployment (schedule checked) run with K = 5 on a
+small catalog. Generous timeouts: a loaded 2-core machine takes a minute to start the server.
+"""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from tacpat.library import build_library, load_library, save_library
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.slow
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(what, check, timeout_s, proc=None):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"{what}: the process exited ({proc.returncode})")
+        try:
+            if check():
+                return
+        except Exception:  # noqa: BLE001 - not up yet
+            pass
+        time.sleep(1)
+    raise AssertionError(f"{what}: not ready after {timeout_s} s")
+
+
+def _stop(proc):
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
+
+
+def test_served_deployment_runs_when_triggered_through_the_api(tmp_path):
+    from prefect.client.orchestration import get_client
+    from prefect.deployments import run_deployment
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    catalog = save_library(build_library(size=40, seed=5, progress=False), tmp_path / "patterns.parquet")
+    from tacpat.demo import demo_config
+
+    config = demo_config(tmp_path / "line")
+    port = _free_port()
+    api = f"http://127.0.0.1:{port}/api"
+    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect-home"), "PREFECT_API_URL": api,
+           "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT_RUNNER_POLL_FREQUENCY": "2",
+           "PYTHONPATH": str(ROOT)}
+    logs = tmp_path / "server.log", tmp_path / "serve.log"
+    server = subprocess.Popen([sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1",
+                               "--port", str(port)], env=env, cwd=ROOT, start_new_session=True,
+                              stdout=open(logs[0], "w"), stderr=subprocess.STDOUT)
+    served = None
+    try:
+        _wait("prefect server", lambda: urllib.request.urlopen(f"{api}/health", timeout=5).status == 200,
+              300, server)
+        served = subprocess.Popen([sys.executable, "-m", "flows.serve", "--config", str(config)], env=env,
+                                  cwd=ROOT, start_new_session=True, stdout=open(logs[1], "w"),
+                                  stderr=subprocess.STDOUT)
+        with temporary_settings(updates={PREFECT_API_URL: api}):
+            def deployed():
+                with get_client(sync_client=True) as client:
+                    return [client.read_deployment_by_name(n) for n in
+                            ("expand-library/nightly", "augment-build-job/build-job", "sort-and-pack/operator")]
+            _wait("served deployments", deployed, 300, served)
+            nightly = deployed()[0]
+            assert [s.schedule.cron for s in nightly.schedules] == ["0 2 * * *"]
+            run = run_deployment("expand-library/nightly", timeout=600,
+                                 parameters={"k": 5, "report": False, "catalog": str(catalog)})
+        assert run.state.is_completed(), (run.state, logs[1].read_text()[-3000:])
+        assert len(load_library(catalog)) == 45
+    finally:
+        if served is not None:
+            _stop(served)
+        _stop(server)
