@@ -23,7 +23,7 @@ def sort_and_pack(job: str, job_dir: str | None = None, seed: int = 0, fresh: bo
     """
     import shutil
 
-    from tacpat.augment.leases import LeaseStore
+    from tacpat.augment.leases import lease_store_from_config
     from tacpat.cell import JobContext, PerceptionContext, open_cell
     from tacpat.library import load_library
     from tacpat.logs.pack_run import PackRun, tap_cell_camera
@@ -48,7 +48,7 @@ def sort_and_pack(job: str, job_dir: str | None = None, seed: int = 0, fresh: bo
         run = PackRun(run_id=run_id, job=ctx, cell_id=cfg.cell.id,
                       outcomes_dir=cfg.resolve(cfg.flows.outcomes_dir),
                       recordings_dir=cfg.resolve(cfg.flows.recordings_dir),
-                      leases=LeaseStore(cfg.resolve(cfg.augment.lease_db)),
+                      leases=lease_store_from_config(cfg),
                       config_hash=config_hash(cfg), software_version=software_version())
         try:
             run.release_packed()

@@ -38,6 +38,8 @@ def demo_config(out_dir: str | Path, base: LineConfig | None = None) -> Path:
     raw["perception"]["cache_dir"] = str(out_dir / "cache")
     for key in ("jobs_dir", "outcomes_dir", "recordings_dir", "state_dir", "reports_dir"):
         raw["flows"][key] = str(out_dir / key.removesuffix("_dir"))
+    # Job manifests written elsewhere may name the sample parts (limits.input_dirs).
+    raw["limits"]["input_dirs"] = [*raw["limits"]["input_dirs"], str(SAMPLE_JOB.parent / "parts")]
     path = out_dir / "line_config.yaml"
     atomic_write_text(path, "# written by `tacpat demo`: the project's line_config.yaml with every "
                             "generated path in this folder\n" + yaml.safe_dump(raw, sort_keys=False))
