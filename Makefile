@@ -25,8 +25,8 @@ bench: $(VENV)/.installed
 # other reliability test; long, so outside `make test` (which runs 3 kills per flow).
 reliability: $(VENV)/.installed
 	rm -rf out/reliability
-	TACPAT_RELIABILITY_KILLS=$${KILLS:-50} TACPAT_RELIABILITY_REPORT=out/reliability \
-	  $(PY) -m pytest tests/reliability -q -s
+	TACPAT_RELIABILITY_KILLS=$${KILLS:-50} TACPAT_RELIABILITY_PACK_KILLS=$${PACK_KILLS:-50} \
+	  TACPAT_RELIABILITY_REPORT=out/reliability $(PY) -m pytest tests/reliability -q -s -n 2
 	$(PY) scripts/reliability_table.py out/reliability
 
 lint: $(VENV)/.installed

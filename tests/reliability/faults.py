@@ -75,10 +75,11 @@ def timed_run(cmd: list[str], cwd: Path) -> tuple[subprocess.CompletedProcess, f
     return r, time.monotonic() - t0
 
 
-def run_and_kill(cmd: list[str], cwd: Path, delay_s: float, timeout_s: float = 600) -> Outcome:
+def run_and_kill(cmd: list[str], cwd: Path, delay_s: float, timeout_s: float = 600,
+                 env: dict | None = None) -> Outcome:
     """Start ``cmd`` in its own process group; SIGKILL the whole group after ``delay_s``."""
-    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            start_new_session=True)
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True, env={**os.environ, **(env or {})})
     try:
         proc.wait(timeout=delay_s)
         _reap_group(proc.pid)
