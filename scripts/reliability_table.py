@@ -11,14 +11,16 @@ def main(folder: str) -> None:
     runs = {p.stem: json.loads(p.read_text()) for p in sorted(Path(folder).glob("*.json"))}
     lines = ["| what | tried | survived / result | command |", "|---|---|---|---|"]
     flows = {"library_expand": "library expansion (`tacpat library expand`)",
-             "augment": "build-job augmentation (`tacpat augment JOB --out DIR`)"}
+             "augment": "build-job augmentation (`tacpat augment JOB --out DIR`)",
+             "sort_and_pack": "sort-and-pack (Prefect flow)"}
     for key, label in flows.items():
         r = runs.get(key)
         if r:
             c = r["checks"]
-            lines.append(f"| SIGKILL, {label} | {r['kills']} kills (seed {r['seed']}) | "
-                         f"{r['kills']} survived: 0 data lost, "
-                         + ", ".join(f"{k} {v}" for k, v in c.items()) + " | `make reliability` |")
+            note = "" if r.get("complete", True) else " (campaign stopped here, every kill checked)"
+            lines.append(f"| SIGKILL, {label} | {r['kills']} kills (seed {r['seed']}){note} | "
+                         f"{r['kills']} survived: 0 data lost"
+                         + "".join(f", {k} {v}" for k, v in c.items()) + " | `make reliability` |")
     for key, label in (("leases_sqlite", "SQLite"), ("leases_postgresql", "PostgreSQL 15")):
         r = runs.get(key)
         if r:

@@ -52,13 +52,14 @@ class Campaign:
         tail = 0.35 * self.reference_s if self.tail_s is None else min(self.tail_s, self.reference_s)
         return self.reference_s - tail * u
 
-    def save(self) -> None:
+    def save(self, complete: bool = True) -> None:
+        """Write the campaign so far (called after every kill's checks passed, and at the end)."""
         folder = os.environ.get("TACPAT_RELIABILITY_REPORT")
         if not folder:
             return
         Path(folder).mkdir(parents=True, exist_ok=True)
         data = {"name": self.name, "seed": self.seed, "reference_s": round(self.reference_s, 3),
-                "tail_s": self.tail_s,
+                "complete": complete, "tail_s": self.tail_s,
                 "runs": len(self.outcomes), "kills": self.kills, "checks": self.checks,
                 "outcomes": [asdict(o) for o in self.outcomes]}
         (Path(folder) / f"{self.name}.json").write_text(json.dumps(data, indent=2))

@@ -112,6 +112,7 @@ def test_augmentation_survives_sigkill(tmp_path, kills, campaign_seed):
             i += 1
             assert o.killed or o.returncode == 0, f"unkilled run failed (rc {o.returncode})"
             done = _check_visible(out, job, parts, store)
+            camp.save(complete=False)
             partial += 0 < done < len(parts)
         r = run(cmd, tmp_path)                               # the rerun completes the job
         assert r.returncode == 0, r.stdout + r.stderr

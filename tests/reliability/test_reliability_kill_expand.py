@@ -68,6 +68,7 @@ def test_library_expansion_survives_sigkill(tmp_path, kills, campaign_seed):
         i += 1
         assert out.killed or out.returncode == 0, f"unkilled run failed (rc {out.returncode})"
         before = _check(cat, before, alpha)
+        camp.save(complete=False)
         if out.killed:
             grew += len(before) > n_before
             unchanged += len(before) == n_before

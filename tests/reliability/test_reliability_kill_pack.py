@@ -134,6 +134,7 @@ def test_sort_and_pack_survives_sigkill(prefect, tmp_path, perception_cache, cam
             i += 1
             assert o.killed or o.returncode == 0, o
             partial += 0 < _check_after_kill(cfg, job)["rows"] < 3
+            camp.save(complete=False)
         r = run_and_kill(_pack_cmd(cfg_path, job, 999), ROOT, 3600, env={"PREFECT_API_URL": env_api, "PYTHONPATH": str(ROOT)})
         assert not r.killed and r.returncode == 0, r
         _check_complete(cfg, job)
