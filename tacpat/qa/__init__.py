@@ -56,12 +56,18 @@ def run_sql(con: duckdb.DuckDBPyConnection, sql: str) -> tuple[list[str], list[t
     if statements[0].type != duckdb.StatementType.SELECT:
         raise TacpatError(f"query: only SELECT queries are allowed (read-only logs), got "
                           f"{statements[0].type.name}")
+    # DuckDB reports a data-modifying CTE (WITH x AS (DELETE ...) SELECT ...) as a SELECT: run
+    # every query in a transaction that is rolled back, so not even the in-memory copy changes.
+    con.execute("BEGIN TRANSACTION")
     try:
         cur = con.execute(sql)
         rows = cur.fetchall()
+        columns = [d[0] for d in cur.description]
     except duckdb.Error as exc:
         raise TacpatError(f"query: {exc}") from None
-    return [d[0] for d in cur.description], rows
+    finally:
+        con.execute("ROLLBACK")
+    return columns, rows
 
 
 def _duck_type(t) -> str:
