@@ -2,7 +2,8 @@
 random moment, then let the caller check what a user would see.
 
 The kill moment of kill ``i`` is drawn from ``numpy.random.default_rng([seed, i])`` within the
-measured duration of one undisturbed run of the same command: a quarter of the kills uniform over
+measured duration of the last undisturbed run of the same command (re-measured whenever a run
+finishes before its kill moment, since the machine's load varies): a quarter of the kills uniform over
 the whole run (mostly start-up: importing tacpat takes most of a small run), three quarters in its
 final phase (where outputs are written: the last 35 %, or a measured
 ``tail_s``), so both start-up and the writes are hit. Every moment is recorded; a campaign summary (seed, kills, when) can be written as JSON
@@ -30,6 +31,7 @@ class Outcome:
     delay_s: float
     killed: bool          # False: the command finished before its kill moment
     returncode: int | None
+    duration_s: float = 0.0
 
 
 @dataclass
@@ -44,6 +46,12 @@ class Campaign:
     @property
     def kills(self) -> int:
         return sum(o.killed for o in self.outcomes)
+
+    def observe(self, outcome: Outcome) -> None:
+        """Record a run; a run that finished re-measures the duration (the machine's load varies)."""
+        self.outcomes.append(outcome)
+        if not outcome.killed and outcome.returncode == 0:
+            self.reference_s = outcome.duration_s
 
     def kill_moment(self, i: int) -> float:
         u = float(np.random.default_rng([self.seed, i]).random())
@@ -79,18 +87,19 @@ def timed_run(cmd: list[str], cwd: Path) -> tuple[subprocess.CompletedProcess, f
 def run_and_kill(cmd: list[str], cwd: Path, delay_s: float, timeout_s: float = 600,
                  env: dict | None = None) -> Outcome:
     """Start ``cmd`` in its own process group; SIGKILL the whole group after ``delay_s``."""
+    t0 = time.monotonic()
     proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True, env={**os.environ, **(env or {})})
     try:
         proc.wait(timeout=delay_s)
         _reap_group(proc.pid)
-        return Outcome(delay_s, False, proc.returncode)
+        return Outcome(delay_s, False, proc.returncode, time.monotonic() - t0)
     except subprocess.TimeoutExpired:
         pass
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(timeout=timeout_s)
     _reap_group(proc.pid)
-    return Outcome(delay_s, True, proc.returncode)
+    return Outcome(delay_s, True, proc.returncode, time.monotonic() - t0)
 
 
 def _reap_group(pgid: int) -> None:

@@ -108,7 +108,7 @@ def test_augmentation_survives_sigkill(tmp_path, kills, campaign_seed):
         cmd = [TACPAT, "augment", str(manifest), "--out", str(out), "--config", "cfg.yaml"]
         for _ in range(KILLS_PER_JOB):
             o = run_and_kill(cmd, tmp_path, camp.kill_moment(i))
-            camp.outcomes.append(o)
+            camp.observe(o)
             i += 1
             assert o.killed or o.returncode == 0, f"unkilled run failed (rc {o.returncode})"
             done = _check_visible(out, job, parts, store)

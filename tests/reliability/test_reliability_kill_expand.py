@@ -64,7 +64,7 @@ def test_library_expansion_survives_sigkill(tmp_path, kills, campaign_seed):
     while camp.kills < kills:
         n_before = len(before)
         out = run_and_kill(expand, tmp_path, camp.kill_moment(i))
-        camp.outcomes.append(out)
+        camp.observe(out)
         i += 1
         assert out.killed or out.returncode == 0, f"unkilled run failed (rc {out.returncode})"
         before = _check(cat, before, alpha)

@@ -130,7 +130,7 @@ def test_sort_and_pack_survives_sigkill(prefect, tmp_path, perception_cache, cam
         for _ in range(KILLS_PER_JOB):
             o = run_and_kill(_pack_cmd(cfg_path, job, 100 + i), ROOT, camp.kill_moment(i),
                              env={"PREFECT_API_URL": env_api, "PYTHONPATH": str(ROOT)})
-            camp.outcomes.append(o)
+            camp.observe(o)
             i += 1
             assert o.killed or o.returncode == 0, o
             partial += 0 < _check_after_kill(cfg, job)["rows"] < 3
