@@ -22,6 +22,7 @@ def sort_and_pack(job: str, job_dir: str | None = None, seed: int = 0, fresh: bo
     and the outcome log say which parts are packed); ``fresh`` starts the simulated table over.
     """
     import shutil
+    import time
 
     from tacpat.augment.leases import LeaseStore
     from tacpat.cell import JobContext, PerceptionContext, open_cell
@@ -59,29 +60,43 @@ def sort_and_pack(job: str, job_dir: str | None = None, seed: int = 0, fresh: bo
                 perception = PerceptionContext.create(library, cfg)
                 tap_cell_camera(cell, lambda image: run.recording.record_depth(
                     image, cfg.flows.record_point_clouds))
-                progress_id = pack_tasks.start_progress(cfg.cell.id, job, run.progress.total)
-                left = []
-                for round_no in range(1, cfg.flows.max_rounds + 1):
-                    left = pack_tasks.detect_table(cell)
-                    if not left:
-                        break
-                    log.info("round %d: %d parts on the table", round_no, len(left))
-                    for det in left:
-                        label = det.truth_name or f"{det.model}@{run.attempt + 1}"
-                        result, _ = pack_tasks.pack_one(cell, det, ctx, perception, run, label)
-                        log.info("%s -> %s %s%s | %s", result.part or det.model, result.box,
-                                 result.status, f" ({result.reason})" if result.reason else "",
-                                 run.progress.line())
-                        pack_tasks.update_progress(progress_id, run.progress)
-                else:
-                    left = pack_tasks.detect_table(cell)
+                progress = pack_tasks.LiveProgress(cfg.cell.id, job, run.progress.total)
+                t_loop = time.perf_counter()
+                try:
+                    left = _pack_rounds(cell, ctx, perception, run, progress, cfg.flows.max_rounds)
+                finally:
+                    progress.close()
+                loop_s = time.perf_counter() - t_loop
         finally:
             summary = run.close()
     summary["left_on_table"] = len(left)
+    summary["pack_loop_s"] = round(loop_s, 4)  # detect + pack rounds (the bench compares it)
     pack_tasks.final_artifacts(summary)
     log.info("run %s: %s; outcome log %s, recording %s", run_id, run.progress.line(),
              summary["outcome_log"], summary["recording"])
     return summary
+
+
+def _pack_rounds(cell, ctx, perception, run, progress, max_rounds: int) -> list:
+    """Detect the table and pack what is on it, until it is empty or ``max_rounds`` are done.
+
+    One camera pass serves a round: the simulated parts lie apart and stay put while a neighbour
+    is picked. A part a fault left on the table is tried again in the next round. Returns the
+    detections still on the table at the end.
+    """
+    log = get_run_logger()
+    for round_no in range(1, max_rounds + 1):
+        left = pack_tasks.detect_table(cell)
+        if not left:
+            return []
+        log.info("round %d: %d parts on the table", round_no, len(left))
+        for det in left:
+            label = det.truth_name or f"{det.model}@{run.attempt + 1}"
+            result, _ = pack_tasks.pack_one(cell, det, ctx, perception, run, label)
+            log.info("%s -> %s %s%s | %s", result.part or det.model, result.box, result.status,
+                     f" ({result.reason})" if result.reason else "", run.progress.line())
+            progress.update(run.progress)
+    return pack_tasks.detect_table(cell)
 
 
 if __name__ == "__main__":

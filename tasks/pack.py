@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextvars
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 
 from prefect import task
@@ -38,14 +41,37 @@ def _key(*parts: str) -> str:
     return "-".join("".join(c if c.isalnum() else "-" for c in p.lower()) for p in parts)
 
 
-def start_progress(cell_id: str, job_id: str, total: int) -> object:
-    """A progress artifact the Prefect UI shows live (updated after every part)."""
-    return create_progress_artifact(0.0, key=_key("sort-and-pack", cell_id),
-                                    description=f"job {job_id} on {cell_id}: 0 done of {total}")
+class LiveProgress:
+    """A progress artifact the Prefect UI shows live, updated after every part.
 
+    The update is posted from a background thread (latest value only), so the robot never waits
+    for the UI: a loaded server can take hundreds of ms per API call.
+    """
 
-def update_progress(artifact_id, progress) -> None:
-    update_progress_artifact(artifact_id, 100.0 * progress.fraction(), description=progress.line())
+    def __init__(self, cell_id: str, job_id: str, total: int):
+        self._id = create_progress_artifact(0.0, key=_key("sort-and-pack", cell_id),
+                                            description=f"job {job_id} on {cell_id}: 0 done of {total}")
+        self._context = contextvars.copy_context()  # the run's Prefect settings and client
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="progress-artifact")
+        self._lock = threading.Lock()
+        self._pending: tuple[float, str] | None = None
+
+    def update(self, progress) -> None:
+        with self._lock:
+            idle = self._pending is None
+            self._pending = (100.0 * progress.fraction(), progress.line())
+        if idle:
+            self._pool.submit(self._context.copy().run, self._post)
+
+    def _post(self) -> None:
+        with self._lock:
+            value, text = self._pending
+            self._pending = None
+        update_progress_artifact(self._id, value, description=text)
+
+    def close(self) -> None:
+        """Wait until the last update is posted."""
+        self._pool.shutdown(wait=True)
 
 
 def final_artifacts(summary: dict) -> None:

@@ -7,12 +7,9 @@ import pytest
 @pytest.fixture(scope="session")
 def prefect():
     """A Prefect API for the whole session (flows run for real against it); heartbeats off."""
-    from prefect.testing.utilities import prefect_test_harness
+    from tasks.settings import local_api
 
-    from tasks.settings import quick_runs
-
-    # A loaded 2-core machine takes 30-60 s to start the temporary server: wait for it.
-    with prefect_test_harness(server_startup_timeout=600), quick_runs():
+    with local_api():
         yield
 
 

@@ -188,6 +188,8 @@ def test_sort_and_pack_packs_logs_records_and_releases(packable, tmp_path):
     assert len(decisions) == 3
     art = _artifact("sort-and-pack-small-1")
     assert art is not None and "inserted" in art.data and s["recording"] in art.data
+    live = _artifact("sort-and-pack-cell-1")  # the live progress artifact reached the end
+    assert live is not None and float(live.data) == 100.0 and "3 done of 3" in live.description
     # a second run finds nothing left to do
     again = sort_and_pack("SMALL-1", seed=3, config=packable)
     assert again["done"] == 0 and again["already_packed"] == len(inserted)
