@@ -33,7 +33,7 @@ def augment_build_job(manifest: str, out: str | None = None, task_runner: str | 
                              CarveSettings.from_config(cfg.augment), workers=cfg.flows.threads,
                              show_progress=False, write_3mf=write_3mf,
                              cache_dir=cfg.resolve(cfg.augment.cache_dir),
-                             run_parts=parts_on(runner))
+                             run_parts=parts_on(runner, workers=cfg.flows.threads))
     summary = report.summary()
     get_run_logger().info("job %s: %d of %d parts augmented (%d reused), %d failed, %.1f s -> %s",
                           job.job, summary["augmented"], summary["parts"], summary["reused"],

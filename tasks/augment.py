@@ -12,22 +12,34 @@ from prefect.futures import as_completed
 from tacpat.augment.job import carve_part
 
 
-@task(name="carve-part", cache_policy=NONE, task_run_name="carve {spec[0]}")
-def carve_part_task(spec: tuple) -> tuple[str, dict]:
-    """Place and carve one part and write its STL (tacpat.augment.job.carve_part; never raises)."""
-    return carve_part(spec)
+@task(name="carve-parts", cache_policy=NONE, task_run_name="carve {label}")
+def carve_parts_task(specs: list[tuple], label: str) -> list[tuple[str, dict]]:
+    """Place and carve a batch of parts, write their STLs (tacpat.augment.job.carve_part; never raises)."""
+    return [carve_part(spec) for spec in specs]
 
 
-def parts_on(runner):
-    """``run_parts`` for ``augment_job``: every part a task on ``runner`` (an entered TaskRunner)."""
+def parts_on(runner, tasks_per_worker: int = 4, workers: int = 2):
+    """``run_parts`` for ``augment_job``: the parts as tasks on ``runner`` (an entered TaskRunner).
+
+    Parts go in batches, ``tasks_per_worker`` x ``workers`` tasks in all (one part per task for
+    small jobs): a task run costs ~5 ms on an idle machine and far more on a Dask worker, a small
+    part ~10 ms of carving. Largest source files are dealt out first, round robin, so the big
+    freeform parts spread over the batches.
+    """
     def run_parts(specs: list, advance):
-        # Largest source files first: a big freeform part must not start last.
         order = sorted(specs, key=lambda s: -_size(s[1]))
-        futures = [runner.submit(carve_part_task, {"spec": s}) for s in order]
+        n_tasks = min(len(order), tasks_per_worker * workers)
+        batches = [order[i::n_tasks] for i in range(n_tasks)] if n_tasks else []
+        futures = [runner.submit(carve_parts_task, {"specs": b, "label": _label(b)}) for b in batches]
         for fut in as_completed(futures):
-            yield fut.result()
-            advance()
+            results = fut.result()
+            yield from results
+            advance(len(results))
     return run_parts
+
+
+def _label(batch: list[tuple]) -> str:
+    return batch[0][0] if len(batch) == 1 else f"{len(batch)} parts ({batch[0][0]}, ...)"
 
 
 def _size(path: str) -> int:

@@ -7,6 +7,9 @@ from contextlib import contextmanager
 
 # No internet on the line's machines: never phone home.
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+# The temporary server of a run without PREFECT_API_URL starts in 7-13 s on an idle machine and
+# took > 20 s (Prefect's default limit) on a loaded 2-core one: give it time.
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "300")
 
 
 @contextmanager

@@ -41,7 +41,9 @@ def demo(out: str = typer.Option("out/demo", "--out", help="folder for everythin
     """Run the whole line on the simulated cell through the flows (library -> augment -> sort and pack)."""
     import importlib
 
-    # The orchestration lives in flows/ (tacpat itself never imports Prefect).
+    # The orchestration lives in flows/ (tacpat itself never imports Prefect); tasks.settings sets
+    # the line's Prefect defaults before Prefect is imported.
+    importlib.import_module("tasks.settings")
     line = importlib.import_module("flows.line")
     args = ["--out", out, "--seed", str(seed)] + (["--config", config] if config else [])
     raise typer.Exit(line.main(args))
