@@ -121,8 +121,15 @@ def _augment(tmp: Path) -> dict:
         {"id": n, "stl": str(parts[n]), "quantity": q, "order": "BENCH", "destination": f"BOX-{n}"}
         for n, q in AUG_PARTS.items()]}))
     out = {}
-    for variant in ("processes", "threads", "dask"):
+    for variant in ("processes", "threads", "dask", "dask_running"):
         cfg = _config(tmp / f"aug-{variant}", threads=2)
+        cluster = None
+        if variant == "dask_running":  # a cluster already up, its workers warm (not timed)
+            from distributed import Client, LocalCluster
+
+            cluster = LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=":0")
+            with Client(cluster) as client:
+                client.run(lambda: __import__("tasks.augment") and None)
         t0 = time.perf_counter()
         if variant == "processes":  # tacpat's own pool, no flow
             c = load_line_config(cfg)
@@ -133,12 +140,17 @@ def _augment(tmp: Path) -> dict:
                               cache_dir=c.resolve(c.augment.cache_dir))
             s = rep.summary()
         else:
-            s = augment_build_job(str(manifest), task_runner=variant, config=cfg)
+            s = augment_build_job(str(manifest), task_runner="dask" if cluster else variant,
+                                  dask_address=cluster.scheduler_address if cluster else None,
+                                  config=cfg)
+        if cluster is not None:
+            cluster.close()
         out[variant] = {"wall_s": round(time.perf_counter() - t0, 2), "augmented": s["augmented"],
                         "failed": s["failed"], "carve_s": s["phase_s"].get("carve")}
     base = out["threads"]["wall_s"]
     return {"parts": sum(AUG_PARTS.values()), "workers": 2, "runs": out,
             "dask_vs_threads": round(out["dask"]["wall_s"] / base, 2),
+            "running_dask_vs_threads": round(out["dask_running"]["wall_s"] / base, 2),
             "processes_vs_threads": round(out["processes"]["wall_s"] / base, 2)}
 
 
@@ -186,7 +198,8 @@ def run(out_dir: Path) -> dict:
             figures["augment_300"] = a = _augment(tmp)
             r = a["runs"]
             print(f"augmentation, {a['parts']} parts, 2 workers: threads {r['threads']['wall_s']} s, "
-                  f"Dask LocalCluster {r['dask']['wall_s']} s ({a['dask_vs_threads']}x), plain "
+                  f"Dask LocalCluster started by the run {r['dask']['wall_s']} s ({a['dask_vs_threads']}x), "
+                  f"already running {r['dask_running']['wall_s']} s ({a['running_dask_vs_threads']}x), plain "
                   f"processes {r['processes']['wall_s']} s ({a['processes_vs_threads']}x)", flush=True)
         if "expand" in which:
             figures["expand"] = e = _expand(tmp)
