@@ -9,7 +9,7 @@ import pytest
 from tacpat.cell import JobContext, PerceptionContext, open_cell, pack_part
 from tacpat.cell.jobs import prepare_job
 from tacpat.cell.mounting import T_tool_part_from_imprint, paper_y_ref_mm
-from tacpat.cell.pack import nominal_grasp
+from tacpat.cell.pack import nominal_grasp, resolve_symmetry
 from tacpat.cell.transforms import inv, rot_z, translation
 from tacpat.config import load_line_config
 from tacpat.library import load_library
@@ -43,9 +43,13 @@ def test_one_part_picked_identified_and_inserted_into_its_box(setup, tmp_path):
     assert [s for s in events if s != "done"] == ["pick", "tactile", "identify", "move", "insert"]
     for key in ("T_base_part_camera", "T_gripper_part_estimated", "T_gripper_part_true", "T_base_tool_place"):
         assert r.poses[key].shape == (4, 4)
-    # the estimate is what the tactile refinement is for: sub-0.1 mm where the camera was off by mm
-    err = r.poses["T_gripper_part_true"][:3, 3] - r.poses["T_gripper_part_estimated"][:3, 3]
-    assert np.abs(err).max() < 0.1
+    # the estimate is what the tactile refinement is for: at the pattern, sub-0.1 mm where the
+    # camera was off by millimetres; the in-plane angle within a degree
+    c = np.asarray(job.rows[0]["T_part_pattern"]).reshape(4, 4)[:, 3]
+    T_true, T_est = r.poses["T_gripper_part_true"], r.poses["T_gripper_part_estimated"]
+    assert np.abs((T_true @ c - T_est @ c)[:3]).max() < 0.1
+    d = T_true[:3, :3] @ T_est[:3, :3].T
+    assert np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))) < 1.0
     assert r.frame is not None and r.frame.truth.pattern_id == r.expected_pattern
     # the world on disk says the part is in its box; a resumed cell finds an empty table
     world = json.loads((tmp_path / "world" / "world.json").read_text())
@@ -127,7 +131,8 @@ def test_a_part_in_the_gripper_when_the_run_died_is_back_on_the_table(setup, tmp
     with open_cell(cfg, seed=7, world_dir=tmp_path / "w") as cell:
         cell.load_job(job_dir)
         (det,) = cell.detect()
-        cell.pick(det.T_base_part @ nominal_grasp(job.models[det.model], cfg.cell.sensor_mount))
+        T_part = resolve_symmetry(det.T_base_part, det.yaw_symmetry_deg)     # the camera's cube: 90 deg
+        cell.pick(T_part @ nominal_grasp(job.models[det.model], cfg.cell.sensor_mount))
         assert json.loads((tmp_path / "w" / "world.json").read_text())["parts"][0]["location"] == "gripper"
         # killed here: no place, no close
     with open_cell(cfg, seed=8, world_dir=tmp_path / "w") as cell:

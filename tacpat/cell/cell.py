@@ -94,6 +94,9 @@ class Cell:
         self.world = World.open(world_dir) if self.simulated else None
         self.camera = None
         self.models: dict[str, str] = {}          # model (manifest entry id) -> source STL
+        for p in self.world.parts if self.world is not None else []:
+            if p.source_stl:
+                self.models.setdefault(p.model, p.source_stl)   # a resumed world knows its models
         self._source_meshes: dict[str, object] = {}
 
     # --- lifecycle ---------------------------------------------------------------------------
@@ -157,7 +160,8 @@ class Cell:
             T = self._free_spot(g.radius_mm, yaw_range_deg)
             T[2, 3] = self.cfg.table.height_mm - g.z_min_mm
             self.world.parts.append(WorldPart(r["part"], r["line"], stl, r["pattern_id"], r["destination"],
-                                              list(r["T_part_pattern"]), "table", T.ravel().tolist()))
+                                              list(r["T_part_pattern"]), "table", T.ravel().tolist(),
+                                              r["source_stl"]))
             added += 1
         self.world.save()
         return added
@@ -242,8 +246,8 @@ class Cell:
             self.held = "held"          # a real cell does not know which part until it is identified
         self.robot.move_to(self.hover(T_base_tool), slow=True, what="lift")
         if not grip.object_detected:
-            reason = self.last_grasp_reason or "gripper closed on nothing"
-            raise DeviceFault(f"grasp: {reason}")
+            reason = self.last_grasp_reason or "grasp: the gripper closed on nothing"
+            raise DeviceFault(reason)
         return grip
 
     def _sim_close(self) -> None:
@@ -252,7 +256,7 @@ class Cell:
         near = sorted(self.world.on_table(), key=lambda p: np.hypot(*(p.pose[:2, 3] - T_tool[:2, 3])))
         if not near or np.hypot(*(near[0].pose[:2, 3] - T_tool[:2, 3])) > _GRASP_SEARCH_MM:
             self.gripper.will_close_on(None)
-            self.last_grasp_reason = "no part between the pads"
+            self.last_grasp_reason = "grasp: no part between the pads"
             return
         part = near[0]
         g = self.geometry(part.stl)

@@ -168,34 +168,44 @@ def run_table2(config, seed: int, out_dir: Path, repeats: int = 5, echo=print) -
     return result
 
 
-def run_pack(config, seed: int, out_dir: Path, echo=print) -> dict:
+def run_pack(config, seed: int, out_dir: Path, runs: int = 1, echo=print) -> dict:
+    """``runs`` independent packs (seeds seed .. seed + runs - 1) of stairs, cylinder and cube."""
     _library, job, perception = _setup(config, out_dir, {"stairs": 1, "cylinder": 1, "cube": 1})
     full = dataclasses.replace(job, candidates=None)       # identified against the whole library
-    rows = []
-    with open_cell(config, seed=seed, world_dir=out_dir / "work" / f"world-{seed}") as cell:
-        cell.load_job(job.job_dir)
-        for _attempt in range(2 * len(job.rows)):          # each part at most twice
-            dets = cell.detect()
-            if not dets:
-                break
-            r = pack_part(cell, dets[0], full, perception)
-            row = {"part": r.part, "detected_model": r.detected_model, "expected_pattern": r.expected_pattern,
-                   "identified_pattern": r.identified_pattern, "box": r.box, "status": r.status,
-                   "reason": r.reason, "y_ref_mm": r.y_ref_mm,
-                   "refinement_x_mm": None if r.refinement_mm_deg is None else r.refinement_mm_deg[0],
-                   "refinement_y_mm": None if r.refinement_mm_deg is None else r.refinement_mm_deg[1],
-                   "refinement_theta_deg": None if r.refinement_mm_deg is None else r.refinement_mm_deg[2],
-                   "insertion": r.insertion_reason,
-                   "destination": (job.row_for_pattern(r.expected_pattern) or {}).get("destination")
-                   if r.expected_pattern is not None else None}
-            rows.append(row)
-            if echo:
-                echo(f"  pack: {r.detected_model}: {r.status} -> {r.box} ({r.reason or r.insertion_reason})")
-    packed = sum(r["status"] == "inserted" for r in rows)
-    wrong = sum(r["status"] == "inserted" and r["box"] != r["destination"] for r in rows)
-    result = {"parts": len(job.rows), "packed": packed, "wrong_box": wrong,
-              "rejected": sum(r["status"] != "inserted" for r in rows), "rows": rows, "seed": seed,
-              "depth_kind": _depth_kind(config)}
+    rows, finals = [], []
+    for run in range(runs):
+        s = seed + run
+        world_dir = out_dir / "work" / f"world-{s}"
+        if (world_dir / "world.json").is_file():
+            (world_dir / "world.json").unlink()              # a fresh table for every run
+        with open_cell(config, seed=s, world_dir=world_dir) as cell:
+            cell.load_job(job.job_dir)
+            tried: dict[str, int] = {}
+            while True:
+                dets = [d for d in cell.detect() if tried.get(d.truth_name, 0) < 2]   # each part at most twice
+                if not dets:
+                    break
+                tried[dets[0].truth_name] = tried.get(dets[0].truth_name, 0) + 1
+                r = pack_part(cell, dets[0], full, perception)
+                rows.append({"run": run, "seed": s, "attempt": tried[dets[0].truth_name], "part": r.part,
+                             "truth_part": dets[0].truth_name, "detected_model": r.detected_model,
+                             "expected_pattern": r.expected_pattern, "identified_pattern": r.identified_pattern,
+                             "box": r.box, "status": r.status, "reason": r.reason, "y_ref_mm": r.y_ref_mm,
+                             "refinement_x_mm": None if r.refinement_mm_deg is None else r.refinement_mm_deg[0],
+                             "refinement_y_mm": None if r.refinement_mm_deg is None else r.refinement_mm_deg[1],
+                             "refinement_theta_deg": None if r.refinement_mm_deg is None else r.refinement_mm_deg[2],
+                             "insertion": r.insertion_reason})
+                if echo:
+                    echo(f"  pack run {run}: {r.detected_model}: {r.status} -> {r.box} "
+                         f"({r.reason or r.insertion_reason})")
+            finals += [{"run": run, "part": p.name, "destination": p.destination, "location": p.location}
+                       for p in cell.world.parts]
+    packed = sum(f["location"] == f["destination"] for f in finals)
+    wrong = sum(f["location"] not in (f["destination"], "REJECT", "table") for f in finals)
+    result = {"parts": len(finals), "packed": packed, "wrong_box": wrong,
+              "rejected": sum(f["location"] == "REJECT" for f in finals),
+              "left_on_table": sum(f["location"] == "table" for f in finals),
+              "attempts": len(rows), "runs": runs, "rows": rows, "seed": seed, "depth_kind": _depth_kind(config)}
     _write(out_dir, "pack", rows, result, _pack_md(result, config))
     return result
 
@@ -266,16 +276,17 @@ def _table2_md(rows, seed, repeats, config) -> str:
 
 def _pack_md(res, config) -> str:
     lines = [f"# Pack (§IV-C, simulated): seed {res['seed']}", "",
-             (f"Command: `tacpat experiment pack --seed {res['seed']}`; tactile depth: {_depth_kind(config)}; "
-              "identified against the whole library."), "",
-             (f"Parts {res['parts']}, packed {res['packed']}, wrong box {res['wrong_box']}, rejected {res['rejected']} "
-              "(paper: 3 of 3 packed)."), "",
-             "| detected | part | pattern (true / identified) | status | box | Y_ref mm | correction x / y mm, theta deg | reason |",
-             "|---|---|---|---|---|---|---|---|"]
+             (f"Command: `tacpat experiment pack --seed {res['seed']} --runs {res['runs']}`; tactile depth: "
+              f"{_depth_kind(config)}; identified against the whole library; each part tried at most twice."), "",
+             (f"Parts {res['parts']} ({res['runs']} runs of 3), packed {res['packed']}, wrong box {res['wrong_box']}, "
+              f"rejected {res['rejected']}, left on the table {res['left_on_table']}, attempts {res['attempts']} "
+              "(paper: 3 of 3 packed, one run)."), "",
+             "| run | detected | part | pattern (true / identified) | status | box | Y_ref mm | correction x / y mm, theta deg | reason |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         ref = "" if r["refinement_y_mm"] is None else (f"{r['refinement_x_mm']:+.2f} / {r['refinement_y_mm']:+.2f}, "
                                                       f"{r['refinement_theta_deg']:+.2f}")
         yref = "" if r["y_ref_mm"] is None else f"{r['y_ref_mm']:+.3f}"
-        lines.append(f"| {r['detected_model']} | {r['part']} | {r['expected_pattern']} / {r['identified_pattern']} | "
+        lines.append(f"| {r['run']} | {r['detected_model']} | {r['part']} | {r['expected_pattern']} / {r['identified_pattern']} | "
                      f"{r['status']} | {r['box']} | {yref} | {ref} | {r['reason'] or r['insertion'] or ''} |")
     return "\n".join(lines) + "\n"

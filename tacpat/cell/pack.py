@@ -31,6 +31,9 @@ from tacpat.cell.transforms import angle_about_deg, inv, rot_z, translation
 from tacpat.errors import TacpatError
 
 REJECT = "REJECT"
+# A footprint whose radius varies less than this about its centre looks round to a depth camera
+# with millimetres of noise (the sample cylinder's 0.6 mm gripping flat): its yaw comes from the layout.
+ROUND_TOL_MM = 1.0
 STAGES = ("detect", "pick", "tactile", "identify", "move", "insert")
 
 
@@ -43,6 +46,7 @@ class ModelInfo:
     source_stl: str
     width_mm: float
     z_min_mm: float
+    round_footprint: bool = False       # within ROUND_TOL_MM of a circle: the camera cannot tell its yaw
 
 
 @dataclass(frozen=True)
@@ -77,7 +81,8 @@ class JobContext:
                 continue
             T = np.asarray(r["T_part_pattern"], float).reshape(4, 4)
             v = np.asarray(trimesh.load(job_dir / r["output_stl"], force="mesh").vertices, float)
-            models[r["line"]] = ModelInfo(r["line"], T, r["source_stl"], closing_width_mm(v, T), float(v[:, 2].min()))
+            models[r["line"]] = ModelInfo(r["line"], T, r["source_stl"], closing_width_mm(v, T), float(v[:, 2].min()),
+                                          _round_footprint(v))
         return cls(rows[0]["job"], job_dir, rows, sorted({int(r["pattern_id"]) for r in rows}),
                    str(library.version), models)
 
@@ -128,6 +133,17 @@ class PartResult:
     frame: object | None = field(default=None, repr=False, compare=False)
     poses: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
     refinement_mm_deg: tuple[float, float, float] | None = None
+
+
+def _round_footprint(vertices_mm: np.ndarray) -> bool:
+    from scipy.spatial import ConvexHull
+
+    xy = vertices_mm[:, :2]
+    hull = xy[ConvexHull(xy).vertices]
+    c = 0.5 * (hull.min(axis=0) + hull.max(axis=0))
+    r = np.hypot(*(hull - c).T)
+    # the hull's vertices lie on the outline; the radius between them dips only by the sagitta
+    return bool(r.max() - r.min() < ROUND_TOL_MM)
 
 
 def nominal_grasp(model: ModelInfo, mount) -> np.ndarray:
@@ -218,7 +234,8 @@ def pack_part(cell: Cell, detection, job: JobContext, perception: PerceptionCont
         return result("fault", f"detected model {detection.model!r} is not in job {job.job_id} "
                                f"(models: {sorted(job.models)})")
     T_tool_part_nominal = inv(nominal_grasp(model, mount))
-    T_base_part_grasp = resolve_symmetry(poses["T_base_part_camera"], getattr(detection, "yaw_symmetry_deg", 360.0),
+    symmetry = 0.0 if model.round_footprint else getattr(detection, "yaw_symmetry_deg", 360.0)
+    T_base_part_grasp = resolve_symmetry(poses["T_base_part_camera"], symmetry,
                                          cc.detector.layout_yaw_deg, cc.grasp_sim.max_yaw_deg)
     T_base_tool_grasp = T_base_part_grasp @ nominal_grasp(model, mount)
     try:

@@ -32,6 +32,7 @@ class WorldPart:
     T_part_pattern: list[float]  # 16, row-major
     location: str = "table"      # table | gripper | <box id> | REJECT
     T_base_part: list[float] = field(default_factory=lambda: np.eye(4).ravel().tolist())
+    source_stl: str = ""         # the model's STL before carving (what the 3D camera registers)
 
     @property
     def pose(self) -> np.ndarray:

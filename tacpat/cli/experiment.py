@@ -76,12 +76,14 @@ def table2(seed: SeedOpt = 0, repeats: Annotated[int, typer.Option("--repeats", 
 
 
 @app.command("pack")
-def pack(seed: SeedOpt = 0, as_json: JsonOpt = False, out: OutOpt = Path("out/experiments"),
+def pack(seed: SeedOpt = 0, runs: Annotated[int, typer.Option("--runs", min=1, help="independent packs "
+                                                                                     "(seeds seed, seed+1, ...)")] = 1,
+         as_json: JsonOpt = False, out: OutOpt = Path("out/experiments"),
          grasp: GraspOpt = None, config: ConfigOpt = None) -> None:
     """§IV-C: stairs, cylinder and cube at random positions, identified against the whole library, packed."""
     from tacpat.cell.experiments import run_pack
 
-    res = run_pack(_config(config, grasp), seed, out, echo=_say(as_json))
+    res = run_pack(_config(config, grasp), seed, out, runs=runs, echo=_say(as_json))
     if as_json:
         typer.echo(json.dumps(res, default=float))
     else:
