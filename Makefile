@@ -31,3 +31,10 @@ clean:
 lock: $(VENV)/.installed
 	$(VENV)/bin/uv pip compile pyproject.toml --extra dev --python-version 3.11 \
 	  --python-platform x86_64-manylinux_2_35 -o requirements.lock
+
+# The paper's experiments in the simulated cell (docs/experiments.md); results in out/experiments.
+.PHONY: experiments
+experiments: $(VENV)/.installed
+	$(VENV)/bin/tacpat experiment table1 --trials 1000 --seed 0
+	$(VENV)/bin/tacpat experiment table2 --seed 0 --repeats 5
+	$(VENV)/bin/tacpat experiment pack --seed 0 --runs 20

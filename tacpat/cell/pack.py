@@ -295,10 +295,12 @@ def pack_part(cell: Cell, detection, job: JobContext, perception: PerceptionCont
         return result("inserted", None, box=box.id, inserted=True, insertion_reason=ins.reason, **idk)
     except CellStopped:
         raise
-    except (DeviceFault, WorkspaceViolation) as exc:
+    except TacpatError as exc:   # a device fault, a refused move, a sensor read error: this part only
         if cell.held is not None:
             try:
                 cell.to_reject_bin()
-            except (DeviceFault, WorkspaceViolation):
-                pass
+            except CellStopped:
+                raise
+            except TacpatError as again:
+                return result("fault", f"{exc}; and the reject bin could not be reached: {again}")
         return result("fault", str(exc))
