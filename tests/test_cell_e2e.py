@@ -137,3 +137,19 @@ def test_a_part_in_the_gripper_when_the_run_died_is_back_on_the_table(setup, tmp
         # killed here: no place, no close
     with open_cell(cfg, seed=8, world_dir=tmp_path / "w") as cell:
         assert [d.truth_name for d in cell.detect()] == [job.rows[0]["part"]]
+
+
+def test_a_sensor_read_error_is_a_fault_and_the_part_goes_to_the_reject_bin(setup):
+    from tacpat.errors import TacpatError
+
+    cfg, _lib, job_dir, job, perception = setup
+    with open_cell(cfg, seed=9) as cell:
+        cell.load_job(job_dir)
+        (det,) = cell.detect()
+
+        def broken():
+            raise TacpatError("GelSight Mini: 5 failed reads in a row")
+        cell.sensor.capture = broken
+        r = pack_part(cell, det, job, perception)
+        assert r.status == "fault" and "failed reads" in r.reason
+        assert cell.world.parts[0].location == "REJECT" and cell.held is None
