@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
+from tacpat.coordinates import mm_from_px, px_from_mm
 from tacpat.errors import TacpatError
 from tacpat.frame import GroundTruth, TactileFrame, load_frame, save_frame
-from tacpat.coordinates import mm_from_px, px_from_mm
 from tacpat.pattern import rasterize_mask
 
 
@@ -63,3 +63,46 @@ def test_pixel_convention_centre_and_axes():
     v9, u9 = np.nonzero(m90)
     assert u0.mean() > 160 and abs(v0.mean() - 119.5) < 1
     assert v9.mean() > 120 and abs(u9.mean() - 159.5) < 1
+
+
+def test_old_frame_without_depth_kind_loads_as_exact(tmp_path):
+    f = _frame()
+    # exactly the keys a frame file had before depth_kind / true_depth_mm existed
+    np.savez(tmp_path / "old.npz", rgb=f.rgb, depth_mm=f.depth_mm, mm_per_px=np.float64(0.0634),
+             timestamp_s=np.float64(1.0), sensor_id=np.str_("sim:gelsight_mini"),
+             background_rgb=f.rgb, true_pattern_id=np.int64(7), true_x_mm=np.float64(0.1),
+             true_y_mm=np.float64(-0.2), true_theta_deg=np.float64(1.5))
+    g = load_frame(tmp_path / "old.npz")
+    assert g.depth_kind == "exact" and g.true_depth_mm is None
+    assert np.array_equal(g.depth_mm, f.depth_mm) and g.truth == GroundTruth(7, 0.1, -0.2, 1.5)
+
+
+def test_signed_reconstructed_depth_and_true_depth_roundtrip(tmp_path):
+    f = _frame()
+    signed = f.depth_mm - np.float32(0.05)          # a recess reads below the face: negative
+    true = np.abs(f.depth_mm) + np.float32(0.5)
+    r = TactileFrame(rgb=f.rgb, depth_mm=signed, mm_per_px=0.0634, timestamp_s=0.0, sensor_id="x",
+                     depth_kind="reconstructed", true_depth_mm=true)
+    g = load_frame(save_frame(r, tmp_path / "r.npz"))
+    assert g.depth_kind == "reconstructed" and (g.depth_mm < 0).any()
+    assert np.array_equal(g.depth_mm, signed) and np.array_equal(g.true_depth_mm, true)
+
+
+def test_refuses_nan_depth_and_bad_depth_kind(tmp_path):
+    f = _frame()
+    depth = f.depth_mm.copy()
+    depth[3, 4] = np.nan
+    np.savez(tmp_path / "nan.npz", rgb=f.rgb, depth_mm=depth, mm_per_px=0.0634, timestamp_s=0.0,
+             sensor_id="x")
+    with pytest.raises(TacpatError, match=r"nan\.npz: 'depth_mm' has 1 non-finite value"):
+        load_frame(tmp_path / "nan.npz")
+    with pytest.raises(TacpatError, match="'depth_mm' has 1 non-finite"):
+        TactileFrame(rgb=f.rgb, depth_mm=depth, mm_per_px=0.0634, timestamp_s=0.0, sensor_id="x")
+    np.savez(tmp_path / "kind.npz", rgb=f.rgb, depth_mm=f.depth_mm, mm_per_px=0.0634,
+             timestamp_s=0.0, sensor_id="x", depth_kind="guessed")
+    with pytest.raises(TacpatError, match="'depth_kind' must be one of"):
+        load_frame(tmp_path / "kind.npz")
+    np.savez(tmp_path / "td.npz", rgb=f.rgb, depth_mm=f.depth_mm, mm_per_px=0.0634,
+             timestamp_s=0.0, sensor_id="x", true_depth_mm=np.zeros((2, 2), np.float32))
+    with pytest.raises(TacpatError, match="'true_depth_mm' must be"):
+        load_frame(tmp_path / "td.npz")
