@@ -29,6 +29,12 @@ sensor:
     marker_radius_mm: 0.2
     supersample: 8            # sub-pixels per axis when rasterising the engraving outline
     lookup_reference: flat    # flat | taxim (see docs)
+    depth_mode: reconstructed # reconstructed: depth from colour, as a real sensor; exact: diagnosis only
+    blur_sigma_mm: 0.0        # measurement blur (optics, coating) of what the camera sees, mm
+    recess_fill: null         # how far the gel enters a recess, fraction of press depth; null: model's own
+    noise_scale: 1.0          # multiplies the measured colour noise (the calibration sees it too)
+    sensor_model: mini        # mini (GelSight Mini) | gelsight (taxim's other GelSight, domed gel)
+    calibration_source: simulated  # simulated: ball presses of the simulated sensor | real: taxim's presses
   gelsight_mini:              # the real sensor (backend: gelsight_mini); docs/sensor_real.md
     device_name: GelSight Mini  # matched in /sys/class/video4linux/*/name
     device_path: null           # or a fixed /dev/v4l/by-id/... path

@@ -55,6 +55,12 @@ class SimSensorConfig(_Section):
     marker_radius_mm: float = Field(0.2, gt=0)
     supersample: int = Field(8, ge=1, le=32)
     lookup_reference: Literal["flat", "taxim"] = "flat"
+    depth_mode: Literal["reconstructed", "exact"] = "reconstructed"  # exact: diagnosis only
+    blur_sigma_mm: float = Field(0.0, ge=0)       # measurement blur of optics and coating
+    recess_fill: float | None = Field(None, ge=0, le=1)  # None: the elastic model's own
+    noise_scale: float = Field(1.0, ge=0)         # multiplies the measured colour noise
+    sensor_model: Literal["mini", "gelsight"] = "mini"   # which real taxim calibration
+    calibration_source: Literal["simulated", "real"] = "simulated"  # presses the LUT is made from
 
 
 class GelSightMiniConfig(_Section):

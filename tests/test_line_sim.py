@@ -1,6 +1,7 @@
 """The line end to end on the simulated cell: carve -> grasp the carved mesh -> identify."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -28,7 +29,8 @@ def test_carved_cube_with_its_top_edge_in_view_is_identified(library, pattern_id
     cube = sample_parts.cube()
     placement = find_placement(cube, pattern, CarveSettings.from_config(config.augment))
     part = carve(cube, pattern, placement).mesh
-    params = SimParams.from_config(config.sensor)
+    # exact indentation (diagnosis mode): the segmenter still reads absolute depth (issue 8)
+    params = replace(SimParams.from_config(config.sensor), depth_mode="exact")
     sensor = SimulatedGelSight(params, seed=pattern_id)
     sensor.set_contact(Contact(pattern=pattern, x_mm=pose[0], y_mm=pose[1], theta_deg=pose[2],
                                part_mesh=part,
@@ -47,7 +49,11 @@ def test_demo_runs_the_sample_job_and_sends_every_part_to_its_box(tmp_path):
     from tacpat.demo import run_demo
 
     lines = []
-    summary = run_demo(tmp_path, seed=1, echo=lines.append)
+    # exact indentation (diagnosis mode): the segmenter still reads absolute depth (issue 8)
+    config = load_line_config()
+    sim = config.sensor.sim.model_copy(update={"depth_mode": "exact"})
+    config = config.model_copy(update={"sensor": config.sensor.model_copy(update={"sim": sim})})
+    summary = run_demo(tmp_path, seed=1, echo=lines.append, config=config)
     assert summary["job"]["augmented"] == 5 and summary["job"]["failed"] == 0
     assert summary["wrong"] == 0
     assert summary["identified_correctly"] == len(summary["grasps"]) == 5

@@ -35,7 +35,9 @@ def test_tiny_evaluation_writes_results_summary_and_plots(tmp_path):
     lib = PatternLibrary(base.table.iloc[:40].reset_index(drop=True), base.spec)
     catalog = save_library(lib, tmp_path / "lib.parquet")
     cfg_path = tmp_path / "line_config.yaml"
-    cfg_path.write_text(f"library:\n  catalog: {catalog}\nperception:\n  cache_dir: {tmp_path / 'cache'}\n")
+    # exact indentation (diagnosis mode): the evaluation's segmenter still reads absolute depth
+    cfg_path.write_text(f"library:\n  catalog: {catalog}\nperception:\n  cache_dir: {tmp_path / 'cache'}\n"
+                        "sensor:\n  sim:\n    depth_mode: exact\n")
     cfg = load_line_config(cfg_path)
     out = tmp_path / "eval"
     summary = run_campaigns(catalog, cfg, out, ["default", "outside20"], grasps=4, hard_grasps=3, seed=0,

@@ -20,7 +20,13 @@ from tacpat.sensor.calibration import (
     save_calibration,
     summarise,
 )
-from tacpat.sensor.reconstruct import fit_sphere, measure_ball_press, poisson_depth_px
+from tacpat.sensor.reconstruct import (
+    depth_mm_from_gradients,
+    fit_sphere,
+    measure_ball_press,
+    poisson_depth_px,
+    poisson_depth_px_dirichlet,
+)
 from tacpat.sensor.taxim_data import calibration_dir
 
 MM_PER_PX = 0.0295  # Taxim's GelSight Mini data: 640 x 480 at 0.0295 mm/px
@@ -53,8 +59,23 @@ def test_poisson_integrates_a_sphere_cap_back():
     z = _sphere_cap((120, 160), (83.3, 55.7), 40.0, 10.0)
     gy, gx = np.gradient(z)
     zr = poisson_depth_px(gx, gy)
-    assert np.abs(zr - z).max() < 0.3  # px, with z up to 10 px
-    assert zr[0].max() == 0 and zr[:, -1].max() == 0
+    assert abs(float(zr.mean())) < 1e-3  # gradients fix the height up to a constant: mean 0
+    # relative to the untouched gel (the median pixel) the cap comes back
+    assert np.abs((zr - np.median(zr)) - z).max() < 0.3  # px, with z up to 10 px
+    depth = depth_mm_from_gradients(gx, gy, 0.05)
+    assert np.abs(depth - z * 0.05).max() < 0.3 * 0.05 and depth.dtype == np.float32
+
+
+def test_poisson_free_boundary_keeps_contact_across_the_border():
+    # a face tilted across the whole view (no untouched border): a ramp. The free (Neumann)
+    # boundary integrates it back; the old zero-border solver cannot (it pins the border to 0).
+    v, u = np.mgrid[0:90, 0:120].astype(float)
+    z = 0.1 * u + 0.05 * v
+    gy, gx = np.gradient(z)
+    zr = poisson_depth_px(gx, gy)
+    assert np.abs((zr - zr.mean()) - (z - z.mean())).max() < 1e-3
+    zd = poisson_depth_px_dirichlet(gx, gy)
+    assert np.abs((zd - zd.mean()) - (z - z.mean())).max() > 1.0
 
 
 def test_measure_ball_press_on_an_exact_cap():

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from tacpat.config import load_line_config
+from tacpat.coordinates import px_from_mm
 from tacpat.errors import TacpatError
 from tacpat.frame import load_frame, save_frame
-from tacpat.coordinates import px_from_mm
 from tacpat.pattern import Pattern, rasterize_mask, triangle_areas_mm2
 from tacpat.sensor.base import TactileSensor
 from tacpat.sensor.sim import (
@@ -43,8 +43,8 @@ L = _l_pattern()
 
 
 def _recess(frame, press_mm=PRESS_MM, drop_mm=0.05):
-    """Pixels where the gel is clearly less indented than the pressed face: the engraving."""
-    return frame.depth_mm < press_mm - drop_mm
+    """Pixels where the gel is clearly less indented than the pressed face: the engraving (truth)."""
+    return frame.true_depth_mm < press_mm - drop_mm
 
 
 def _iou(a, b):
@@ -71,9 +71,12 @@ def test_frame_has_the_documented_contents_and_round_trips(tmp_path):
     assert f.background_rgb.shape == f.rgb.shape and f.mm_per_px == pytest.approx(0.0634)
     assert f.truth.pattern_id == 7 and (f.truth.x_mm, f.truth.y_mm, f.truth.theta_deg) == (0.3, -0.2, 12.0)
     assert f.usable and f.sensor_id.startswith("sim:")
-    assert f.depth_mm.max() == pytest.approx(PRESS_MM, abs=1e-6) and f.depth_mm.min() >= 0
+    # depth_mm is the reconstruction from colour; the exact indentation travels as truth
+    assert f.depth_kind == "reconstructed" and f.true_depth_mm.dtype == np.float32
+    assert f.true_depth_mm.max() == pytest.approx(PRESS_MM, abs=1e-6) and f.true_depth_mm.min() >= 0
     g = load_frame(save_frame(f, tmp_path / "f.npz"))
     assert np.array_equal(g.rgb, f.rgb) and np.array_equal(g.depth_mm, f.depth_mm)
+    assert g.depth_kind == "reconstructed" and np.array_equal(g.true_depth_mm, f.true_depth_mm)
     assert g.truth == f.truth and np.array_equal(g.background_rgb, f.background_rgb)
 
 
@@ -147,17 +150,17 @@ def test_recess_is_not_filled_it_shows_as_low_indentation_inside_the_contact():
     v, u = np.mgrid[:240, :320]
     face = np.hypot(u - 159.5, v - 119.5) > 4.0 / PARAMS.mm_per_px  # 4 mm from the centre
     # the face around the pattern presses the gel by the press depth ...
-    assert np.allclose(f.depth_mm[face], PRESS_MM, atol=1e-3)
+    assert np.allclose(f.true_depth_mm[face], PRESS_MM, atol=1e-3)
     # ... while over the recess the gel bulges in only partly: lower, but not back to 0, and
     # nowhere near the recess bottom (press - 1 mm < 0 would mean filled)
-    recess_depth = f.depth_mm[recess]
+    recess_depth = f.true_depth_mm[recess]
     assert recess_depth.min() > 0.05 and recess_depth.min() < PRESS_MM - 0.1
     assert recess_depth.mean() < PRESS_MM - 0.05
 
 
 def test_elastic_spread_rounds_the_recess_edges():
     f = _frame()
-    row = f.depth_mm[120, :]
+    row = f.true_depth_mm[120, :]
     # along a row through the pattern the depth changes smoothly: many intermediate values between
     # the recess floor and the face, no single-pixel step
     low, high = row.min(), PRESS_MM
@@ -173,17 +176,17 @@ def test_gel_never_passes_through_the_part():
                        recess_fraction=cover, recess_depth_mm=L.depth_mm)
     face_intrusion = -(grid.crop(face) - (grid.crop(face).min() + PRESS_MM))
     on_face = grid.crop(cover) == 0
-    assert (f.depth_mm[on_face] >= face_intrusion[on_face] - 1e-5).all()
-    assert f.depth_mm.max() == pytest.approx(PRESS_MM, abs=1e-5)
+    assert (f.true_depth_mm[on_face] >= face_intrusion[on_face] - 1e-5).all()
+    assert f.true_depth_mm.max() == pytest.approx(PRESS_MM, abs=1e-5)
 
 
 def test_tilt_gives_partial_contact():
     f = _frame(tilt_y_deg=3.0)  # face closer to the camera at +x
-    left, right = f.depth_mm[:, :40], f.depth_mm[:, -40:]
+    left, right = f.true_depth_mm[:, :40], f.true_depth_mm[:, -40:]
     assert (left == 0).all()
     assert right.max() == pytest.approx(PRESS_MM, abs=1e-3)
     f2 = _frame(tilt_x_deg=3.0)  # about x: z grows with y, so the top rows touch
-    assert f2.depth_mm[:30].max() > 0.3 and (f2.depth_mm[-30:] == 0).all()
+    assert f2.true_depth_mm[:30].max() > 0.3 and (f2.true_depth_mm[-30:] == 0).all()
 
 
 def test_pattern_partly_outside_the_view_still_renders():
@@ -192,7 +195,12 @@ def test_pattern_partly_outside_the_view_still_renders():
     assert 0 < truth.sum() < rasterize_mask(L.triangles_mm, PARAMS.mm_per_px, PARAMS.shape_hw).sum()
     assert _iou(_recess(f), truth) > 0.5 and f.usable and f.truth.x_mm == 9.5
     outside = _frame(x=30.0)
-    assert not _recess(outside).any() and outside.usable  # the face still presses the gel
+    # the face still presses the gel evenly (truth) ...
+    assert not _recess(outside).any() and outside.true_depth_mm.min() == pytest.approx(PRESS_MM)
+    # ... but an evenly pressed flat face looks like the background, so the sensor, like a real
+    # GelSight, sees no contact (the real driver's check, tacpat/sensor/gelsight_mini.py)
+    assert not outside.usable and "no contact" in outside.unusable_reason
+    assert (outside.depth_mm == 0).all()
 
 
 # --- optics ----------------------------------------------------------------------------------
@@ -208,7 +216,7 @@ def test_flat_face_is_invisible_in_colour_except_at_the_pattern_outline():
     assert diff[far].max() <= 2          # evenly pressed flat face: background (rounding only)
     assert diff[truth].max() > 40        # the outline shows strongly
     # the outline, not the interior: colour change concentrates where the depth changes
-    gy, gx = np.gradient(f.depth_mm)
+    gy, gx = np.gradient(f.true_depth_mm)
     slope = np.hypot(gx, gy)
     steep = slope > np.percentile(slope[truth], 75)
     gentle = truth & (slope < np.percentile(slope[truth], 25))
@@ -229,7 +237,7 @@ def test_fast_path_matches_the_plain_implementation():
           "recess_depth_mm": L.depth_mm}
     fast = render_surface(face, **kw)
     plain = render_surface(face, reference_impl=True, **kw)
-    assert np.abs(fast.depth_mm - plain.depth_mm).max() < 0.005 * PRESS_MM
+    assert np.abs(fast.true_depth_mm - plain.true_depth_mm).max() < 0.005 * PRESS_MM
     d = np.abs(fast.rgb.astype(int) - plain.rgb)
     assert d.mean() < 0.05 and np.percentile(d, 99.9) <= 2
 
@@ -279,7 +287,7 @@ def test_simulated_sensor_implements_the_interface():
     assert not empty.usable and "no contact" in empty.unusable_reason and (empty.depth_mm == 0).all()
     sensor.set_contact(Contact(L, x_mm=0.5, y_mm=-0.5, theta_deg=45.0, press_depth_mm=0.4))
     f = sensor.capture()
-    assert f.usable and f.truth.theta_deg == 45.0 and f.depth_mm.max() == pytest.approx(0.4, abs=1e-6)
+    assert f.usable and f.truth.theta_deg == 45.0 and f.true_depth_mm.max() == pytest.approx(0.4, abs=1e-6)
     assert f.timestamp_s > empty.timestamp_s
     g = sensor.capture()
     assert not np.array_equal(f.rgb, g.rgb)  # fresh noise per frame
@@ -294,7 +302,7 @@ def test_sub_pixel_poses_move_the_imprint_without_snapping_to_pixels():
     # the imprint's deficit-weighted centroid follows the pose to 0.2 px (13 um), also for
     # shifts below one pixel (0.0634 mm)
     def centroid(f):
-        w = np.clip(PRESS_MM - f.depth_mm, 0, None)
+        w = np.clip(PRESS_MM - f.true_depth_mm, 0, None)
         v, u = np.mgrid[:240, :320]
         return np.array([(w * u).sum(), (w * v).sum()]) / w.sum()
 
@@ -308,12 +316,15 @@ def test_pressing_deeper_than_the_engraving_reaches_its_bottom():
     # 1.3 mm into the gel with a 1 mm recess: the recess bottom itself presses 0.3 mm
     f = _frame(press_depth_mm=1.3)
     recess = rasterize_mask(L.triangles_mm, PARAMS.mm_per_px, PARAMS.shape_hw)
-    assert f.depth_mm[recess].min() >= 0.3 - 1e-4
-    assert f.depth_mm.max() == pytest.approx(1.3, abs=1e-5)
+    assert f.true_depth_mm[recess].min() >= 0.3 - 1e-4
+    assert f.true_depth_mm.max() == pytest.approx(1.3, abs=1e-5)
 
 
 def test_simulated_frame_converts_to_a_point_cloud_of_the_pressed_gel():
-    f = _frame(x=1.0)
+    # diagnosis mode: depth_mm is the exact indentation, so the cloud is the pressed gel itself
+    f = render_pattern_press(L, 1.0, 0.0, 0.0, params=SimParams(depth_mode="exact"), seed=0,
+                             noise_scale=0.0)
+    assert f.depth_kind == "exact" and np.array_equal(f.depth_mm, f.true_depth_mm)
     pts = f.point_cloud_mm(min_depth_mm=0.01)
     assert pts.shape[1] == 3 and len(pts) > 0.9 * 240 * 320
     assert np.isclose(pts[:, 2].min(), -PRESS_MM, atol=1e-5)  # z = -indentation, towards the camera

@@ -30,10 +30,10 @@ def test_mesh_contact_matches_the_pattern_path_as_the_gel_sees_the_face(carved_b
     sensor.set_contact(Contact(pattern=L, part_mesh=carved_box, T_sensor_part=T_SENSOR_PART,
                                press_depth_mm=PRESS_MM))
     f = sensor.capture()
-    assert f.usable and f.depth_mm.max() == pytest.approx(PRESS_MM, abs=1e-5)
+    assert f.usable and f.true_depth_mm.max() == pytest.approx(PRESS_MM, abs=1e-5)
     # The pattern frame is what the touching sensor sees: the imprint is the pattern, not its mirror.
     as_seen = render_pattern_press(L, params=PARAMS, noise_scale=0.0)
-    assert np.abs(as_seen.depth_mm - f.depth_mm).mean() < 0.003  # mesh edges hold per pixel
+    assert np.abs(as_seen.true_depth_mm - f.true_depth_mm).mean() < 0.003  # mesh edges hold per pixel
     assert _iou(_recess(as_seen), _recess(f)) > 0.85
     mirrored = Pattern(L.pattern_id, L.triangles_mm * np.array([1.0, -1.0]), L.depth_mm)
     assert _iou(_recess(render_pattern_press(mirrored, params=PARAMS, noise_scale=0.0)), _recess(f)) < 0.5
@@ -45,7 +45,7 @@ def test_mesh_pose_alone_sets_the_indentation_without_press_depth(carved_box):
     sensor = SimulatedGelSight(PARAMS, seed=0)
     sensor.set_contact(Contact(part_mesh=carved_box, T_sensor_part=T))
     f = sensor.capture()
-    assert f.depth_mm.max() == pytest.approx(0.3, abs=1e-4) and f.truth is None
+    assert f.true_depth_mm.max() == pytest.approx(0.3, abs=1e-4) and f.truth is None
     T[2, 3] = 0.2                                # 0.2 mm short of the gel: nothing touches
     sensor.set_contact(Contact(part_mesh=carved_box, T_sensor_part=T))
     assert not sensor.capture().usable
@@ -73,7 +73,7 @@ def test_mesh_edge_of_the_part_in_view(carved_box):
     sensor.set_contact(Contact(part_mesh=carved_box, T_sensor_part=T, press_depth_mm=PRESS_MM))
     f = sensor.capture()
     edge_u = 159.5 + 2.0 / PARAMS.mm_per_px
-    row = f.depth_mm[120]
+    row = f.true_depth_mm[120]
     u = np.arange(320)
     assert np.allclose(row[(u > edge_u - 100) & (u < edge_u - 2)], PRESS_MM, atol=1e-3)
     beyond = row[u > edge_u + 1]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -32,6 +33,15 @@ def frame_cmd(
     noise_scale: Annotated[float, typer.Option("--noise-scale", help="sensor noise multiplier")] = 1.0,
     lighting_drift: Annotated[float | None, typer.Option(
         "--lighting-drift", help="LED brightness change, 0.05 = +5 % (default: sensor.sim)")] = None,
+    depth_mode: Annotated[str | None, typer.Option(
+        "--depth-mode", help="reconstructed (depth from colour, as a real sensor; default) or "
+                             "exact (the simulator's indentation, diagnosis only)")] = None,
+    sensor_model: Annotated[str | None, typer.Option(
+        "--sensor-model", help="mini (GelSight Mini) or gelsight (taxim's other GelSight)")] = None,
+    blur_sigma_mm: Annotated[float | None, typer.Option(
+        "--blur-sigma-mm", help="measurement blur of what the camera sees, mm")] = None,
+    recess_fill: Annotated[float | None, typer.Option(
+        "--recess-fill", help="how far the gel enters the recess, 0..1 of the press depth")] = None,
     seed: Annotated[int, typer.Option("--seed", help="noise seed")] = 0,
     catalog: Annotated[Path | None, typer.Option(
         "--catalog", help="pattern catalog (default: library.catalog in line_config.yaml)")] = None,
@@ -59,6 +69,13 @@ def frame_cmd(
         w, h, pitch = RESOLUTIONS[resolution]
         sensor_cfg = sensor_cfg.model_copy(update={"width_px": w, "height_px": h, "mm_per_px": pitch})
     params = SimParams.from_config(sensor_cfg)
+    overrides = {k: v for k, v in (("depth_mode", depth_mode), ("sensor_model", sensor_model),
+                                   ("blur_sigma_mm", blur_sigma_mm), ("recess_fill", recess_fill))
+                 if v is not None}
+    if overrides:
+        if sensor_model is not None and sensor_model != params.sensor_model:
+            overrides.update(noise_std_rgb=None, sensor_id="")  # the other sensor's own noise, id
+        params = replace(params, **overrides)
     frame = render_pattern_press(pattern, x_mm, y_mm, theta_deg, params=params, seed=seed,
                                  tilt_x_deg=tilt_x_deg, tilt_y_deg=tilt_y_deg,
                                  press_depth_mm=press_depth_mm, noise_scale=noise_scale,
@@ -68,14 +85,19 @@ def frame_cmd(
         _write_png(png, frame.rgb)
     summary = {"out": str(out), "pattern_id": pattern_id, "x_mm": x_mm, "y_mm": y_mm,
                "theta_deg": theta_deg, "shape_hw": list(frame.shape_hw), "mm_per_px": frame.mm_per_px,
+               "depth_kind": frame.depth_kind, "sensor_id": frame.sensor_id,
+               "depth_min_mm": round(float(frame.depth_mm.min()), 4),
                "max_depth_mm": round(float(frame.depth_mm.max()), 4),
+               "true_max_depth_mm": round(float(frame.true_depth_mm.max()), 4),
                "usable": frame.usable, "unusable_reason": frame.unusable_reason}
     if as_json:
         typer.echo(json.dumps(summary))
     else:
         typer.echo(f"wrote {out}: pattern {pattern_id} at ({x_mm}, {y_mm}) mm, {theta_deg} deg, "
-                   f"{frame.shape_hw[1]}x{frame.shape_hw[0]} px, max indentation "
-                   f"{summary['max_depth_mm']} mm", err=True)
+                   f"{frame.shape_hw[1]}x{frame.shape_hw[0]} px, {frame.depth_kind} depth "
+                   f"{summary['depth_min_mm']} .. {summary['max_depth_mm']} mm (true indentation "
+                   f"up to {summary['true_max_depth_mm']} mm)"
+                   + ("" if frame.usable else f", UNUSABLE: {frame.unusable_reason}"), err=True)
 
 
 def _write_png(path: Path, rgb) -> None:

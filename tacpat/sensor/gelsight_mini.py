@@ -14,7 +14,9 @@ The GelSight Mini is a plain UVC camera whose video4linux name is "GelSight Mini
    so that every frame obeys :mod:`tacpat.coordinates` (pattern x along columns, y along rows);
 5. averages ``background_frames`` frames at start (nothing may touch the gel then) as the
    background, and computes each frame's ``depth_mm`` from its colour change against it with the
-   colour calibration (:mod:`tacpat.sensor.calibration`, :mod:`tacpat.sensor.reconstruct`).
+   colour calibration (:mod:`tacpat.sensor.calibration`, :mod:`tacpat.sensor.reconstruct`): a
+   relative, signed height map (nothing clipped), ``depth_kind = "reconstructed"``. The simulated
+   sensor runs exactly this (:func:`unusable_reason`, ``ColourCalibration.depth_mm``).
 
 Frames that must not be used are still returned, with ``unusable_reason`` set: a black image
 (lens covered, LEDs off), a saturated image, or no contact at all. A missing camera, a camera that
@@ -358,6 +360,7 @@ class GelSightMini:
             sensor_id=self.sensor_id,
             background_rgb=self.background_rgb,
             unusable_reason=reason,
+            depth_kind="reconstructed",
         )
 
     def close(self) -> None:

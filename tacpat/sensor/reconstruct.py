@@ -1,30 +1,65 @@
-"""Surface gradients -> indentation depth, by Poisson integration, and sphere fitting.
+"""Surface gradients -> relative height map, by Poisson integration, and sphere fitting.
 
 A GelSight image gives, per pixel, the gradient of the gel surface (see
-:mod:`tacpat.sensor.calibration`). The depth map whose gradient is closest to it in the
-least-squares sense solves the Poisson equation ``laplacian(z) = d(gx)/dx + d(gy)/dy``. We solve
-it with zero depth on the image border (Dirichlet): the border of a GelSight image never touches anything, and with
-this boundary the discrete Laplacian is diagonalised by the type-I discrete sine transform, so one
-forward and one inverse DST solve it exactly in O(N log N) (the "fast Poisson solver" of
-GelSight's own reconstruction code).
+:mod:`tacpat.sensor.calibration`). The height map whose gradient is closest to it in the
+least-squares sense solves the Poisson equation ``laplacian(z) = div(g)``. We solve it with a free
+(Neumann) boundary, as GelSight's own reconstruction does (gs_sdk ``poisson_dct_neumaan``): the
+image border may lie on a pressed face, so nothing is assumed about the depth there. With this
+boundary the discrete (5-point, graph) Laplacian is diagonalised by the type-II discrete cosine
+transform, so one forward and one inverse DCT solve the least-squares problem exactly in
+O(N log N); the denominators are precomputed per image size and the solve runs in float32.
+
+Gradients only fix the height up to a constant, so the result is *relative*: it is offset so that
+the image's typical (median) level reads 0, which is the untouched gel around a small contact or
+the face of a part pressed evenly over the view. Indentation is positive, so an engraved recess in
+a pressed face reads negative (a dip relative to the face). The previous solver (zero depth on the
+border, DST-I; :func:`poisson_depth_px_dirichlet`) is kept as the baseline of the benchmark.
 
 Gradients here are dimensionless: ``gx = d(depth_mm)/d(x_mm) = d(depth_px)/d(u_px)``, with x along
-image columns and y along image rows (:mod:`tacpat.coordinates`). Depth is the indentation into the gel,
-positive where pressed.
+image columns and y along image rows (:mod:`tacpat.coordinates`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
-from scipy.fft import dstn, idstn
+from scipy.fft import dctn, dstn, idctn, idstn
 
 from tacpat.errors import TacpatError
 
+# Every 4th pixel per axis is plenty for the median level (a 320 x 240 image gives 4,800 samples).
+_LEVEL_STRIDE_PX = 4
+
+
+def _check_gradients(gx: np.ndarray, gy: np.ndarray) -> None:
+    if gx.shape != gy.shape or gx.ndim != 2 or min(gx.shape) < 3:
+        raise TacpatError(
+            f"gradients must be two equal (H, W) arrays with H, W >= 3, got "
+            f"{np.shape(gx)} and {np.shape(gy)}"
+        )
+
+
+@lru_cache(maxsize=8)
+def _neumann_eigenvalues(shape_hw: tuple[int, int]) -> np.ndarray:
+    """Eigenvalues of the Neumann 5-point Laplacian in the DCT-II basis (the (0, 0) one set to 1)."""
+    h, w = shape_hw
+    ky = 2.0 * np.cos(np.pi * np.arange(h) / h) - 2.0
+    kx = 2.0 * np.cos(np.pi * np.arange(w) / w) - 2.0
+    lam = (ky[:, None] + kx[None, :]).astype(np.float32)
+    lam[0, 0] = 1.0  # the constant mode: fixed afterwards by the level offset
+    lam.setflags(write=False)
+    return lam
+
 
 def poisson_depth_px(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-    """Integrate a gradient field to a depth map (in pixel units), zero on the image border.
+    """Integrate a gradient field to a relative height map (pixel units), free boundary.
+
+    Least squares over the pixel grid's edges: the height difference between neighbours should
+    equal the mean of their two gradients. The normal equations are a Poisson equation with the
+    Neumann Laplacian, solved exactly by DCT-II. The result has mean 0 (see
+    :func:`depth_mm_from_gradients` for the level used in frames).
 
     Parameters
     ----------
@@ -33,23 +68,37 @@ def poisson_depth_px(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
 
     Returns
     -------
-    (H, W) float64 depth in pixels (multiply by mm_per_px for mm). Border pixels are 0.
+    (H, W) float32 height in pixels (multiply by mm_per_px for mm), mean 0.
     """
+    gx = np.asarray(gx, dtype=np.float32)
+    gy = np.asarray(gy, dtype=np.float32)
+    _check_gradients(gx, gy)
+    # gradient on each edge between neighbours: the mean of its two pixels' gradients
+    ex = gx[:, :-1] + gx[:, 1:]
+    ey = gy[:-1, :] + gy[1:, :]
+    ex *= np.float32(0.5)
+    ey *= np.float32(0.5)
+    div = np.zeros(gx.shape, np.float32)
+    div[:, :-1] += ex
+    div[:, 1:] -= ex
+    div[:-1, :] += ey
+    div[1:, :] -= ey
+    spectrum = dctn(div, type=2, norm="ortho", overwrite_x=True)
+    spectrum /= _neumann_eigenvalues(gx.shape)
+    spectrum[0, 0] = 0.0
+    return idctn(spectrum, type=2, norm="ortho", overwrite_x=True)
+
+
+def poisson_depth_px_dirichlet(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """The previous solver (benchmark baseline): zero depth on the image border, DST-I, float64."""
     gx = np.asarray(gx, dtype=float)
     gy = np.asarray(gy, dtype=float)
-    if gx.shape != gy.shape or gx.ndim != 2 or min(gx.shape) < 3:
-        raise TacpatError(
-            f"gradients must be two equal (H, W) arrays with H, W >= 3, got "
-            f"{gx.shape} and {gy.shape}"
-        )
-    # Gradients are sampled at pixel centres; averaging neighbours puts them on the half-pixel
-    # grid of the 5-point Laplacian, i.e. a central-difference divergence. No half-pixel shift.
+    _check_gradients(gx, gy)
     div = np.zeros_like(gx)
     div[:, 1:-1] += 0.5 * (gx[:, 2:] - gx[:, :-2])
     div[1:-1, :] += 0.5 * (gy[2:, :] - gy[:-2, :])
     inner = div[1:-1, 1:-1]
     h, w = inner.shape
-    # Eigenvalues of the 5-point Laplacian with zero Dirichlet boundary, diagonal in DST-I.
     ky = 2.0 * np.cos(np.pi * np.arange(1, h + 1) / (h + 1)) - 2.0
     kx = 2.0 * np.cos(np.pi * np.arange(1, w + 1) / (w + 1)) - 2.0
     spectrum = dstn(inner, type=1) / (ky[:, None] + kx[None, :])
@@ -58,16 +107,23 @@ def poisson_depth_px(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
     return depth
 
 
-def depth_mm_from_gradients(gx: np.ndarray, gy: np.ndarray, mm_per_px: float) -> np.ndarray:
-    """Poisson-integrated indentation depth in mm (float32, >= 0) from dimensionless gradients.
+def relative_level(height: np.ndarray) -> float:
+    """The image's typical level: the median of a regular subsample of the pixels."""
+    return float(np.median(height[::_LEVEL_STRIDE_PX, ::_LEVEL_STRIDE_PX]))
 
-    Small negative values (integration ripple where nothing touches) are clipped to 0 so that
-    the result obeys the frame format (``depth_mm >= 0``).
+
+def depth_mm_from_gradients(gx: np.ndarray, gy: np.ndarray, mm_per_px: float) -> np.ndarray:
+    """Relative height map in mm (float32, signed, indentation positive) from gradients.
+
+    The level is set so that the median pixel reads 0 (:func:`relative_level`); nothing is
+    clipped, so a recess in a pressed face keeps its negative depth.
     """
     if not (mm_per_px > 0):
         raise TacpatError(f"mm_per_px must be positive, got {mm_per_px!r}")
-    depth_mm = poisson_depth_px(gx, gy) * float(mm_per_px)
-    return np.clip(depth_mm, 0.0, None).astype(np.float32)
+    z = poisson_depth_px(gx, gy)
+    z -= np.float32(relative_level(z))
+    z *= np.float32(mm_per_px)
+    return z
 
 
 def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:

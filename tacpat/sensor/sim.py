@@ -33,19 +33,19 @@ Public API (others code against it)::
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
 
+from tacpat.coordinates import T_from_pose_2d, pose_points_mm, px_from_mm
 from tacpat.errors import TacpatError
 from tacpat.frame import GroundTruth, TactileFrame
-from tacpat.coordinates import T_from_pose_2d, pose_points_mm, px_from_mm
 from tacpat.sensor.taxim_data import (
     GelSightMiniCalibration,
-    load_gelsight_mini_calibration,
+    load_taxim_calibration,
     measure_noise_std_rgb,
 )
 
@@ -65,6 +65,8 @@ _EDGE_STEP_MM = 0.05
 _MIN_INDENTATION_MM = 1e-4
 # Marker dots on a GelSight gel are printed dark; they keep this share of the light at their centre.
 _MARKER_TRANSMISSION = 0.35
+#: Default sensor id of each simulated sensor model.
+SENSOR_IDS = {"mini": "sim:gelsight_mini", "gelsight": "sim:gelsight"}
 
 
 @dataclass(frozen=True)
@@ -81,7 +83,8 @@ class SimParams:
         Default indentation of the deepest point of the part into the gel.
     noise_std_rgb : (3,) tuple of float
         Per-pixel Gaussian sensor noise, 0..255 units, per channel (R, G, B). Default: measured on
-        the real frames of taxim's dataPack (:func:`tacpat.sensor.taxim_data.measure_noise_std_rgb`).
+        the real frames of taxim's dataPack of ``sensor_model``
+        (:func:`tacpat.sensor.taxim_data.measure_noise_std_rgb`).
     lighting_drift : float
         Relative brightness change of the LEDs since the background frame was taken (0.05 = 5 %
         brighter). Applied to the frame, not to its ``background_rgb``.
@@ -97,22 +100,63 @@ class SimParams:
         pressed flat gel shows the background exactly (measured closer to the real presses);
         "taxim": the table as Taxim applies it (its zero-slope bin adds a colour everywhere).
     sensor_id : str
-        Written into each frame.
+        Written into each frame ("" = "sim:gelsight_mini" or "sim:gelsight" by ``sensor_model``).
+    depth_mode : "reconstructed" or "exact"
+        What goes into ``depth_mm``. "reconstructed" (default): what a real GelSight gives, the
+        height map reconstructed from the rendered colour by the same code as a real sensor
+        (:mod:`tacpat.sensor.calibration`, a calibration built by the same ``calibrate``; see
+        :mod:`tacpat.sensor.sim_calibration`). "exact": the simulator's exact indentation, for
+        diagnosis only (no real sensor has it). Either way ``true_depth_mm`` holds the exact one.
+    blur_sigma_mm : float
+        Measurement blur (Gaussian sigma, mm): the optics and the coating soften what the camera
+        sees. Applied to the gel surface the optics shade (so to its slopes and the colour), never
+        to the truth (``true_depth_mm``).
+    recess_fill : float or None
+        How far the gel enters an engraved recess, as a fraction of the press depth (0: the gel
+        stays level with the face over the recess, 1: it reaches its rest level). None: the
+        elastic model's own (about 0.3 over wide recess areas at 0.5 mm press, less in narrow
+        ones).
+    noise_scale : float
+        Multiplier of the measured colour noise ``noise_std_rgb`` (the sensor's own noise: its
+        calibration is made with it too, as a user calibrates the sensor they have).
+    sensor_model : "mini" or "gelsight"
+        Which real calibration the optics use (:data:`tacpat.sensor.taxim_data.SENSOR_MODELS`):
+        the GelSight Mini (flat gel) or taxim's other GelSight (domed gel, its own lookup table,
+        background and noise).
+    calibration_source : "simulated" or "real"
+        What the reconstruction's colour calibration is built from, by the same ``calibrate`` code:
+        "simulated" (default), ball presses of this simulated sensor (what a user does with a real
+        sensor: calibrate the sensor you have); "real", the real ball presses of taxim's dataPack
+        for ``sensor_model`` resampled to this grid. See ``docs/sensor_sim.md`` for the measured
+        choice.
     """
 
     width_px: int = 320
     height_px: int = 240
     mm_per_px: float = 0.0634
     press_depth_mm: float = 0.5
-    noise_std_rgb: tuple[float, float, float] = field(default_factory=lambda: measure_noise_std_rgb())
+    noise_std_rgb: tuple[float, float, float] | None = None   # None: measured, per sensor_model
     lighting_drift: float = 0.0
     marker_pitch_mm: float = 0.0
     marker_radius_mm: float = 0.2
     supersample: int = 8
     lookup_reference: Literal["flat", "taxim"] = "flat"
-    sensor_id: str = "sim:gelsight_mini"
+    sensor_id: str = ""
+    depth_mode: Literal["reconstructed", "exact"] = "reconstructed"
+    blur_sigma_mm: float = 0.0
+    recess_fill: float | None = None
+    noise_scale: float = 1.0
+    sensor_model: Literal["mini", "gelsight"] = "mini"
+    calibration_source: Literal["simulated", "real"] = "simulated"
 
     def __post_init__(self) -> None:
+        if self.sensor_model not in SENSOR_IDS:
+            raise TacpatError(f"simulator parameters: sensor_model must be one of {list(SENSOR_IDS)}, "
+                              f"got {self.sensor_model!r} (sensor.sim in line_config.yaml)")
+        if self.noise_std_rgb is None:  # the measured noise of the chosen sensor
+            object.__setattr__(self, "noise_std_rgb", measure_noise_std_rgb(self.sensor_model))
+        if not self.sensor_id:
+            object.__setattr__(self, "sensor_id", SENSOR_IDS[self.sensor_model])
         checks = [
             (self.width_px >= 16 and self.height_px >= 16, "width_px and height_px must be >= 16"),
             (self.mm_per_px > 0, "mm_per_px must be > 0"),
@@ -126,6 +170,14 @@ class SimParams:
              "marker_pitch_mm must exceed the marker diameter"),
             (1 <= self.supersample <= 32, "supersample must be 1..32"),
             (self.lookup_reference in ("flat", "taxim"), "lookup_reference must be 'flat' or 'taxim'"),
+            (self.depth_mode in ("reconstructed", "exact"),
+             "depth_mode must be 'reconstructed' or 'exact'"),
+            (np.isfinite(self.blur_sigma_mm) and self.blur_sigma_mm >= 0, "blur_sigma_mm must be >= 0"),
+            (self.recess_fill is None or 0.0 <= self.recess_fill <= 1.0,
+             "recess_fill must be None or in 0..1"),
+            (np.isfinite(self.noise_scale) and self.noise_scale >= 0, "noise_scale must be >= 0"),
+            (self.calibration_source in ("simulated", "real"),
+             "calibration_source must be 'simulated' or 'real'"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -143,7 +195,10 @@ class SimParams:
         kwargs = {"width_px": sensor.width_px, "height_px": sensor.height_px, "mm_per_px": sensor.mm_per_px,
                   "press_depth_mm": sim.press_depth_mm, "lighting_drift": sim.lighting_drift,
                   "marker_pitch_mm": sim.marker_pitch_mm, "marker_radius_mm": sim.marker_radius_mm,
-                  "supersample": sim.supersample, "lookup_reference": sim.lookup_reference}
+                  "supersample": sim.supersample, "lookup_reference": sim.lookup_reference,
+                  "depth_mode": sim.depth_mode, "blur_sigma_mm": sim.blur_sigma_mm,
+                  "recess_fill": sim.recess_fill, "noise_scale": sim.noise_scale,
+                  "sensor_model": sim.sensor_model, "calibration_source": sim.calibration_source}
         if sim.noise_std_rgb is not None:
             kwargs["noise_std_rgb"] = tuple(sim.noise_std_rgb)
         return cls(**kwargs)
@@ -151,7 +206,7 @@ class SimParams:
     @classmethod
     def calibration_grid(cls, **overrides) -> SimParams:
         """The calibration's own grid: 640 x 480 at 0.0295 mm/px (what the real images use)."""
-        cal = load_gelsight_mini_calibration()
+        cal = load_taxim_calibration(overrides.get("sensor_model", "mini"))
         return cls(**{"width_px": cal.width_px, "height_px": cal.height_px,
                       "mm_per_px": cal.mm_per_px, **overrides})
 
@@ -202,7 +257,7 @@ class RenderGrid:
 
 def render_grid(params: SimParams) -> RenderGrid:
     """The grid a surface map for :func:`render_surface` must use (output + margin, see ``padded_hw``)."""
-    cal = load_gelsight_mini_calibration()
+    cal = load_taxim_calibration(params.sensor_model)
     # Two of the largest elastic sigmas: the gel beyond the view still pulls on the view's edge.
     margin_px = int(np.ceil(2.0 * max(cal.elastic_sigmas_mm) / params.mm_per_px))
     return RenderGrid(params.shape_hw, margin_px, params.mm_per_px)
@@ -392,7 +447,7 @@ def _blur_exact(a: np.ndarray, sigma_px: float) -> np.ndarray:
 def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
                        calibration: GelSightMiniCalibration | None = None,
                        exact_blur: bool = False, recess_fraction: np.ndarray | None = None,
-                       recess_depth_mm: float = 0.0) -> np.ndarray:
+                       recess_depth_mm: float = 0.0, recess_fill: float | None = None) -> np.ndarray:
     """Indentation of the gel (mm, >= 0) under a part surface, Taxim's elastic model.
 
     Parameters
@@ -408,9 +463,14 @@ def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
         Share of each pixel over an engraving ``recess_depth_mm`` deeper than the face. The held
         contact then covers fractions of pixels, so the engraving's edges keep sub-pixel positions
         (a hard per-pixel hold would snap them to the pixel grid).
+    recess_fill : float or None
+        Impose how far the gel enters the recess, as a fraction of the local press (the face's
+        intrusion): over the recess, where the face is in contact, the gel is held at
+        ``(1 - recess_fill)`` x the face's intrusion (never deeper than the recess floor allows).
+        None: the elastic model decides (the recess is free gel).
     """
     blur = _blur_exact if exact_blur else _blur
-    cal = calibration or load_gelsight_mini_calibration()
+    cal = calibration or load_taxim_calibration("mini")
     intrusion = -np.asarray(surface_z_mm, np.float32)        # > 0 where the part is in the gel
     zero = np.float32(0.0)
     if recess_fraction is None:
@@ -424,13 +484,19 @@ def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
         f = np.asarray(recess_fraction, np.float32)
         deeper = intrusion - np.float32(recess_depth_mm)
         face_share = np.float32(1.0) - f
-        lower = face_share * np.maximum(intrusion, zero) + f * np.maximum(deeper, zero)
         press_mm = float(intrusion.max())
+        thr = np.float32(cal.contact_scale * press_mm)
+        if recess_fill is not None:
+            # the gel over the recess is held where the face around it is held, at the imposed
+            # fill (it cannot go past the recess floor)
+            deeper = np.maximum(np.float32(1.0 - recess_fill) * intrusion, deeper)
+            recess_held = f * (intrusion > thr)
+        else:
+            recess_held = f * (deeper > thr)
+        lower = face_share * np.maximum(intrusion, zero) + f * np.maximum(deeper, zero)
         if press_mm <= 0.0:
             return np.zeros_like(lower)
-        thr = np.float32(cal.contact_scale * press_mm)
         face_held = face_share * (intrusion > thr)
-        recess_held = f * (deeper > thr)
         held = face_held * intrusion + recess_held * deeper   # held parts keep the part's shape
         free = np.float32(1.0) - face_held - recess_held      # the rest follows the elastic spread
         hold = None
@@ -467,8 +533,8 @@ class _Optics:
 
 @lru_cache(maxsize=8)
 def _optics(shape_hw: tuple[int, int], mm_per_px: float, lookup_reference: str,
-            marker_pitch_mm: float, marker_radius_mm: float) -> _Optics:
-    cal = load_gelsight_mini_calibration()
+            marker_pitch_mm: float, marker_radius_mm: float, sensor_model: str = "mini") -> _Optics:
+    cal = load_taxim_calibration(sensor_model)
     h, w = shape_hw
     x_mm, y_mm = grid_xy_mm(shape_hw, mm_per_px)
     # each output pixel's position on the calibration image, calibration pixels (u, v)
@@ -552,6 +618,11 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
                    reference_impl: bool = False) -> TactileFrame:
     """Render a frame from a part surface map (sensor frame, padded by ``margin_px`` per side).
 
+    The frame is what the sensor gives: colour, and ``depth_mm`` reconstructed from that colour
+    against the background by the sensor's colour calibration (``params.depth_mode``
+    "reconstructed", the default), or the exact indentation ("exact", diagnosis only). The exact
+    indentation always travels as ``true_depth_mm`` (truth, for evaluation only).
+
     Parameters
     ----------
     surface_z_mm : (H + 2m, W + 2m) float32
@@ -565,11 +636,48 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
     seed : int, Generator or None
         Randomness of the sensor noise.
     noise_scale, lighting_drift : float
-        Multiplier of the sensor noise; brightness change (None: from ``params``).
+        Multiplier of the sensor noise on top of ``params.noise_scale`` (0: none; the calibration
+        is unaffected); brightness change against the stale background (None: from ``params``).
     reference_impl : bool
         Use the plain implementation (every blur at full resolution, the lookup at every pixel), the
         baseline the fast path is tested and benchmarked against.
     """
+    colour = render_colour(surface_z_mm, params=params, seed=seed, press_depth_mm=press_depth_mm,
+                           noise_scale=noise_scale, lighting_drift=lighting_drift, margin_px=margin_px,
+                           recess_fraction=recess_fraction, recess_depth_mm=recess_depth_mm,
+                           reference_impl=reference_impl)
+    if params.depth_mode == "exact":  # diagnosis: the simulator's own indentation
+        depth = colour.true_depth_mm
+        reason = None if depth.max() > 0 else "no contact: nothing touches the gel"
+    else:
+        # exactly what the real driver does with a frame (tacpat/sensor/gelsight_mini.py)
+        from tacpat.sensor.gelsight_mini import unusable_reason
+        from tacpat.sensor.sim_calibration import sensor_calibration
+
+        reason = unusable_reason(colour.rgb, colour.background_rgb)
+        depth = (sensor_calibration(params).depth_mm(colour.rgb, colour.background_rgb)
+                 if reason is None else np.zeros(params.shape_hw, np.float32))
+    return TactileFrame(rgb=colour.rgb, depth_mm=depth, mm_per_px=float(params.mm_per_px),
+                        timestamp_s=float(timestamp_s), sensor_id=params.sensor_id,
+                        background_rgb=colour.background_rgb.copy(), unusable_reason=reason,
+                        truth=truth, depth_kind=params.depth_mode, true_depth_mm=colour.true_depth_mm)
+
+
+@dataclass(frozen=True)
+class RenderedColour:
+    """What the simulated camera sees, with the simulator's exact indentation beside it."""
+
+    rgb: np.ndarray             # (H, W, 3) uint8
+    background_rgb: np.ndarray  # (H, W, 3) uint8, the stale no-contact frame (taken before drift)
+    true_depth_mm: np.ndarray   # (H, W) float32, exact indentation, 0 where nothing touches
+
+
+def render_colour(surface_z_mm: np.ndarray, *, params: SimParams,
+                  seed: int | np.random.Generator | None = 0, press_depth_mm: float | None = None,
+                  noise_scale: float = 1.0, lighting_drift: float | None = None,
+                  margin_px: int | None = None, recess_fraction: np.ndarray | None = None,
+                  recess_depth_mm: float = 0.0, reference_impl: bool = False) -> RenderedColour:
+    """The physics and optics of :func:`render_surface` without the reconstruction."""
     grid = render_grid(params)
     if margin_px is not None:
         grid = replace(grid, margin_px=int(margin_px))
@@ -579,41 +687,68 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
                           f"{grid.padded_hw} (output {params.shape_hw} + {grid.margin_px} px margin)")
     if not np.all(np.isfinite(z)):
         raise TacpatError("surface map has non-finite values; use a large z where nothing touches")
+    cal = load_taxim_calibration(params.sensor_model)
+    gel_z = _gel_rest_z_mm(grid.padded_hw, params.mm_per_px, params.sensor_model)
+    if gel_z is not None:  # a domed gel: the part meets its top first
+        z = z - gel_z
     if press_depth_mm is not None:
         if press_depth_mm < 0:
             raise TacpatError(f"press_depth_mm must be >= 0, got {press_depth_mm}")
         # the deepest point within the view intrudes press_depth_mm
         z = z - (grid.crop(z).min() + np.float32(press_depth_mm))
-    cal = load_gelsight_mini_calibration()
     if recess_fraction is not None and np.shape(recess_fraction) != z.shape:
         raise TacpatError(f"recess_fraction shape {np.shape(recess_fraction)} does not match the "
                           f"surface map {z.shape}")
     indentation = gel_indentation_mm(z, params.mm_per_px, cal, exact_blur=reference_impl,
-                                     recess_fraction=recess_fraction, recess_depth_mm=recess_depth_mm)
+                                     recess_fraction=recess_fraction, recess_depth_mm=recess_depth_mm,
+                                     recess_fill=params.recess_fill)
     optics = _optics(params.shape_hw, params.mm_per_px, params.lookup_reference,
-                     params.marker_pitch_mm, params.marker_radius_mm)
-    colour = shading_rgb(indentation, params.mm_per_px, optics, grid.margin_px, all_pixels=reference_impl)
+                     params.marker_pitch_mm, params.marker_radius_mm, params.sensor_model)
+    seen = indentation
+    if params.blur_sigma_mm > 0:
+        # measurement blur: what the camera sees of the gel is softened, the gel itself is not
+        seen = _blur_exact(indentation, params.blur_sigma_mm / params.mm_per_px)
+    colour = shading_rgb(seen, params.mm_per_px, optics, grid.margin_px, all_pixels=reference_impl)
     colour += optics.background
     if optics.marker_gain is not None:
         colour *= optics.marker_gain
     drift = params.lighting_drift if lighting_drift is None else lighting_drift
     if drift:
+        # the LEDs changed after the background frame was taken: the frame drifts, background_rgb
+        # (and the calibration) stay as they were
         colour *= np.float32(1.0 + drift)
     if noise_scale < 0:
         raise TacpatError(f"noise_scale must be >= 0, got {noise_scale}")
-    if noise_scale > 0 and max(params.noise_std_rgb) > 0:
+    scale = float(noise_scale) * params.noise_scale
+    if scale > 0 and max(params.noise_std_rgb) > 0:
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-        std = np.asarray(params.noise_std_rgb, np.float32) * np.float32(noise_scale)
+        std = np.asarray(params.noise_std_rgb, np.float32) * np.float32(scale)
         noise = rng.standard_normal(colour.shape, dtype=np.float32)
         noise *= std
         colour += noise
     depth = np.array(grid.crop(indentation), dtype=np.float32)
     depth[depth < _MIN_INDENTATION_MM] = 0.0  # the Gaussian tails far from any contact
-    return TactileFrame(rgb=_to_uint8(colour), depth_mm=depth, mm_per_px=float(params.mm_per_px),
-                        timestamp_s=float(timestamp_s), sensor_id=params.sensor_id,
-                        background_rgb=optics.background_rgb.copy(),
-                        unusable_reason=None if depth.max() > 0 else "no contact: nothing touches the gel",
-                        truth=truth)
+    return RenderedColour(rgb=_to_uint8(colour), background_rgb=optics.background_rgb, true_depth_mm=depth)
+
+
+@lru_cache(maxsize=8)
+def _gel_rest_z_mm(padded_hw: tuple[int, int], mm_per_px: float, sensor_model: str) -> np.ndarray | None:
+    """z of the undeformed gel surface on a grid (0 at its top, negative towards the camera).
+
+    None for a flat gel (the Mini). The calibration's gel map is resampled by millimetre position
+    and continued beyond its image by its edge values.
+    """
+    cal = load_taxim_calibration(sensor_model)
+    if cal.gel_height_mm is None or not np.any(cal.gel_height_mm):
+        return None
+    h, w = padded_hw
+    x_mm, y_mm = grid_xy_mm(padded_hw, mm_per_px)
+    u = np.broadcast_to(x_mm / cal.mm_per_px + (cal.width_px - 1) / 2.0, (h, w)).astype(np.float32)
+    v = np.broadcast_to(y_mm / cal.mm_per_px + (cal.height_px - 1) / 2.0, (h, w)).astype(np.float32)
+    gel = cv2.remap(np.ascontiguousarray(cal.gel_height_mm), u, v, interpolation=cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    gel.setflags(write=False)
+    return gel
 
 
 def _to_uint8(a: np.ndarray) -> np.ndarray:

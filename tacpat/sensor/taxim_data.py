@@ -1,6 +1,8 @@
-"""The real GelSight Mini calibration data shipped in the MIT-licensed PyPI package ``taxim``.
+"""The real GelSight calibrations shipped in the MIT-licensed PyPI package ``taxim``.
 
-``taxim/calib/gelsight_mini/`` holds, at 640 x 480 px and 0.0295 mm/px:
+Two sensors (``model``): ``"mini"`` (``taxim/calib/gelsight_mini/``, a GelSight Mini, 24 real ball
+presses) and ``"gelsight"`` (``taxim/calib/gelsight/``, a GelSight that is not the Mini, 48 real
+ball presses, a domed gel). Each folder holds, at 640 x 480 px and 0.0295 mm/px:
 
 - ``polycalib.npz``: the colour lookup table of Taxim (Si & Yuan 2022). For each of 125 x 125 bins
   of the gel surface normal (tilt angle in [0, pi/2], direction in [-pi, pi]) six coefficients of a
@@ -33,14 +35,19 @@ from tacpat.errors import TacpatError
 #: record it; 4.00 mm is the value of Taxim's calibration procedure (an assumption we state).
 BALL_DIAMETER_MM = 4.00
 
+#: The sensor models of taxim's package: model name -> folder under ``taxim/calib``.
+SENSOR_MODELS = {"mini": "gelsight_mini", "gelsight": "gelsight"}
 
-def calibration_dir() -> Path:
-    """Folder of the GelSight Mini calibration inside the installed ``taxim`` package."""
+
+def calibration_dir(model: str = "mini") -> Path:
+    """Folder of a sensor's calibration (``model`` in :data:`SENSOR_MODELS`) inside ``taxim``."""
+    if model not in SENSOR_MODELS:
+        raise TacpatError(f"sensor model {model!r}: choose one of {list(SENSOR_MODELS)}")
     spec = importlib.util.find_spec("taxim")  # locate without importing taxim's modules
     if spec is None or not spec.submodule_search_locations:
-        raise TacpatError("the 'taxim' package is not installed; it ships the GelSight Mini "
-                          "calibration: install it from requirements.lock")
-    folder = Path(next(iter(spec.submodule_search_locations))) / "calib" / "gelsight_mini"
+        raise TacpatError("the 'taxim' package is not installed; it ships the GelSight "
+                          "calibrations: install it from requirements.lock")
+    folder = Path(next(iter(spec.submodule_search_locations))) / "calib" / SENSOR_MODELS[model]
     missing = [f for f in ("polycalib.npz", "dataPack.npz", "params.json") if not (folder / f).is_file()]
     if missing:
         raise TacpatError(f"{folder}: missing calibration file(s) {missing}; reinstall 'taxim'")
@@ -49,7 +56,7 @@ def calibration_dir() -> Path:
 
 @dataclass(frozen=True)
 class GelSightMiniCalibration:
-    """The real GelSight Mini calibration (RGB order, calibration pixel grid).
+    """A real GelSight calibration from taxim (RGB order, calibration pixel grid).
 
     Attributes
     ----------
@@ -66,6 +73,11 @@ class GelSightMiniCalibration:
         Calibration pixel pitch (0.0295 mm/px).
     sim_params : dict
         ``params.json['simulator']`` (sigmas relative to the image width, height).
+    model : str
+        Which sensor (:data:`SENSOR_MODELS`).
+    gel_height_mm : (H, W) float32
+        The undeformed gel surface towards the part, relative to its highest point (0 there,
+        negative where the gel lies lower): all zero for the flat Mini gel, a dome for "gelsight".
     """
 
     poly_rgb: np.ndarray
@@ -75,6 +87,8 @@ class GelSightMiniCalibration:
     height_px: int
     mm_per_px: float
     sim_params: dict
+    model: str = "mini"
+    gel_height_mm: np.ndarray | None = None
 
     @property
     def elastic_sigmas_mm(self) -> tuple[float, ...]:
@@ -101,13 +115,14 @@ class BallPress(NamedTuple):
     radius_px: float
 
 
-@lru_cache(maxsize=1)
-def load_gelsight_mini_calibration() -> GelSightMiniCalibration:
-    """Load the real GelSight Mini calibration from the installed ``taxim`` package (cached)."""
-    folder = calibration_dir()
+@lru_cache(maxsize=2)
+def load_taxim_calibration(model: str = "mini") -> GelSightMiniCalibration:
+    """Load a real GelSight calibration (``model``: "mini" or "gelsight") from ``taxim`` (cached)."""
+    folder = calibration_dir(model)
     poly = np.load(folder / "polycalib.npz")
     # taxim_torch.py: "The order of RGB in the data got mixed up: grad_b and grad_r are switched",
-    # so R is grad_b and B is grad_r (our realism validation confirms it, see docs/sensor_sim.md).
+    # so R is grad_b and B is grad_r (our realism validation confirms it for both sensors, see
+    # docs/sensor_sim.md).
     poly_rgb = np.stack([poly["grad_b"], poly["grad_g"], poly["grad_r"]], axis=0).astype(np.float64)
     params = json.loads((folder / "params.json").read_text())
     sensor = params["sensor"]
@@ -115,14 +130,24 @@ def load_gelsight_mini_calibration() -> GelSightMiniCalibration:
     if bg.shape != (int(sensor["h"]), int(sensor["w"]), 3):
         raise TacpatError(f"{folder}: background frame {bg.shape} does not match params.json "
                           f"({sensor['h']} x {sensor['w']})")
-    for a in (poly_rgb, bg):
+    pixmm = float(sensor["pixmm"])
+    # gelmap.npy: the gel's height in calibration pixels (Taxim's unit); relative to its top, mm.
+    gel = np.load(folder / "gelmap.npy").astype(np.float64) if (folder / "gelmap.npy").is_file() else None
+    gel_mm = (np.zeros(bg.shape[:2]) if gel is None else (gel - gel.max()) * pixmm).astype(np.float32)
+    for a in (poly_rgb, bg, gel_mm):
         a.setflags(write=False)
     return GelSightMiniCalibration(poly_rgb=poly_rgb, n_bins=int(sensor["num_bins"]), background_rgb=bg,
                                    width_px=int(sensor["w"]), height_px=int(sensor["h"]),
-                                   mm_per_px=float(sensor["pixmm"]), sim_params=params["simulator"])
+                                   mm_per_px=pixmm, sim_params=params["simulator"], model=model,
+                                   gel_height_mm=gel_mm)
 
 
-@lru_cache(maxsize=1)
+def load_gelsight_mini_calibration() -> GelSightMiniCalibration:
+    """The real GelSight Mini calibration (see :func:`load_taxim_calibration`)."""
+    return load_taxim_calibration("mini")
+
+
+@lru_cache(maxsize=2)
 def _data_pack(folder: Path) -> dict[str, np.ndarray]:
     with np.load(folder / "dataPack.npz", allow_pickle=False) as npz:
         return {k: npz[k] for k in ("f0", "imgs", "touch_center", "touch_radius")}
@@ -132,31 +157,31 @@ def _background_rgb(folder: Path) -> np.ndarray:
     return np.ascontiguousarray(_data_pack(folder)["f0"][..., ::-1])  # BGR -> RGB
 
 
-def load_background_rgb() -> np.ndarray:
-    """The real no-contact GelSight Mini frame, (480, 640, 3) uint8 RGB."""
-    return load_gelsight_mini_calibration().background_rgb.copy()
+def load_background_rgb(model: str = "mini") -> np.ndarray:
+    """A sensor's real no-contact frame, (480, 640, 3) uint8 RGB."""
+    return load_taxim_calibration(model).background_rgb.copy()
 
 
-def load_ball_presses() -> list[BallPress]:
-    """The 24 real GelSight Mini ball presses of taxim's dataPack, RGB, with their labels.
+def load_ball_presses(model: str = "mini") -> list[BallPress]:
+    """The real ball presses of a sensor's dataPack (24 for the Mini, 48 for "gelsight"), RGB.
 
     The ball is :data:`BALL_DIAMETER_MM` in diameter, images are 640 x 480 at 0.0295 mm/px.
     """
-    d = _data_pack(calibration_dir())
+    d = _data_pack(calibration_dir(model))
     return [BallPress(rgb=np.ascontiguousarray(img[..., ::-1]),
                       centre_px=np.asarray(c, dtype=float), radius_px=float(r))
             for img, c, r in zip(d["imgs"], d["touch_center"], d["touch_radius"])]
 
 
-@lru_cache(maxsize=1)
-def measure_noise_std_rgb() -> tuple[float, float, float]:
-    """Per-pixel sensor noise of the real GelSight Mini, per channel (R, G, B), 0..255 units.
+@lru_cache(maxsize=2)
+def measure_noise_std_rgb(model: str = "mini") -> tuple[float, float, float]:
+    """Per-pixel sensor noise of a real sensor, per channel (R, G, B), 0..255 units.
 
     Measured on the dataPack: each ball-press image minus the background frame, on pixels more than
     three contact radii from the contact (nothing but noise differs there), holds the noise of two
-    frames, so its standard deviation is divided by sqrt(2); the mean over the 24 presses.
+    frames, so its standard deviation is divided by sqrt(2); the mean over the presses.
     """
-    d = _data_pack(calibration_dir())
+    d = _data_pack(calibration_dir(model))
     f0 = d["f0"].astype(np.float64)
     h, w = f0.shape[:2]
     v, u = np.mgrid[:h, :w]

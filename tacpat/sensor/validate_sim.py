@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from skimage.metrics import structural_similarity
 
-from tacpat.sensor.sim import SimParams, grid_xy_mm, render_grid, render_surface
+from tacpat.sensor.sim import SimParams, grid_xy_mm, render_colour, render_grid
 from tacpat.sensor.taxim_data import BALL_DIAMETER_MM, BallPress, load_ball_presses
 
 _FAR_Z_MM = 5.0
@@ -86,7 +86,7 @@ def score(image_rgb: np.ndarray, real: BallPress) -> PressScore:
 def render_ball_press(real: BallPress, params: SimParams) -> np.ndarray:
     """The simulator's noise-free image of one labelled ball press (calibration grid)."""
     z, _ = ball_surface_z_mm(real.centre_px, real.radius_px, params)
-    return render_surface(z, params=params, noise_scale=0.0).rgb
+    return render_colour(z, params=params, noise_scale=0.0).rgb
 
 
 def downsample_press(press: BallPress, factor: int) -> BallPress:
@@ -113,7 +113,7 @@ def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = N
         presses = [downsample_press(p, downsample) for p in presses]
         params = SimParams(width_px=params.width_px // downsample, height_px=params.height_px // downsample,
                            mm_per_px=params.mm_per_px * downsample, lookup_reference=lookup_reference)
-    background = render_surface(np.full(render_grid(params).padded_hw, _FAR_Z_MM, np.float32),
+    background = render_colour(np.full(render_grid(params).padded_hw, _FAR_Z_MM, np.float32),
                                 params=params, noise_scale=0.0).background_rgb
     rows = []
     for i, press in enumerate(presses):
@@ -155,7 +155,7 @@ def slope_scale_sensitivity(scales=(0.7, 1.0, 1.4, 2.0), presses: list[BallPress
         for press in presses:
             z, _ = ball_surface_z_mm(press.centre_px, press.radius_px, params)
             z = np.where(z < _FAR_Z_MM, z * np.float32(k), z)
-            scores.append(score(render_surface(z, params=params, noise_scale=0.0).rgb, press))
+            scores.append(score(render_colour(z, params=params, noise_scale=0.0).rgb, press))
         out[float(k)] = {"mae_contact_rgb": np.mean([s.mae_contact_rgb for s in scores], axis=0).round(3).tolist(),
                          "ssim_contact": round(float(np.mean([s.ssim_contact for s in scores])), 4)}
     return out
