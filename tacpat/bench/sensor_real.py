@@ -4,7 +4,9 @@ Calibrate on one half of the presses, reconstruct the other half from colour alo
 the hand labels (contact centre and radius, px) and the known ball (radius 2.0 mm); then swap.
 Baselines in the same run: the same measurement on the calibration presses themselves (in-sample:
 what the labels allow at best), and the contact found from colour alone without depth.
-Speed: the DST Poisson solver against a sparse direct solve of the same equations.
+Speed: the DCT (Neumann) Poisson solver against a sparse direct solve of the same equations, and
+the whole reconstruction of a frame (colour -> gradients -> Poisson) against the previous one
+(float64 lookup, zero-border DST solve, clipped at 0), interleaved frame by frame in the same run.
 
 Assumptions (the data does not record them): the ball is 4.00 mm in diameter (Taxim's calibration
 procedure), images are 640 x 480 at 0.0295 mm/px (taxim's params.json).
@@ -28,7 +30,7 @@ from tacpat.sensor.calibration import (
     locate_ball_contact,
     summarise,
 )
-from tacpat.sensor.reconstruct import poisson_depth_px
+from tacpat.sensor.reconstruct import poisson_depth_px, poisson_depth_px_dirichlet
 from tacpat.sensor.taxim_data import calibration_dir
 
 BALL_RADIUS_MM = 2.0
@@ -55,19 +57,82 @@ def _downsample(presses: BallPresses, factor: int) -> BallPresses:
 
 
 def _sparse_poisson_px(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-    """Baseline: the same Dirichlet Poisson problem solved with a sparse direct solver."""
-    div = np.zeros_like(gx)
-    div[:, 1:-1] += 0.5 * (gx[:, 2:] - gx[:, :-2])
-    div[1:-1, :] += 0.5 * (gy[2:, :] - gy[:-2, :])
-    h, w = gx.shape[0] - 2, gx.shape[1] - 2
+    """Baseline: the same Neumann least-squares problem solved with a sparse direct solver.
 
-    def lap1(n):
-        return sp.diags([np.ones(n - 1), -2 * np.ones(n), np.ones(n - 1)], [-1, 0, 1])
+    The edge-difference operator D (one row per pair of neighbours) and the normal equations
+    D^T D z = D^T g, with one pixel pinned (the constant is free); the result is offset to mean 0.
+    """
+    h, w = gx.shape
 
-    lap = sp.kron(sp.eye(h), lap1(w)) + sp.kron(lap1(h), sp.eye(w))
-    z = np.zeros_like(gx)
-    z[1:-1, 1:-1] = spla.spsolve(lap.tocsc(), div[1:-1, 1:-1].ravel()).reshape(h, w)
-    return z
+    def diff1(n):
+        return sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n))
+
+    dx = sp.kron(sp.eye(h), diff1(w))
+    dy = sp.kron(diff1(h), sp.eye(w))
+    d = sp.vstack([dx, dy]).tocsr()
+    g = np.concatenate([(0.5 * (gx[:, :-1] + gx[:, 1:])).ravel(), (0.5 * (gy[:-1, :] + gy[1:, :])).ravel()])
+    a = (d.T @ d).tolil()
+    b = d.T @ g
+    a[0, :] = 0
+    a[0, 0] = 1
+    b[0] = 0
+    z = spla.spsolve(a.tocsc(), b).reshape(h, w)
+    return z - z.mean()
+
+
+def _previous_depth_mm(cal, rgb: np.ndarray, background_rgb: np.ndarray) -> np.ndarray:
+    """Baseline: the reconstruction before issue 8 (float64 lookup, zero-border DST, clip at 0)."""
+    from tacpat.sensor.calibration import colour_difference
+
+    diff = colour_difference(rgb, background_rgb, cal.blur_sigma_px)
+    n_bins = np.array(cal.table_gxy.shape[:3])
+    idx = np.clip(np.floor((diff - cal.diff_lo) / cal.bin_size).astype(np.int64), 0, n_bins - 1)
+    g = cal.table_gxy[idx[..., 0], idx[..., 1], idx[..., 2]]
+    g[np.linalg.norm(diff, axis=2) < 3.0 * cal.noise_diff] = 0.0
+    depth = poisson_depth_px_dirichlet(g[..., 0], g[..., 1]) * cal.mm_per_px
+    return np.clip(depth, 0.0, None).astype(np.float32)
+
+
+def reconstruction_speed(n_frames: int = 60, seed: int = 3) -> dict:
+    """Per-frame reconstruction at 320 x 240 on simulated pattern presses: now vs before.
+
+    Both run on the same frames, interleaved (a busy machine slows both alike); ratio = median of
+    the per-frame time ratios.
+    """
+    from tacpat.library import load_library
+    from tacpat.sensor.sim import SimParams, render_pattern_press
+    from tacpat.sensor.sim_calibration import sensor_calibration
+
+    params = SimParams()
+    cal = sensor_calibration(params)
+    lib = load_library()
+    rng = np.random.default_rng(seed)
+    frames = [render_pattern_press(lib.patterns[int(rng.integers(len(lib.patterns)))],
+                                   *rng.uniform(-2, 2, 2), float(rng.uniform(-180, 180)),
+                                   params=params, seed=k) for k in range(n_frames)]
+    now, before, solve_now, solve_before = [], [], [], []
+    for f in frames:
+        for fn, out in ((cal.depth_mm, now), (lambda a, b: _previous_depth_mm(cal, a, b), before)):
+            t0 = time.perf_counter()
+            fn(f.rgb, f.background_rgb)
+            out.append(time.perf_counter() - t0)
+        gx, gy = cal.gradients(f.rgb, f.background_rgb)
+        for fn, out in ((poisson_depth_px, solve_now), (poisson_depth_px_dirichlet, solve_before)):
+            t0 = time.perf_counter()
+            fn(gx, gy)
+            out.append(time.perf_counter() - t0)
+    now, before = np.asarray(now), np.asarray(before)
+    solve_now, solve_before = np.asarray(solve_now), np.asarray(solve_before)
+    return {
+        "frames": n_frames, "shape_hw": [240, 320],
+        "reconstruct_median_ms": round(1e3 * float(np.median(now)), 2),
+        "reconstruct_p95_ms": round(1e3 * float(np.percentile(now, 95)), 2),
+        "previous_median_ms": round(1e3 * float(np.median(before)), 2),
+        "speedup_vs_previous": round(float(np.median(before / now)), 2),
+        "poisson_dct_median_ms": round(1e3 * float(np.median(solve_now)), 2),
+        "poisson_dst_previous_median_ms": round(1e3 * float(np.median(solve_before)), 2),
+        "poisson_speedup": round(float(np.median(solve_before / solve_now)), 2),
+    }
 
 
 def _timed(fn, repeats: int) -> float:
@@ -156,7 +221,7 @@ def run(out_dir: Path) -> dict:
 
     # Speed at both resolutions: calibration, depth per frame, DST vs sparse direct Poisson.
     print(
-        f"\n{'speed':>10} {'calibrate s':>12} {'depth/frame ms':>15} {'DST ms':>8} "
+        f"\n{'speed':>10} {'calibrate s':>12} {'depth/frame ms':>15} {'DCT ms':>8} "
         f"{'sparse ms':>10} {'ratio':>7}"
     )
     for name, p, mmpp in (("640x480", presses, MM_PER_PX), ("320x240", half, 2 * MM_PER_PX)):
@@ -173,13 +238,22 @@ def run(out_dir: Path) -> dict:
             "calibrate_12_presses_s": round(t_cal, 3),
             "depth_per_frame_ms": round(1e3 * t_depth, 1),
             "frames_per_s": round(1 / t_depth, 1),
-            "poisson_dst_ms": round(1e3 * t_dst, 1),
+            "poisson_dct_ms": round(1e3 * t_dst, 1),
             "poisson_sparse_direct_ms": round(1e3 * t_sparse, 1),
-            "dst_speedup_vs_sparse": round(t_sparse / t_dst, 1),
-            "dst_vs_sparse_max_diff_px": same,
+            "dct_speedup_vs_sparse": round(t_sparse / t_dst, 1),
+            "dct_vs_sparse_max_diff_px": same,
         }
         print(
             f"{name:>10} {t_cal:12.2f} {1e3 * t_depth:15.1f} {1e3 * t_dst:8.1f} "
             f"{1e3 * t_sparse:10.1f} {t_sparse / t_dst:6.1f}x"
         )
+    r = reconstruction_speed()
+    figures["reconstruction_speed_320x240"] = r
+    print(
+        f"\nreconstruction per 320x240 frame ({r['frames']} simulated pattern presses): median "
+        f"{r['reconstruct_median_ms']} ms (p95 {r['reconstruct_p95_ms']}), previous "
+        f"{r['previous_median_ms']} ms: {r['speedup_vs_previous']}x; Poisson DCT "
+        f"{r['poisson_dct_median_ms']} ms vs DST {r['poisson_dst_previous_median_ms']} ms: "
+        f"{r['poisson_speedup']}x"
+    )
     return figures

@@ -32,6 +32,7 @@ Calibration file (``.npz``, written atomically by :func:`save_calibration`): ``t
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -241,7 +242,7 @@ def colour_difference(
             f"frame {rgb.shape} and background {background_rgb.shape} must both be "
             f"(H, W, 3) of the same size"
         )
-    diff = rgb.astype(np.float32) - background_rgb.astype(np.float32)
+    diff = cv2.subtract(rgb, background_rgb, dtype=cv2.CV_32F)  # signed, float32
     if blur_sigma_px > 0:
         diff = cv2.GaussianBlur(diff, (0, 0), blur_sigma_px)
     return diff
@@ -307,15 +308,31 @@ class ColourCalibration:
         """Per-pixel gradient (gx, gy) of the indentation depth, dimensionless, from colour."""
         self._check_shape(rgb.shape[:2])
         diff = colour_difference(rgb, background_rgb, self.blur_sigma_px)
-        n_bins = np.array(self.table_gxy.shape[:3])
-        idx = np.floor((diff - self.diff_lo) / self.bin_size).astype(np.int64)
-        idx = np.clip(idx, 0, n_bins - 1)
-        g = self.table_gxy[idx[..., 0], idx[..., 1], idx[..., 2]]
+        tx, ty, cell_max, strides = self._flat_tables
+        # cell index per channel; truncation equals floor here because negatives clip to cell 0
+        q = diff - self.diff_lo
+        q *= np.float32(1.0 / self.bin_size)
+        np.clip(q, 0.0, cell_max, out=q)
+        qi = q.astype(np.int32)
+        cell = qi[..., 0] * strides[0]
+        cell += qi[..., 1] * strides[1]
+        cell += qi[..., 2]
         # Pixels whose colour did not change beyond the noise are flat gel: no gradient, so that
-        # noise and slow lighting drift do not integrate into phantom depth.
-        still = np.linalg.norm(diff, axis=2) < 3.0 * self.noise_diff
-        g[still] = 0.0
-        return g[..., 0], g[..., 1]
+        # noise and slow lighting drift do not integrate into phantom depth. They look up the
+        # extra all-zero cell at the end of the tables.
+        still = np.einsum("hwc,hwc->hw", diff, diff) < np.float32((3.0 * self.noise_diff) ** 2)
+        cell[still] = tx.size - 1
+        return np.take(tx, cell), np.take(ty, cell)
+
+    @cached_property
+    def _flat_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]:
+        """The gradient tables flattened (plus a zero cell), the last cell per channel, strides."""
+        nr, ng, nb = self.table_gxy.shape[:3]
+        flat = self.table_gxy.reshape(-1, 2)
+        tx = np.append(flat[:, 0], np.float32(0.0)).astype(np.float32)
+        ty = np.append(flat[:, 1], np.float32(0.0)).astype(np.float32)
+        cell_max = np.array([nr - 1, ng - 1, nb - 1], np.float32)
+        return tx, ty, cell_max, (ng * nb, nb)
 
     def depth_mm(self, rgb: np.ndarray, background_rgb: np.ndarray) -> np.ndarray:
         """Indentation depth (H, W) float32 mm from a frame and its background."""
