@@ -77,3 +77,57 @@ def test_calibration_from_the_real_presses_also_reconstructs():
     recess, face = _masks()
     assert f.depth_kind == "reconstructed" and np.abs(f.depth_mm[face]).mean() < 0.02
     assert f.depth_mm[recess].mean() < -0.1
+
+
+# --- the knobs perception's evaluation sets ------------------------------------------------
+
+
+def test_blur_softens_what_the_camera_sees_not_the_truth():
+    sharp = render_pattern_press(L, params=PARAMS, seed=1, noise_scale=0.0)
+    soft = render_pattern_press(L, params=SimParams(blur_sigma_mm=0.15), seed=1, noise_scale=0.0)
+    assert np.array_equal(sharp.true_depth_mm, soft.true_depth_mm)   # the gel itself is the same
+    assert not np.array_equal(sharp.rgb, soft.rgb)
+    # the colour change spreads wider and its peak drops ...
+    d_sharp = np.abs(sharp.rgb.astype(int) - sharp.background_rgb).sum(axis=2)
+    d_soft = np.abs(soft.rgb.astype(int) - soft.background_rgb).sum(axis=2)
+    assert d_soft.max() < 0.8 * d_sharp.max() and (d_soft > 10).sum() > (d_sharp > 10).sum()
+    # ... and the reconstruction follows (little: the gel over a recess is already rounded over
+    # a few tenths of a mm by its elasticity, see docs/sensor_sim.md)
+    assert np.abs(soft.depth_mm - sharp.depth_mm).max() > 0.01
+
+
+def test_recess_fill_sets_how_far_the_gel_enters_the_recess():
+    recess, _ = _masks()
+    import cv2
+    core = cv2.erode(recess.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # off the edges
+    frames = {fill: render_pattern_press(L, params=SimParams(recess_fill=fill), seed=1, noise_scale=0.0)
+              for fill in (0.3, 0.9)}
+    for fill, f in frames.items():
+        # over the recess the gel is indented (1 - fill) x the press depth
+        assert np.median(f.true_depth_mm[core]) == pytest.approx((1 - fill) * PRESS_MM, abs=0.02)
+    own = render_pattern_press(L, params=PARAMS, seed=1, noise_scale=0.0)
+    assert not np.allclose(own.true_depth_mm[core], frames[0.3].true_depth_mm[core], atol=0.02)
+    # the reconstruction sees a deeper dip when the gel enters further (far less than the truth's
+    # 0.3 mm more: the recess walls are steeper than any slope the ball calibration reached, so
+    # their gradient saturates, as on a real GelSight)
+    assert frames[0.9].depth_mm[core].mean() < frames[0.3].depth_mm[core].mean() - 0.02
+
+
+def test_noise_scale_multiplies_the_measured_colour_noise():
+    clean = render_pattern_press(L, params=PARAMS, noise_scale=0.0)
+    for k in (1.0, 3.0):
+        f = render_pattern_press(L, params=SimParams(noise_scale=k), seed=4)
+        noise = (f.rgb.astype(float) - clean.rgb)[:60, :60].reshape(-1, 3)
+        assert np.allclose(noise.std(axis=0), k * np.asarray(PARAMS.noise_std_rgb), rtol=0.15)
+
+
+def test_lighting_drift_acts_against_a_stale_background():
+    f = render_pattern_press(L, params=SimParams(lighting_drift=0.08), seed=1, noise_scale=0.0)
+    g = render_pattern_press(L, params=PARAMS, seed=1, noise_scale=0.0)
+    # the background (and the calibration) were taken before the LEDs drifted
+    assert np.array_equal(f.background_rgb, g.background_rgb)
+    assert calibration_key(SimParams(lighting_drift=0.08)) == calibration_key(PARAMS)
+    ratio = f.rgb[:40, :40].astype(float).mean() / f.background_rgb[:40, :40].astype(float).mean()
+    assert ratio == pytest.approx(1.08, abs=0.01)
+    # the drift reaches the reconstruction: it differs from the one without drift
+    assert np.abs(f.depth_mm - g.depth_mm).mean() > 0.005

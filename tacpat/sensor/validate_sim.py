@@ -159,3 +159,78 @@ def slope_scale_sensitivity(scales=(0.7, 1.0, 1.4, 2.0), presses: list[BallPress
         out[float(k)] = {"mae_contact_rgb": np.mean([s.mae_contact_rgb for s in scores], axis=0).round(3).tolist(),
                          "ssim_contact": round(float(np.mean([s.ssim_contact for s in scores])), 4)}
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Reconstruction: the same depth-from-colour on simulated and on real presses
+
+
+def press_depth_errors(cal, presses, ball_radius_mm: float) -> dict:
+    """Depth reconstructed from colour on labelled ball presses, against the ball the labels imply.
+
+    For each press the label (centre, contact radius ``a``) implies the press depth
+    ``d = R - sqrt(R^2 - a^2)`` and, inside the contact, the cap of the ball. Measured: the peak of
+    the reconstructed depth relative to the image's level (:func:`measure_ball_press`) against
+    ``d``, the mean absolute error of the depth inside the contact against the cap (both taken
+    relative to their values at the contact edge, since the reconstruction is relative), and the
+    radius of the sphere fitted to the reconstruction.
+    """
+    from tacpat.sensor.reconstruct import measure_ball_press
+
+    mm = cal.mm_per_px
+    h, w = presses.shape_hw
+    v, u = np.mgrid[:h, :w]
+    peak_err, cap_mae, spheres, depths = [], [], [], []
+    for i in range(len(presses)):
+        depth = cal.depth_mm(presses.rgb[i], presses.background_rgb)
+        c, a_px = presses.centre_px[i], float(presses.radius_px[i])
+        a_mm = a_px * mm
+        d_mm = ball_radius_mm - np.sqrt(ball_radius_mm ** 2 - a_mm ** 2)
+        rho2 = ((u - c[0]) ** 2 + (v - c[1]) ** 2) * mm * mm
+        inside = rho2 < a_mm ** 2
+        cap = np.sqrt(np.clip(ball_radius_mm ** 2 - rho2, 0, None)) - (ball_radius_mm - d_mm)
+        ring = np.abs(np.sqrt(rho2) - a_mm) < 1.5 * mm
+        rel = depth - float(np.median(depth[ring]))   # relative to the contact edge, as the cap
+        cap_mae.append(float(np.abs(rel[inside] - cap[inside]).mean()))
+        fit = measure_ball_press(depth, mm)
+        peak_err.append(fit.max_depth_mm - d_mm)
+        spheres.append(fit.sphere_radius_mm)
+        depths.append(d_mm)
+    return {"n": len(presses), "press_depth_mm_mean": round(float(np.mean(depths)), 3),
+            "peak_depth_error_mm_mean": round(float(np.mean(peak_err)), 4),
+            "peak_depth_error_mm_mean_abs": round(float(np.mean(np.abs(peak_err))), 4),
+            "cap_depth_mae_mm": round(float(np.mean(cap_mae)), 4),
+            "sphere_radius_mm_mean": round(float(np.mean(spheres)), 3),
+            "sphere_radius_mm_std": round(float(np.std(spheres)), 3)}
+
+
+def reconstruction_agreement(params: SimParams | None = None, n_sim_presses: int = 24,
+                             progress=None) -> dict:
+    """Depth errors of the simulated sensor's reconstruction on simulated vs real ball presses.
+
+    The calibration is the simulated sensor's own (``params.calibration_source``). The simulated
+    presses are new ones (another seed than the calibration's, so held out); the real presses are
+    taxim's dataPack of ``params.sensor_model`` resampled onto the same grid. An honest simulator
+    makes the two rows agree.
+    """
+    from tacpat.sensor.sim_calibration import (
+        SIM_BALL_DIAMETER_MM,
+        ball_diameter_mm,
+        real_ball_presses_on_grid,
+        sensor_calibration,
+        simulated_ball_presses,
+    )
+
+    params = params or SimParams()
+    cal = sensor_calibration(params)
+    sim = press_depth_errors(cal, simulated_ball_presses(params, n_sim_presses, seed=7),
+                             0.5 * SIM_BALL_DIAMETER_MM)
+    if progress is not None:
+        progress()
+    real = press_depth_errors(cal, real_ball_presses_on_grid(params),
+                              0.5 * ball_diameter_mm(params.sensor_model))
+    if progress is not None:
+        progress()
+    return {"sensor_model": params.sensor_model, "calibration_source": params.calibration_source,
+            "shape_hw": list(params.shape_hw), "mm_per_px": params.mm_per_px,
+            "simulated_presses": sim, "real_presses": real}
