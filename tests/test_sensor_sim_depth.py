@@ -131,3 +131,29 @@ def test_lighting_drift_acts_against_a_stale_background():
     assert ratio == pytest.approx(1.08, abs=0.01)
     # the drift reaches the reconstruction: it differs from the one without drift
     assert np.abs(f.depth_mm - g.depth_mm).mean() > 0.005
+
+
+# --- the other GelSight --------------------------------------------------------------------
+
+
+def test_second_sensor_renders_with_its_own_calibration_and_reconstructs():
+    p = SimParams(sensor_model="gelsight")
+    mini = render_pattern_press(L, params=PARAMS, seed=1)
+    f = render_pattern_press(L, params=p, seed=1)
+    assert f.sensor_id == "sim:gelsight" and f.usable and f.depth_kind == "reconstructed"
+    # its own background, lookup table and noise, not the Mini's
+    assert np.abs(f.background_rgb.astype(int) - mini.background_rgb).mean() > 10
+    assert p.noise_std_rgb != PARAMS.noise_std_rgb
+    cal = sensor_calibration(p)
+    assert calibration_key(p)["sensor_model"] == "gelsight" and cal is not sensor_calibration(PARAMS)
+    assert np.array_equal(f.depth_mm, cal.depth_mm(f.rgb, f.background_rgb))
+    # its gel is domed: a flat face pressed 0.5 mm touches a disk around the dome's top only
+    assert f.true_depth_mm[120, 160] > 0.4 and f.true_depth_mm[0, 0] == 0
+    # the reconstruction shows the pattern as a dip relative to the face around it
+    recess, _ = _masks()
+    v, u = np.mgrid[:240, :320]
+    ring = ~recess & (np.hypot(u - 159.5, v - 119.5) < 3.5 / 0.0634)
+    assert f.depth_mm[recess].mean() < f.depth_mm[ring].mean() - 0.1
+    rel_truth = f.true_depth_mm - np.median(f.true_depth_mm[ring])
+    near = np.hypot(u - 159.5, v - 119.5) < 4.0 / 0.0634
+    assert np.corrcoef(f.depth_mm[near], rel_truth[near])[0, 1] > 0.7

@@ -107,3 +107,30 @@ def test_cli_bad_input_is_a_clear_error_and_writes_nothing(tmp_path):
     res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--resolution", "1x1", "--out", str(out)])
     assert res.exit_code != 0 and "--resolution" in str(res.exception)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_validate_produces_the_realism_and_reconstruction_figures():
+    res = runner.invoke(app, ["sim", "validate", "--downsample", "4", "--json"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.stdout)
+    assert r["n_presses"] == 24 and r["sensor_model"] == "mini"
+    assert len(r["sim"]["mae_contact_rgb"]) == 3 and len(r["background"]["mae_contact_rgb"]) == 3
+    rec = r["reconstruction"]
+    assert rec["simulated_presses"]["n"] == 24 and rec["real_presses"]["n"] == 24
+    for row in (rec["simulated_presses"], rec["real_presses"]):
+        assert 0 < row["cap_depth_mae_mm"] < 0.5 and 0.5 < row["sphere_radius_mm_mean"] < 4
+    res = runner.invoke(app, ["sim", "validate", "--sensor-model", "nope"])
+    assert res.exit_code != 0 and "--sensor-model" in res.output + str(res.exception)
+
+
+def test_cli_frame_modes_and_the_second_sensor(tmp_path):
+    out = tmp_path / "e.npz"
+    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--depth-mode", "exact",
+                              "--sensor-model", "gelsight", "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    f = load_frame(out)
+    assert f.depth_kind == "exact" and f.sensor_id == "sim:gelsight"
+    assert np.array_equal(f.depth_mm, f.true_depth_mm)
+    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--out", str(out), "--json"])
+    g = load_frame(out)
+    assert res.exit_code == 0 and g.depth_kind == "reconstructed" and (g.depth_mm < 0).any()

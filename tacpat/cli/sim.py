@@ -119,18 +119,37 @@ def validate_cmd(
         "--reference", help="lookup reference: flat (default) or taxim")] = "flat",
     downsample: Annotated[int, typer.Option(
         "--downsample", help="compare on a grid this many times coarser (2: 320x240 at 0.059 mm/px)")] = 1,
+    sensor_model: Annotated[str, typer.Option(
+        "--sensor-model", help="mini (24 real presses) or gelsight (48 real presses)")] = "mini",
+    reconstruction: Annotated[bool, typer.Option(
+        "--reconstruction/--no-reconstruction",
+        help="also the depth errors of the reconstruction on simulated vs real presses")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="print the full result as JSON on stdout")] = False,
 ) -> None:
-    """Render the 24 real GelSight Mini ball presses and compare with the real images."""
+    """Render the real ball presses of a GelSight and compare with the real images.
+
+    Then (default) reconstruct depth from colour with the simulated sensor's own calibration on
+    new simulated presses and on the real presses, at 320x240, and compare both with the balls.
+    """
     from tacpat.progress import progress_bar
-    from tacpat.sensor.validate_sim import validate
+    from tacpat.sensor.sim import SimParams
+    from tacpat.sensor.taxim_data import SENSOR_MODELS, load_ball_presses
+    from tacpat.sensor.validate_sim import reconstruction_agreement, validate
 
     if reference not in ("flat", "taxim"):
         raise TacpatError(f"--reference {reference!r}: choose flat or taxim")
     if downsample not in (1, 2, 4, 8):
         raise TacpatError(f"--downsample {downsample}: choose 1, 2, 4 or 8")
-    with progress_bar("rendering ball presses", 24, enabled=not as_json) as advance:
-        result = validate(reference, progress=advance, downsample=downsample)
+    if sensor_model not in SENSOR_MODELS:
+        raise TacpatError(f"--sensor-model {sensor_model!r}: choose one of {', '.join(SENSOR_MODELS)}")
+    presses = load_ball_presses(sensor_model)
+    with progress_bar("rendering ball presses", len(presses), enabled=not as_json) as advance:
+        result = validate(reference, presses=presses, progress=advance, downsample=downsample,
+                          sensor_model=sensor_model)
+    if reconstruction:
+        with progress_bar("reconstructing presses", 2, enabled=not as_json) as advance:
+            result["reconstruction"] = reconstruction_agreement(SimParams(sensor_model=sensor_model),
+                                                                progress=advance)
     if as_json:
         typer.echo(json.dumps(result, indent=2))
         return
@@ -140,14 +159,27 @@ def validate_cmd(
 def format_validation(result: dict) -> str:
     """The validation means as a small text table."""
     h, w = result["shape_hw"]
-    lines = [(f"{result['n_presses']} real GelSight Mini ball presses (ball {result['ball_diameter_mm']} mm, "
-              f"{w}x{h} at {result['mm_per_px']} mm/px), lookup reference {result['lookup_reference']!r}"),
+    lines = [(f"{result['n_presses']} real ball presses of sensor {result.get('sensor_model', 'mini')!r} "
+              f"(ball {result['ball_diameter_mm']} mm, {w}x{h} at {result['mm_per_px']} mm/px), lookup "
+              f"reference {result['lookup_reference']!r}"),
              (f"{'':12s} {'MAE R,G,B (frame)':>22s} {'MAE R,G,B (contact)':>24s} {'SSIM frame':>11s} "
              f"{'SSIM contact':>13s}")]
     for kind, name in (("sim", "simulator"), ("background", "background")):
         r = result[kind]
         lines.append(f"{name:12s} {_rgb(r['mae_rgb']):>22s} {_rgb(r['mae_contact_rgb']):>24s} "
                      f"{r['ssim']:11.4f} {r['ssim_contact']:13.4f}")
+    rec = result.get("reconstruction")
+    if rec:
+        hh, ww = rec["shape_hw"]
+        lines += ["", (f"depth from colour ({ww}x{hh}, calibration from {rec['calibration_source']} "
+                       f"presses of the simulated sensor), against the balls the labels imply:"),
+                  (f"{'':18s} {'n':>3s} {'press mm':>9s} {'peak err mm':>12s} {'cap MAE mm':>11s} "
+                   f"{'sphere R mm':>12s}")]
+        for key, name in (("simulated_presses", "simulated (new)"), ("real_presses", "real")):
+            r = rec[key]
+            lines.append(f"{name:18s} {r['n']:3d} {r['press_depth_mm_mean']:9.3f} "
+                         f"{r['peak_depth_error_mm_mean']:+12.3f} {r['cap_depth_mae_mm']:11.3f} "
+                         f"{r['sphere_radius_mm_mean']:8.3f}+-{r['sphere_radius_mm_std']:.2f}")
     return "\n".join(lines)
 
 

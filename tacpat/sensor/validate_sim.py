@@ -85,8 +85,10 @@ def score(image_rgb: np.ndarray, real: BallPress) -> PressScore:
 
 def render_ball_press(real: BallPress, params: SimParams) -> np.ndarray:
     """The simulator's noise-free image of one labelled ball press (calibration grid)."""
-    z, _ = ball_surface_z_mm(real.centre_px, real.radius_px, params)
-    return render_colour(z, params=params, noise_scale=0.0).rgb
+    z, press_mm = ball_surface_z_mm(real.centre_px, real.radius_px, params)
+    # placed by its press depth: on a domed gel the ball then intrudes that far into the gel
+    # where it touches (on the flat Mini gel this is the same surface)
+    return render_colour(z, params=params, noise_scale=0.0, press_depth_mm=press_mm).rgb
 
 
 def downsample_press(press: BallPress, factor: int) -> BallPress:
@@ -98,7 +100,7 @@ def downsample_press(press: BallPress, factor: int) -> BallPress:
 
 
 def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = None,
-             progress=None, downsample: int = 1) -> dict:
+             progress=None, downsample: int = 1, sensor_model: str = "mini") -> dict:
     """Score the simulator and the unshaded-background baseline on the real ball presses.
 
     ``downsample`` > 1 compares on a coarser grid (the real images area-averaged, the simulator
@@ -107,12 +109,13 @@ def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = N
 
     Returns a dict with per-press rows and the means (``sim`` and ``background`` entries).
     """
-    presses = load_ball_presses() if presses is None else presses
-    params = SimParams.calibration_grid(lookup_reference=lookup_reference)
+    presses = load_ball_presses(sensor_model) if presses is None else presses
+    params = SimParams.calibration_grid(lookup_reference=lookup_reference, sensor_model=sensor_model)
     if downsample > 1:
         presses = [downsample_press(p, downsample) for p in presses]
         params = SimParams(width_px=params.width_px // downsample, height_px=params.height_px // downsample,
-                           mm_per_px=params.mm_per_px * downsample, lookup_reference=lookup_reference)
+                           mm_per_px=params.mm_per_px * downsample, lookup_reference=lookup_reference,
+                           sensor_model=sensor_model)
     background = render_colour(np.full(render_grid(params).padded_hw, _FAR_Z_MM, np.float32),
                                 params=params, noise_scale=0.0).background_rgb
     rows = []
@@ -130,7 +133,8 @@ def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = N
                 "ssim": round(float(np.mean([x.ssim for x in s])), 4),
                 "ssim_contact": round(float(np.mean([x.ssim_contact for x in s])), 4)}
 
-    return {"n_presses": len(rows), "ball_diameter_mm": BALL_DIAMETER_MM, "shape_hw": list(params.shape_hw),
+    return {"n_presses": len(rows), "sensor_model": sensor_model, "ball_diameter_mm": BALL_DIAMETER_MM,
+            "shape_hw": list(params.shape_hw),
             "mm_per_px": params.mm_per_px, "lookup_reference": lookup_reference,
             "sim": mean("sim"), "background": mean("background"),
             "per_press": [{"press": r["press"], "radius_px": r["radius_px"],
