@@ -4,6 +4,7 @@ The fake capture only replaces cv2.VideoCapture (read/isOpened/release); discove
 resize, mounting, background averaging, checks and depth are the driver's real code paths.
 """
 
+import json
 import os
 
 import numpy as np
@@ -190,8 +191,12 @@ def test_capture_real_press_through_the_driver(tree, presses, calibration, tmp_p
     fit = measure_ball_press(frame.depth_mm, MM_PER_PX)
     assert np.hypot(*(fit.centre_px - presses.centre_px[20])) < 12
     assert 1.5 < fit.sphere_radius_mm < 2.6
+    # the reconstruction as it is: relative (the untouched gel reads ~0), signed, nothing clipped
+    assert frame.depth_kind == "reconstructed" and (frame.depth_mm < 0).any()
+    assert abs(float(np.median(frame.depth_mm))) < 0.005
     back = load_frame(save_frame(frame, tmp_path / "f.npz"))
     assert np.array_equal(back.depth_mm, frame.depth_mm) and back.usable
+    assert back.depth_kind == "reconstructed" and back.true_depth_mm is None
 
 
 def test_mounting_applies_to_frames_and_depth(tree, presses, calibration):
@@ -312,3 +317,20 @@ def test_default_border_crop_through_the_driver(tree, presses, calibration):
     with open_sensor(tree, stream, calibration, gs={"crop_fraction": 1 / 7}) as sensor:
         frame = sensor.capture()
     assert np.array_equal(frame.rgb, presses.rgb[9]) and frame.usable
+
+
+def test_captured_frame_is_read_by_identify(tree, presses, calibration, tmp_path):
+    """`tacpat sensor capture` frames (reconstructed, signed depth) load in `tacpat identify`."""
+    from typer.testing import CliRunner
+
+    from tacpat.cli import app
+    from tacpat.config import load_line_config
+
+    stream = RecordedCapture(noisy_backgrounds(presses, 7) + [presses.rgb[20][..., ::-1]])
+    with open_sensor(tree, stream, calibration) as sensor:
+        path = save_frame(sensor.capture(), tmp_path / "ball.npz")
+    catalog = load_line_config().resolve(load_line_config().library.catalog)
+    res = CliRunner().invoke(app, ["identify", str(path), "--library", str(catalog), "--json"])
+    assert res.exit_code == 0, res.output + str(res.exception)
+    out = json.loads(res.stdout)
+    assert out["status"] != "identified"  # a ball press is no library pattern
