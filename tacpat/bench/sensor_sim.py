@@ -13,6 +13,10 @@ Run: ``.venv/bin/python -m tacpat.bench sensor_sim`` (part of ``make bench``).
 - Resampling: rendering directly on a coarse grid against rendering at the calibration's pitch and
   area-downsampling, same field of view (640 x 480 at 0.0295 -> 320 x 240 at 0.059 mm/px).
 - Recess contrast: the gel's indentation over the engraving relative to the press depth.
+- Reconstruction and the calibration choice: for both sensor models and both calibration sources
+  (simulated presses of the simulated sensor, or taxim's real presses), the depth error of the
+  reconstruction on pattern frames (against the exact indentation relative to its median) and on
+  held-out simulated and on real ball presses (:func:`reconstruction_agreement`).
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ from tacpat.sensor.sim import (
     render_surface,
     surface_from_pattern,
 )
-from tacpat.sensor.validate_sim import slope_scale_sensitivity, validate
+from tacpat.sensor.validate_sim import reconstruction_agreement, slope_scale_sensitivity, validate
 
 REAL_SENSOR_FPS = 25.0
 
@@ -115,9 +119,9 @@ def _resampling(patterns) -> dict:
         a = render_pattern_press(pattern, x, y, th, params=fine, noise_scale=0.0, tilt_x_deg=tx, tilt_y_deg=ty)
         b = render_pattern_press(pattern, x, y, th, params=coarse, noise_scale=0.0, tilt_x_deg=tx, tilt_y_deg=ty)
         a_rgb = cv2.resize(a.rgb.astype(np.float32), (320, 240), interpolation=cv2.INTER_AREA)
-        a_depth = cv2.resize(a.depth_mm, (320, 240), interpolation=cv2.INTER_AREA)
+        a_depth = cv2.resize(a.true_depth_mm, (320, 240), interpolation=cv2.INTER_AREA)
         rgb_err.append(np.abs(a_rgb - b.rgb).mean(axis=(0, 1)))
-        depth_err.append(np.abs(a_depth - b.depth_mm).mean())
+        depth_err.append(np.abs(a_depth - b.true_depth_mm).mean())
     return {"rgb_mae": np.mean(rgb_err, axis=0).round(3).tolist(),
             "depth_mae_mm": round(float(np.mean(depth_err)), 5)}
 
@@ -128,11 +132,60 @@ def _recess_contrast(patterns) -> dict:
     for pattern in patterns[:20]:
         f = render_pattern_press(pattern, params=params, noise_scale=0.0)
         mask = rasterize_mask(pattern.triangles_mm, params.mm_per_px, params.shape_hw)
-        ratios.append(f.depth_mm[mask].mean() / params.press_depth_mm)
-        mins.append(f.depth_mm[mask].min() / params.press_depth_mm)
+        ratios.append(f.true_depth_mm[mask].mean() / params.press_depth_mm)
+        mins.append(f.true_depth_mm[mask].min() / params.press_depth_mm)
     return {"press_depth_mm": params.press_depth_mm,
             "mean_recess_indentation_over_press": round(float(np.mean(ratios)), 3),
             "min_recess_indentation_over_press": round(float(np.min(mins)), 3)}
+
+
+def _pattern_depth_errors(patterns, params: SimParams, n: int = 20) -> dict:
+    """Reconstructed depth on pattern frames against the exact indentation, both local.
+
+    Flat faces (no tilt) at random poses within the view. Near the pattern (within 2 mm of it) both
+    maps are taken relative to the face around it (their medians over a ring 0.3 to 2 mm from the
+    pattern): the depth error (MAE) and correlation there, and the recess dip (mean over the
+    pattern minus the face) of the reconstruction over that of the truth.
+    """
+    mae, corr, dip = [], [], []
+    mm = params.mm_per_px
+    near_k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(2.0 / mm) + 1,) * 2)
+    edge_k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(0.3 / mm) + 1,) * 2)
+    for pattern, (x, y, th, _, _) in zip(patterns[:n], _poses(n, seed=4)):
+        f = render_pattern_press(pattern, x, y, th, params=params, seed=1)
+        mask = rasterize_mask(pattern.triangles_mm, mm, params.shape_hw, x, y, th)
+        if not f.usable or not mask.any():
+            continue
+        m8 = mask.astype(np.uint8)
+        near = cv2.dilate(m8, near_k).astype(bool)
+        ring = near & ~cv2.dilate(m8, edge_k).astype(bool)
+        rec = f.depth_mm - np.median(f.depth_mm[ring])
+        tru = f.true_depth_mm - np.median(f.true_depth_mm[ring])
+        mae.append(float(np.abs(rec[near] - tru[near]).mean()))
+        corr.append(float(np.corrcoef(rec[near], tru[near])[0, 1]))
+        dip.append(float(rec[mask].mean() / tru[mask].mean()))
+    return {"frames": len(mae), "depth_mae_mm": round(float(np.mean(mae)), 4),
+            "correlation_mean": round(float(np.mean(corr)), 3),
+            "recess_dip_ratio_mean": round(float(np.mean(dip)), 3)}
+
+
+def calibration_choice(patterns) -> dict:
+    """Both calibration sources, both sensors: pattern frames, simulated and real presses."""
+    out = {}
+    for model in ("mini", "gelsight"):
+        for source in ("simulated", "real"):
+            params = SimParams(sensor_model=model, calibration_source=source)
+            row = {"pattern_frames": _pattern_depth_errors(patterns, params),
+                   **reconstruction_agreement(params)}
+            out[f"{model}/{source}"] = row
+            pf, sp, rp = row["pattern_frames"], row["simulated_presses"], row["real_presses"]
+            print(f"  {model:8s} calibrated on {source:9s} presses: pattern frames depth MAE "
+                  f"{pf['depth_mae_mm']:.3f} mm, corr {pf['correlation_mean']:.3f}, recess dip x"
+                  f"{pf['recess_dip_ratio_mean']:.2f}; ball cap MAE simulated {sp['cap_depth_mae_mm']:.3f} / "
+                  f"real {rp['cap_depth_mae_mm']:.3f} mm, peak error {sp['peak_depth_error_mm_mean']:+.3f} / "
+                  f"{rp['peak_depth_error_mm_mean']:+.3f} mm, sphere R {sp['sphere_radius_mm_mean']:.2f} / "
+                  f"{rp['sphere_radius_mm_mean']:.2f} mm", flush=True)
+    return out
 
 
 def run(out_dir: Path) -> dict:
@@ -166,12 +219,19 @@ def run(out_dir: Path) -> dict:
     contrast = _recess_contrast(patterns)
     print(f"recess indentation / press depth ({contrast['press_depth_mm']} mm): mean "
           f"{contrast['mean_recess_indentation_over_press']}, min {contrast['min_recess_indentation_over_press']}")
+    print("\nreconstruction (depth from colour) by calibration source:")
+    choice = calibration_choice(patterns)
     example = render_pattern_press(patterns[0], 0.8, -0.4, 25.0, params=SimParams(), seed=0)
+
+    def grey(d):
+        return cv2.cvtColor((255 * (d - d.min()) / max(1e-6, float(d.max() - d.min()))).astype(np.uint8),
+                            cv2.COLOR_GRAY2RGB)
+
     cv2.imwrite(str(out_dir / "sensor_sim_example.png"), np.concatenate(
-        [example.rgb, cv2.cvtColor((255 * example.depth_mm / max(1e-6, example.depth_mm.max())).astype(np.uint8),
-                                   cv2.COLOR_GRAY2RGB)], axis=1)[..., ::-1])
+        [example.rgb, grey(example.depth_mm), grey(example.true_depth_mm)], axis=1)[..., ::-1])
     return {"speed": speed, "load_average": list(os.getloadavg()), "cpu_count": os.cpu_count(),
             "realism": {ref: {k: r[k] for k in ("sim", "background", "n_presses", "ball_diameter_mm", "shape_hw",
                                                 "mm_per_px")}
                         for ref, r in realism.items()},
-            "slope_scale_check": slopes, "resampling": resampling, "recess_contrast": contrast}
+            "slope_scale_check": slopes, "resampling": resampling, "recess_contrast": contrast,
+            "calibration_choice": choice}
