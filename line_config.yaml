@@ -43,9 +43,11 @@ sensor:
 
 perception:                   # docs/perception.md
   segmenter: classical        # classical | fastsam (needs local weights: fastsam_weights)
-  contact_min_depth_mm: 0.02  # deeper than this touches the part
-  min_face_depth_mm: 0.08     # the face must press this deep for the pattern to show
-  edge_fraction: 0.995        # pattern pixels: depth < edge_fraction x face depth
+  contact_sigmas: 8.0         # contact: colour change to the background > this x the frame's colour noise
+  recess_sigmas: 6.0          # low: relative height below the local face by > this x the face's height noise
+  recess_min_mm: 0.015        # ... and by more than this (mm)
+  boundary_fraction: 0.25     # pattern outline: halfway from the local face to the local recess floor
+  floor_radius_mm: 0.5        # local floor: the lowest relief within this radius (mm)
   dilate_mm: 0.0              # elliptical dilation of library masks
   shortlist: 24               # descriptor-nearest patterns that get the aligned IoU
   max_theta_deg: 10.0         # in-plane rotations searched

@@ -208,8 +208,7 @@ def _run_grasp(g: Grasp) -> dict:
             for m in METHODS:
                 t0 = time.perf_counter()
                 reg = _register(frame, r.segmentation, lib.by_id(r.pattern_id), lib.version, r.iou_pose, m,
-                                cfg.perception.voxel_mm, cfg.resolve(cfg.perception.cache_dir),
-                                cfg.perception.edge_fraction)
+                                cfg.perception.voxel_mm, cfg.resolve(cfg.perception.cache_dir))
                 row[f"{m}_ms"] = 1000 * (time.perf_counter() - t0)
                 row[f"{m}_err_xy_mm"] = float(np.hypot(reg.x_mm - g.x_mm, reg.y_mm - g.y_mm))
                 row[f"{m}_err_theta_deg"] = reg.theta_deg - g.theta_deg

@@ -176,8 +176,9 @@ class _PointClouds:
 
 def _segmenter(cfg: PerceptionConfig) -> Segmenter:
     if cfg.segmenter == "classical":
-        return ClassicalSegmenter(contact_min_depth_mm=cfg.contact_min_depth_mm,
-                                  min_face_depth_mm=cfg.min_face_depth_mm, edge_fraction=cfg.edge_fraction)
+        return ClassicalSegmenter(contact_sigmas=cfg.contact_sigmas, recess_sigmas=cfg.recess_sigmas,
+                                  recess_min_mm=cfg.recess_min_mm, boundary_fraction=cfg.boundary_fraction,
+                                  floor_radius_mm=cfg.floor_radius_mm)
     return make_segmenter(cfg.segmenter, cfg.fastsam_weights)
 
 
@@ -239,7 +240,8 @@ def identify_segmented(frame: TactileFrame, seg: Segmentation, library, candidat
     t0 = time.perf_counter()
     stats: dict = {}
     rp = rank_params(cfg)
-    ranked = rank_candidates(index, seg.mask, seg.window, rows, rp, stats=stats, incomplete=seg.incomplete)
+    ranked = rank_candidates(index, seg.mask, seg.window, rows, rp, stats=stats, incomplete=seg.incomplete,
+                             robust=True)
     full_search = False
     if (ranked[0].loss > cfg.full_search_above_loss and not seg.incomplete
             and rp.shortlist < n_cand <= cfg.full_search_max_candidates):
@@ -290,8 +292,7 @@ def identify_segmented(frame: TactileFrame, seg: Segmentation, library, candidat
                          f"differ by less than the margin {need:.3f}", timings, t_start, **common)
     t0 = time.perf_counter()
     reg = _register(frame, seg, library.by_id(best_id), library.version, (best.x_mm, best.y_mm, best.theta_deg),
-                    register_method or cfg.registration, cfg.voxel_mm, config.resolve(cfg.cache_dir),
-                    cfg.edge_fraction)
+                    register_method or cfg.registration, cfg.voxel_mm, config.resolve(cfg.cache_dir))
     timings["register"] = 1000 * (time.perf_counter() - t0)
     timings["total"] = 1000 * (time.perf_counter() - t_start)
     return Identification("identified", None, best_id, l1, l2 - l1, reg.x_mm, reg.y_mm, reg.theta_deg,
@@ -321,7 +322,7 @@ def _visible_separation(index: LibraryIndex, frame: TactileFrame, seg: Segmentat
 
 
 def _register(frame: TactileFrame, seg: Segmentation, pattern, version, init_pose, method: str, voxel_mm: float,
-              cache_dir: Path | None, edge_fraction: float = 0.995) -> Registration:
+              cache_dir: Path | None) -> Registration:
     h, w = frame.shape_hw
     window = seg.window
 
@@ -335,7 +336,7 @@ def _register(frame: TactileFrame, seg: Segmentation, pattern, version, init_pos
     vis = None if not seg.incomplete else visible
     if method == "contour":
         outline = pattern_outline_mm(pattern.triangles_mm)
-        contour, normals = imprint_contour_mm(frame, seg, edge_fraction)
+        contour, normals = imprint_contour_mm(frame, seg)
         return register_contour(outline, contour, init_pose, visible=vis, normals=normals)
     source = _PointClouds.get(pattern, str(version), cache_dir)
     target = frame.point_cloud_mm(seg.mask)

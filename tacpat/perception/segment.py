@@ -1,20 +1,28 @@
 """Segmentation: the pattern mask from one tactile frame (paper §III-A, first step).
 
-The engraved pattern is a 1 mm recess that the gel does not fill, so inside the contact it is a
-region of LOW indentation surrounded by the pressed flat face. The classical segmenter works on
-the frame's depth map:
+What a real GelSight gives is a colour image, its no-contact background, and a height map
+integrated from the surface slopes the colours encode. That height is *relative*: a flat face
+pressed evenly over the whole gel leaves the slopes unchanged, so it reads as flat (about 0), and
+the engraved recess, which the gel only partly enters, shows as a dip *below the face around it*.
+Nothing here compares with an absolute press depth. The segmenter works locally:
 
-1. contact: pixels pressed deeper than ``contact_min_depth_mm``; none -> "no contact";
-2. the face: a plane fitted robustly to the contact's depth (the part may be tilted, so the face
-   depth varies across the image); refitted on the pixels near the plane so the pattern's
-   shallow pixels do not pull it;
-3. the sensing window: where the fitted face is pressed at least ``min_face_depth_mm`` (a pattern
-   can only be seen where the face touches the gel), less the region where the part is absent
-   although the plane says it should press (an edge of the part in view) and the gel dragged
-   down towards it;
-4. the pattern: window pixels whose depth is below ``edge_fraction`` x the face depth (the
-   sharp edge of the recess in the simulated gel), cleaned of specks, keeping the components that lie
-   within one pattern diameter of the largest one.
+1. contact, from colour (GelSight's own "flat" contact mode): pixels whose colour differs from the
+   background by clearly more than the sensor noise, after removing a global lighting change (gain
+   and offset per channel, fitted robustly); none -> "no contact". Without a background, contact
+   is read from the depth's own relief.
+2. the face: the upper envelope of the height map, a plane fitted robustly to the pixels not below
+   it, corrected locally by a smooth (normalized Gaussian) average of the face pixels, so a curved
+   or tilted face, or a slow drift of the reconstruction, does not read as relief;
+3. relief: ``rel = depth - face``; pixels below the face by more than ``recess_sigmas`` x its
+   noise (and ``recess_min_mm``) are low;
+4. the part's edge: a low region that touches the image border and is larger than any pattern can
+   be (``pattern_diameter_mm``) is where the part is absent (its edge in view, or the free gel
+   beyond the contact of a tilted face); it and a band around it are outside the sensing window;
+5. the pattern boundary: halfway between the local face (0) and the local floor of the recess
+   (the lowest relief within ``floor_radius_mm``): ``rel < boundary_fraction * floor``. A symmetric
+   blur of the imprint (optics, coating, the colour lookup, the Poisson solve) leaves the halfway
+   level of a step where it is, where a level near the face would grow the mask by the blur's width;
+6. cleaning: specks removed, pieces far from the main piece dropped.
 
 Any segmenter implements :class:`Segmenter` (``segment(frame) -> Segmentation``); a learned one
 (FastSAM, the paper's SAM family) plugs in behind the same interface, see :class:`FastSamSegmenter`.
@@ -32,10 +40,6 @@ import numpy as np
 from tacpat.errors import TacpatError
 from tacpat.frame import TactileFrame
 
-# Below this share of the face depth the part cannot be there: over an engraved recess the gel is
-# pressed >= 0.31 x the face depth in the simulator (its measured minimum).
-ABSENT_FRACTION = 0.2
-
 
 @dataclass(frozen=True)
 class Segmentation:
@@ -44,18 +48,25 @@ class Segmentation:
     Attributes
     ----------
     mask : (H, W) bool
-        The imprint of the pattern (low indentation inside the contact).
+        The imprint of the pattern (below the face around it).
     window : (H, W) bool
-        Where the sensor could have seen the pattern (the face is pressed there). Pixels of the
-        pattern outside ``window`` are unknown, not absent.
+        Where the sensor could have seen the pattern (the part is there). Pixels of the pattern
+        outside ``window`` are unknown, not absent.
     reason : str or None
         Why no usable mask was found ("no contact", ...), None when ``mask`` is usable.
     incomplete : bool
         The mask touches the edge of ``window``: part of the pattern may be outside the view.
     face_depth_mm : float
-        Median indentation of the face (the press depth), mm.
+        Median height of the face in the frame's depth map, mm (relative: its own zero).
     face_plane : (3,) float
-        The fitted face: depth_mm = a * u + b * v + c at pixel (u, v).
+        The face's plane: depth_mm = a * u + b * v + c at pixel (u, v) (before the local correction).
+    boundary : (H, W) float32 or None
+        ``relief - boundary_fraction * floor``: negative inside the pattern; the pattern's outline
+        is its zero level (for sub-pixel contours).
+    recess_depth_mm : float
+        Median depth of the local floor below the face inside the mask, mm (as reconstructed).
+    contact : (H, W) bool or None
+        Where the colour differs from the background beyond the noise (None: no background).
     """
 
     mask: np.ndarray
@@ -64,6 +75,9 @@ class Segmentation:
     incomplete: bool = False
     face_depth_mm: float = 0.0
     face_plane: tuple = (0.0, 0.0, 0.0)
+    boundary: np.ndarray | None = None
+    recess_depth_mm: float = 0.0
+    contact: np.ndarray | None = None
 
 
 @runtime_checkable
@@ -78,105 +92,334 @@ class Segmenter(Protocol):
 
 @dataclass(frozen=True)
 class ClassicalSegmenter:
-    """Depth-map segmenter (the default; see the module docstring for the steps).
+    """Relative-height segmenter with colour contact (the default; steps in the module docstring).
 
     Parameters
     ----------
-    contact_min_depth_mm : float
-        A pixel pressed deeper than this touches the part.
-    min_contact_fraction : float
-        Less contact than this share of the image is "no contact".
-    min_face_depth_mm : float
-        The face must be pressed at least this deep for the pattern to show there.
-    edge_fraction : float
-        Pattern pixels are pressed less than this share of the local face depth.
+    contact_sigmas : float
+        A pixel is in contact when its colour change exceeds this many times the frame's own
+        colour noise (median change magnitude), so no sensor's colours are built in.
+    min_contact_mm2 : float
+        Less changed area than this is "no contact".
+    recess_sigmas, recess_min_mm : float
+        Relief below the face by more than max(recess_sigmas x the face's height noise,
+        recess_min_mm) is low.
+    boundary_fraction : float
+        The pattern's outline: relief = this share of the local floor (0.5: halfway).
+    floor_radius_mm : float
+        The local floor is the lowest relief within this radius (larger than any blur considered,
+        smaller than the pattern's pieces are apart).
+    min_step_fraction : float
+        A pattern's step (local face minus floor) is at least this share of the frame's strongest
+        steps (99th percentile), which leaves out the reconstruction's shallow halo.
+    face_sigma_mm : float
+        Scale of the local correction of the face (larger than a recess is wide).
     min_component_mm2 : float
         Connected pieces of the mask smaller than this are noise.
+    min_island_mm2 : float
+        Holes in the mask smaller than this are filled (a pattern's island of face, one grid
+        triangle, is larger).
     pattern_diameter_mm : float
-        Pieces farther than this from the largest piece are not part of the same pattern.
+        No pattern is larger: pieces farther than half of it from the largest piece are not part of
+        it, and a low region touching the border that is larger is where the part is absent.
+    absent_band_mm : float
+        Band around the absent region that is not sensing window either (gel dragged down there).
     """
 
-    contact_min_depth_mm: float = 0.02
-    min_contact_fraction: float = 0.05
-    min_face_depth_mm: float = 0.08
-    edge_fraction: float = 0.995
+    contact_sigmas: float = 8.0
+    min_contact_mm2: float = 0.2
+    recess_sigmas: float = 6.0
+    recess_min_mm: float = 0.015
+    boundary_fraction: float = 0.25
+    floor_radius_mm: float = 0.5
+    min_step_fraction: float = 0.05
+    min_colour_share: float = 0.3
+    face_sigma_mm: float = 2.5
     min_component_mm2: float = 0.05
+    min_island_mm2: float = 0.15
     pattern_diameter_mm: float = 7.5
+    absent_band_mm: float = 0.3
     name: str = "classical"
 
     def segment(self, frame: TactileFrame) -> Segmentation:
         depth = frame.depth_mm.astype(np.float32)
+        mpp = float(frame.mm_per_px)
         h, w = depth.shape
         empty = np.zeros((h, w), bool)
-        contact = depth > self.contact_min_depth_mm
-        if contact.mean() < self.min_contact_fraction:
-            return Segmentation(empty, empty, reason="no contact")
-        plane = _fit_face_plane(depth, contact)
-        face = _plane_image(plane, (h, w))
-        window = face >= self.min_face_depth_mm
-        # Erode the window by a pixel: at its very edge the gel is barely touched, depth is noise.
-        window = cv2.erode(window.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        low_all = depth < self.edge_fraction * face
-        # Where the plane says the face should press but nothing touches, the part is not there
-        # (its edge is in view, as on a part engraved 1 mm below its top edge): that region and the
-        # gel dragged down towards it are not the pattern.
-        # "Absent": nothing touches, or far less than the gel over a recess ever is (>= 0.31 x the
-        # press depth, docs/sensor_sim.md), as in the gel dragged down beyond an edge near the
-        # border of the view.
-        absent = window & (~contact | (depth < ABSENT_FRACTION * face))
-        window &= ~_off_part(low_all, absent)
-        if window.mean() < self.min_contact_fraction:
-            return Segmentation(empty, window, reason="no contact")
-        low = window & low_all
-        mask = _clean(low, frame.mm_per_px, self.min_component_mm2, self.pattern_diameter_mm)
-        face_depth = float(np.median(depth[window & ~mask])) if (window & ~mask).any() else 0.0
+        colour = None
+        if frame.background_rgb is not None:
+            mag, colour_noise = colour_change(frame.rgb, frame.background_rgb)
+            colour = (mag, colour_noise)
+        face, plane, noise_mm = face_surface(depth, mpp, self.face_sigma_mm, self.recess_min_mm)
+        rel = depth - face
+        thr = max(self.recess_sigmas * noise_mm, self.recess_min_mm)
+        low = rel < -thr
+        radius_px = max(1, round(self.floor_radius_mm / mpp))
+        top, bottom = _local_range(rel, low, radius_px)
+        contrast = top - bottom
+        # A recess is a step of a size comparable to the frame's strongest steps; the gentle dips of
+        # the reconstruction's halo around a recess are not.
+        strong = float(np.percentile(contrast[low], 99)) if low.any() else thr
+        relief = low & (contrast > max(thr, self.min_step_fraction * strong))
+        contact = None
+        if colour is not None:
+            mag, colour_noise = colour
+            contact = mag > self.contact_sigmas * colour_noise
+            contact = cv2.morphologyEx(contact.view(np.uint8), cv2.MORPH_OPEN, np.ones((2, 2), np.uint8)).view(bool)
+            if contact.sum() * mpp ** 2 < self.min_contact_mm2:
+                return Segmentation(empty, empty, reason="no contact", contact=contact)
+        elif relief.sum() * mpp ** 2 < self.min_contact_mm2:
+            return Segmentation(empty, empty, reason="no contact", face_plane=plane)
+        boundary = (rel - (top - np.float32(self.boundary_fraction) * contrast)).astype(np.float32)
+        candidate = (boundary < 0) & relief
+        if contact is not None:
+            # A recess bends the gel, so its piece shows in colour too; a dip of the
+            # reconstruction alone (ripple, halo) does not.
+            near = cv2.dilate(contact.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+            candidate = _confirmed(candidate & near, contact, self.min_colour_share)
+            # A small recess the gel hardly enters bends it enough to show in colour, but its relief
+            # is lost in the reconstruction: such a closed piece of contact joins the mask, filled.
+            candidate |= _colour_only_pieces(contact, candidate, mpp, self.min_component_mm2)
+        # Where the part is absent the gel lies as far below the face as a recess floor or farther;
+        # the reconstruction's shallow halo around a recess does not.
+        step = float(np.median(contrast[relief])) if relief.any() else thr
+        deep = rel < -max(thr, self.boundary_fraction * step)
+        absent = _absent(deep, mpp, self.pattern_diameter_mm)
+        window = np.ones((h, w), bool)
+        if absent.any():
+            # The slope of the gel at the part's edge joins the absent region: not the pattern.
+            absent |= _touching(candidate | deep, absent)
+            r = max(1, round(self.absent_band_mm / mpp))
+            window = ~cv2.dilate(absent.view(np.uint8), _disc(r)).view(bool)
+        # At the very border of the view the reconstruction has no neighbours: not window.
+        window[0, :] = window[-1, :] = window[:, 0] = window[:, -1] = False
+        face_level = float(np.median(depth[window & ~low])) if (window & ~low).any() else 0.0
+        if window.mean() < 0.05:
+            return Segmentation(empty, window, "no contact: the part covers too little of the view",
+                                face_depth_mm=face_level, face_plane=plane, contact=contact)
+        candidate &= window
+        # Inside a wide recess the gel floor is flat again (no colour change): such a hole of the
+        # outline lies below its rim; an island of face inside the pattern does not.
+        candidate = _fill_recess_holes(candidate, rel, window, mpp, self.min_island_mm2)
+        mask = _clean(candidate, mpp, self.min_component_mm2, self.pattern_diameter_mm)
         if not mask.any():
-            return Segmentation(mask, window, "no pattern in the contact", False, face_depth, plane)
+            return Segmentation(mask, window, "no pattern in the contact", False, face_level, plane, boundary,
+                                contact=contact)
+        recess = float(-np.median(bottom[mask]))
         outside = ~window
-        outside[0, :] = outside[-1, :] = outside[:, 0] = outside[:, -1] = True
-        touching = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & outside
-        return Segmentation(mask, window, None, bool(touching.any()), face_depth, plane)
+        touching = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool) & outside
+        return Segmentation(mask, window, None, bool(touching.any()), face_level, plane, boundary, recess, contact)
 
 
-def _off_part(low: np.ndarray, absent: np.ndarray) -> np.ndarray:
-    """The pieces of ``low`` (less pressed than the face) that reach a pixel where the part is absent.
+def _confirmed(candidate: np.ndarray, contact: np.ndarray, min_share: float) -> np.ndarray:
+    """The 8-connected pieces of ``candidate`` of which at least ``min_share`` changed colour."""
+    n, labels = cv2.connectedComponents(candidate.view(np.uint8), connectivity=8)
+    if n <= 1:
+        return candidate
+    total = np.bincount(labels.ravel(), minlength=n)
+    hit = np.bincount(labels[contact], minlength=n)
+    keep = hit >= min_share * np.maximum(total, 1)
+    keep[0] = False
+    return keep[labels]
 
-    The engraving is a recess *inside* the face, ringed by pressed face (at least the augmentation's
-    margin), so it never joins such a piece; what lies beyond an edge of the part always does.
-    4-connectivity keeps a diagonal pixel of noise from bridging the ring.
+
+def _colour_only_pieces(contact: np.ndarray, candidate: np.ndarray, mm_per_px: float,
+                        min_area_mm2: float) -> np.ndarray:
+    """Solid pieces of colour contact (holes filled, less a pixel) that the relief missed.
+
+    The pixel taken off compensates the contact's spread (the colour change passes the noise
+    threshold a little outside the recess edge); an opening drops the slivers along pieces the
+    relief found; pieces touching the view's border are left to the relief (the part's edge).
     """
-    if not absent.any():
-        return np.zeros_like(low)
-    _, labels = cv2.connectedComponents(low.astype(np.uint8), connectivity=4)
-    hit = np.unique(labels[absent & low])
+    c8 = contact.view(np.uint8)
+    contours, _ = cv2.findContours(c8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    filled = np.zeros_like(c8)
+    cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
+    extra = cv2.erode(filled, np.ones((3, 3), np.uint8)).view(bool) & ~candidate
+    extra = cv2.morphologyEx(extra.view(np.uint8), cv2.MORPH_OPEN, _disc(2))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(extra, connectivity=8)
+    if n <= 1:
+        return np.zeros_like(contact)
+    h, w = contact.shape
+    x0, y0 = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP]
+    x1, y1 = x0 + stats[:, cv2.CC_STAT_WIDTH], y0 + stats[:, cv2.CC_STAT_HEIGHT]
+    border = (x0 == 0) | (y0 == 0) | (x1 == w) | (y1 == h)
+    keep = ~border & (stats[:, cv2.CC_STAT_AREA] * mm_per_px ** 2 >= min_area_mm2)
+    keep[0] = False
+    return keep[labels]
+
+
+def _touching(region: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """The 4-connected pieces of ``region`` that touch ``seed`` (dilated by a pixel)."""
+    _, labels = cv2.connectedComponents(region.view(np.uint8), connectivity=4)
+    near = cv2.dilate(seed.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+    hit = np.unique(labels[near & region])
     hit = hit[hit > 0]
     return np.isin(labels, hit)
 
 
+def _fill_recess_holes(mask: np.ndarray, rel: np.ndarray, window: np.ndarray, mm_per_px: float,
+                       min_island_mm2: float) -> np.ndarray:
+    """``mask`` with its holes filled where the hole is tiny or lies lower than the mask around it."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).view(np.uint8), connectivity=4)
+    if n <= 2:
+        return mask
+    out = mask.copy()
+    ring_k = np.ones((5, 5), np.uint8)
+    border_labels = set(np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])))
+    for k in range(1, n):
+        if k in border_labels:
+            continue
+        hole = labels == k
+        if not window[hole].all():
+            continue
+        if stats[k, cv2.CC_STAT_AREA] * mm_per_px ** 2 < min_island_mm2:
+            out |= hole  # smaller than any island of face a pattern can hold
+            continue
+        ring = cv2.dilate(hole.view(np.uint8), ring_k).view(bool) & mask
+        if ring.any() and np.median(rel[hole]) < np.median(rel[ring]):
+            out |= hole
+    return out
+
+
+def _disc(radius_px: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
+
+
+def colour_contact(rgb: np.ndarray, background_rgb: np.ndarray, sigmas: float = 8.0) -> np.ndarray:
+    """(H, W) bool: where the colour differs from the background beyond the frame's own noise."""
+    mag, noise = colour_change(rgb, background_rgb)
+    changed = (mag > sigmas * noise).view(np.uint8)
+    # Single noisy pixels are not contact (an opening); gs_sdk dilates and erodes the same way.
+    return cv2.morphologyEx(changed, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8)).view(bool)
+
+
+def colour_change(rgb: np.ndarray, background_rgb: np.ndarray,
+                  blur_sigma_px: float = 1.0) -> tuple[np.ndarray, float]:
+    """(H, W) float32 magnitude of the colour change to the background, and its noise scale.
+
+    A change of the lighting since the background was taken (LED drift, a stale background) is a
+    gain and an offset per channel against the background's own colour; it is fitted robustly on
+    the whole frame (most of the gel is unchanged under a flat face) and removed first. The noise
+    scale is the median change magnitude after that, so the rule holds for any sensor's colours.
+    """
+    diff = rgb.astype(np.float32) - background_rgb.astype(np.float32)
+    if blur_sigma_px > 0:
+        diff = cv2.GaussianBlur(diff, (0, 0), blur_sigma_px)
+    bg = background_rgb.astype(np.float32)
+    sub = (slice(None, None, 4), slice(None, None, 4))
+    for c in range(3):
+        x, y = bg[sub][..., c].ravel(), diff[sub][..., c].ravel()
+        keep = np.ones(x.size, bool)
+        gain, offset = 0.0, float(np.median(y))
+        for _ in range(3):
+            a = np.column_stack([x[keep], np.ones(int(keep.sum()))])
+            (gain, offset), *_ = np.linalg.lstsq(a, y[keep], rcond=None)
+            res = y - (gain * x + offset)
+            keep = np.abs(res) < 3.0 * 1.4826 * np.median(np.abs(res)) + 1e-3
+        diff[..., c] -= gain * bg[..., c] + offset
+    mag = np.sqrt((diff * diff).sum(axis=2))
+    # A change below half a grey level is no change, however clean the image (quantisation).
+    return mag, max(float(np.median(mag)), 0.5)
+
+
+def face_surface(depth: np.ndarray, mm_per_px: float, sigma_mm: float = 2.5,
+                 min_mm: float = 0.015) -> tuple[np.ndarray, tuple, float]:
+    """The face under the gel: (H, W) float32 height, the plane (a, b, c), and the height noise, mm.
+
+    The face is the upper envelope of the height map (recesses and the free gel beyond the part are
+    below it): a plane fitted to the pixels not clearly below the current estimate, a few times
+    over, then corrected by a normalized Gaussian average (``sigma_mm``) of the residual over those
+    same pixels, which follows a gently curved face or a slow drift of the reconstruction and
+    bridges a recess with the face around it. Computed on a ~0.25 mm grid (the face is smooth).
+    """
+    h, w = depth.shape
+    step = max(1, round(0.25 / mm_per_px))
+    hs, ws = max(h // step, 2), max(w // step, 2)
+    small = cv2.resize(depth, (ws, hs), interpolation=cv2.INTER_AREA)
+    # Pixel coordinates (full resolution) of the small grid's cells.
+    vv, uu = np.mgrid[0:hs, 0:ws].astype(np.float32)
+    uu, vv = (uu + 0.5) * (w / ws) - 0.5, (vv + 0.5) * (h / hs) - 0.5
+    coef = np.array([0.0, 0.0, float(np.median(small))])
+    keep = np.ones(small.shape, bool)
+    noise = min_mm
+    for _ in range(4):
+        res = small - (coef[0] * uu + coef[1] * vv + coef[2])
+        base = res[keep]
+        noise = max(1.4826 * float(np.median(np.abs(base - np.median(base)))), 1e-6)
+        keep = res > -max(3.0 * noise, min_mm)
+        if keep.sum() < 3:
+            break
+        a = np.column_stack([uu[keep], vv[keep], np.ones(int(keep.sum()), np.float32)])
+        coef, *_ = np.linalg.lstsq(a, small[keep], rcond=None)
+    res = small - (coef[0] * uu + coef[1] * vv + coef[2])
+    s = max(sigma_mm / (step * mm_per_px), 0.5)
+    corr = np.zeros_like(res)
+    for _ in range(2):
+        wgt = keep.astype(np.float32)
+        num = cv2.GaussianBlur(res * wgt, (0, 0), s)
+        den = cv2.GaussianBlur(wgt, (0, 0), s)
+        corr = np.where(den > 1e-3, num / np.maximum(den, 1e-3), 0.0).astype(np.float32)
+        rest = (res - corr)[keep]
+        noise = max(1.4826 * float(np.median(np.abs(rest - np.median(rest)))), 1e-6)
+        keep = (res - corr) > -max(3.0 * noise, min_mm)
+    plane = tuple(float(c) for c in coef)
+    face = _plane_image(plane, (h, w)) + cv2.resize(corr, (w, h), interpolation=cv2.INTER_LINEAR)
+    # The height noise at full resolution: spread of the face pixels about the face.
+    full_res = depth - face
+    sample = full_res[::2, ::2]
+    sample = sample[sample > -max(3.0 * noise * step, min_mm)]
+    noise_full = 1.4826 * float(np.median(np.abs(sample - np.median(sample)))) if sample.size else noise
+    return face.astype(np.float32), plane, noise_full
+
+
+def _absent(low: np.ndarray, mm_per_px: float, pattern_diameter_mm: float) -> np.ndarray:
+    """Low regions touching the image border that are larger than any pattern: the part is not there.
+
+    Beyond the part's edge in view (or beyond the contact of a tilted face) the gel is free and
+    lies below the face, like a recess; but a recess is a pattern's piece, never larger than the
+    pattern, and ringed by face except where it leaves the view.
+    """
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(low.view(np.uint8), connectivity=4)
+    if n <= 1:
+        return np.zeros_like(low)
+    h, w = low.shape
+    x0, y0 = stats[1:, cv2.CC_STAT_LEFT], stats[1:, cv2.CC_STAT_TOP]
+    x1, y1 = x0 + stats[1:, cv2.CC_STAT_WIDTH], y0 + stats[1:, cv2.CC_STAT_HEIGHT]
+    border = (x0 == 0) | (y0 == 0) | (x1 == w) | (y1 == h)
+    extent_mm = np.hypot(x1 - x0, y1 - y0) * mm_per_px
+    big = np.nonzero(border & (extent_mm > pattern_diameter_mm))[0] + 1
+    if big.size == 0:
+        return np.zeros_like(low)
+    keep = np.zeros(n, bool)
+    keep[big] = True
+    return keep[labels]
+
+
+def _local_range(rel: np.ndarray, low: np.ndarray, radius_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """(top, bottom), (H, W) float32: the highest and lowest relief within ``radius_px`` of each pixel.
+
+    Grey dilation and erosion with a disc, on the bounding box of the low pixels only (elsewhere
+    both are the relief itself: no contrast).
+    """
+    top, bottom = rel.copy(), rel.copy()
+    if not low.any():
+        return top, bottom
+    v, u = np.nonzero(low)
+    h, w = low.shape
+    v0, v1 = max(v.min() - 2 * radius_px, 0), min(v.max() + 2 * radius_px + 1, h)
+    u0, u1 = max(u.min() - 2 * radius_px, 0), min(u.max() + 2 * radius_px + 1, w)
+    crop = np.ascontiguousarray(rel[v0:v1, u0:u1], dtype=np.float32)
+    disc = _disc(radius_px)
+    top[v0:v1, u0:u1] = cv2.dilate(crop, disc, borderType=cv2.BORDER_REPLICATE)
+    bottom[v0:v1, u0:u1] = cv2.erode(crop, disc, borderType=cv2.BORDER_REPLICATE)
+    return top, bottom
+
+
 def _plane_image(plane: tuple, shape_hw: tuple[int, int], v0: int = 0, u0: int = 0) -> np.ndarray:
-    """Face depth of the fitted plane on rows v0.. and columns u0.. of a (H, W) window."""
+    """Height of the plane on rows v0.. and columns u0.. of a (H, W) window."""
     v, u = np.mgrid[v0:v0 + shape_hw[0], u0:u0 + shape_hw[1]]
     return (plane[0] * u + plane[1] * v + plane[2]).astype(np.float32)
-
-
-def _fit_face_plane(depth: np.ndarray, contact: np.ndarray) -> tuple:
-    """(a, b, c) of the face depth a * u + b * v + c, mm: a plane fitted robustly to the pressed face."""
-    h, w = depth.shape
-    step = max(1, round(np.sqrt(h * w / 20000.0)))  # ~20k samples are plenty for 3 unknowns
-    vv, uu = np.mgrid[0:h:step, 0:w:step]
-    d = depth[::step, ::step]
-    keep = contact[::step, ::step]
-    coef = np.array([0.0, 0.0, float(np.median(d[keep]))])
-    for _ in range(3):
-        # Fit on pixels pressed at least 80 % of the current face estimate: the pattern's shallow
-        # pixels and the barely touched rim do not pull the plane.
-        pred = coef[0] * uu + coef[1] * vv + coef[2]
-        sel = keep & (d > 0.8 * pred)
-        if sel.sum() < 3:
-            break
-        a = np.column_stack([uu[sel], vv[sel], np.ones(int(sel.sum()))]).astype(float)
-        coef, *_ = np.linalg.lstsq(a, d[sel].astype(float), rcond=None)
-    return tuple(float(c) for c in coef)
 
 
 def _clean(low: np.ndarray, mm_per_px: float, min_component_mm2: float,
@@ -227,7 +470,8 @@ class FastSamSegmenter:
         inter = (masks & base.mask).sum(axis=(1, 2))
         union = (masks | base.mask).sum(axis=(1, 2))
         best = masks[int(np.argmax(inter / np.maximum(union, 1)))] & base.window
-        return Segmentation(best, base.window, None, base.incomplete, base.face_depth_mm)
+        return Segmentation(best, base.window, None, base.incomplete, base.face_depth_mm, base.face_plane,
+                            base.boundary, base.recess_depth_mm, base.contact)
 
 
 def make_segmenter(name: str, weights: Path | None = None) -> Segmenter:
@@ -241,12 +485,13 @@ def make_segmenter(name: str, weights: Path | None = None) -> Segmenter:
     raise TacpatError(f"unknown segmenter {name!r}; use 'classical' or 'fastsam'")
 
 
-def imprint_contour_mm(frame: TactileFrame, seg: Segmentation, edge_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+def imprint_contour_mm(frame: TactileFrame, seg: Segmentation) -> tuple[np.ndarray, np.ndarray]:
     """(K, 2) sub-pixel outline of the imprint in the sensor frame, mm, and its (K, 2) unit normals.
 
-    Marching squares (skimage) on depth / face depth at ``edge_fraction``, the level that defines
-    the mask, on a crop around the mask; only outline points next to the mask and inside the
-    sensing window are kept (the window's own edge is not the pattern's).
+    Marching squares (skimage) on the segmentation's ``boundary`` field at 0 (the level that
+    defines the mask: halfway between face and floor), on a crop around the mask; only outline
+    points next to the mask and inside the sensing window are kept (the window's own edge is not
+    the pattern's).
     """
     from skimage.measure import find_contours
 
@@ -256,14 +501,12 @@ def imprint_contour_mm(frame: TactileFrame, seg: Segmentation, edge_fraction: fl
     h, w = seg.mask.shape
     v0, v1 = max(v.min() - 3, 0), min(v.max() + 4, h)
     u0, u1 = max(u.min() - 3, 0), min(u.max() + 4, w)
-    depth = frame.depth_mm[v0:v1, u0:u1].astype(np.float64)
-    face = _plane_image(seg.face_plane, (v1 - v0, u1 - u0), v0, u0)
-    ratio = depth / np.maximum(face, 1e-6)
+    field = seg.boundary[v0:v1, u0:u1].astype(np.float64)
     near = cv2.dilate(seg.mask[v0:v1, u0:u1].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     inner = cv2.erode(seg.window[v0:v1, u0:u1].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-    ratio = np.where(near, ratio, 1.0)  # other low regions do not make contours
+    field = np.where(near, field, 1.0)  # other low regions do not make contours
     pts, tangents = [], []
-    for c in find_contours(ratio, edge_fraction):
+    for c in find_contours(field, 0.0):
         if len(c) < 3:
             continue
         closed = np.allclose(c[0], c[-1])
