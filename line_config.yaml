@@ -55,16 +55,16 @@ perception:                   # docs/perception.md
   boundary_fraction: 0.25     # pattern outline: halfway from the local face to the local recess floor
   floor_radius_mm: 0.5        # local floor: the lowest relief within this radius (mm)
   dilate_mm: 0.0              # elliptical dilation of library masks
-  shortlist: 24               # descriptor-nearest patterns that get the aligned IoU
+  shortlist: 200              # descriptor-nearest patterns that get the aligned IoU (a loose imprint needs many)
   max_theta_deg: 10.0         # in-plane rotations searched
   accept_fraction: 0.5        # identified only if loss < accept_fraction x the pattern's separation
   max_loss: 0.35              # ... and loss < max_loss
   max_loss_incomplete: 0.08   # ... or < this when the imprint touches the edge of the view
   min_visible_fraction: 0.6   # ... and then at least this share of the pattern in view
   min_margin: 0.05            # ... and second-best loss - best loss >= min_margin
-  relative_margin: 1.0        # ... and >= relative_margin x best loss (second best twice as far)
+  relative_margin: 0.5        # ... and >= relative_margin x best loss (second best 1.5 times as far)
   identify_incomplete: true   # try patterns partly outside the view (window-aware IoU)
-  full_search_above_loss: 0.06      # best loss from the shortlist above this: compare with every candidate ...
+  full_search_above_loss: 0.3       # best loss from the shortlist above this: compare with every candidate ...
   full_search_max_candidates: 2000  # ... if there are at most this many (also for incomplete imprints)
   registration: contour       # contour (most accurate, measured) | filterreg (paper) | icp_point | icp_generalized
   voxel_mm: 0.1

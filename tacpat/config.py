@@ -100,16 +100,16 @@ class PerceptionConfig(_Section):
     boundary_fraction: float = Field(0.25, gt=0, lt=1)  # outline: this share of the way to the local floor
     floor_radius_mm: float = Field(0.5, gt=0)     # local floor: lowest relief within this radius
     dilate_mm: float = Field(0.0, ge=0)          # elliptical dilation of library masks
-    shortlist: int = Field(24, ge=2)             # descriptor-nearest patterns given an aligned IoU
+    shortlist: int = Field(200, ge=2)            # descriptor-nearest patterns given an aligned IoU
     max_theta_deg: float = Field(10.0, gt=0, le=180)
     accept_fraction: float = Field(0.5, gt=0, le=0.5)  # loss < accept_fraction x nn separation
     max_loss: float = Field(0.35, gt=0, lt=1)
     max_loss_incomplete: float = Field(0.08, gt=0, lt=1)  # stricter when part is out of view
     min_visible_fraction: float = Field(0.6, ge=0, le=1)  # ... and at least this much of it seen
     min_margin: float = Field(0.05, ge=0, lt=1)
-    relative_margin: float = Field(1.0, ge=0)    # ... and >= relative_margin x best loss
+    relative_margin: float = Field(0.5, ge=0)    # ... and >= relative_margin x best loss
     identify_incomplete: bool = True             # try patterns partly outside the view
-    full_search_above_loss: float = Field(0.06, ge=0, le=1)  # shortlist result this poor -> try all
+    full_search_above_loss: float = Field(0.3, ge=0, le=1)  # shortlist result this poor -> try all
     full_search_max_candidates: int = Field(2000, ge=1)   # ... when there are at most this many
     registration: Literal["contour", "filterreg", "icp_point", "icp_generalized"] = "contour"
     voxel_mm: float = Field(0.1, gt=0)

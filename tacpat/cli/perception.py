@@ -10,7 +10,9 @@ import typer
 
 from tacpat.errors import TacpatError
 
-DEFAULT_CAMPAIGNS = "paper30,default,outside10,outside20,outside30,tilt,noise2x,edge"
+DEFAULT_CAMPAIGNS = ("paper30,default,outside10,outside20,outside30,tilt,noise2x,noise4x,blur000,blur003,"
+                     "blur006,blur010,blur015,fill03,fill05,fill07,fill09,press02,press10,drift10,drift20,"
+                     "edge,edge_stairs,edge_cylinder,edge_vane,gelsight")
 evaluate_app = typer.Typer(help="Reproducible evaluations on simulated frames.", no_args_is_help=True)
 
 
@@ -67,6 +69,9 @@ def evaluate_perception(
     compare_registration: Annotated[int, typer.Option(
         "--compare-registration", help="run every registration method on the first N default grasps")] = 0,
     library: Annotated[Path | None, typer.Option("--library", help="pattern catalog (default: library.catalog)")] = None,
+    exact: Annotated[bool, typer.Option("--exact/--no-exact",
+                                        help="also identify each frame on the simulator's exact indentation "
+                                             "(diagnosis: the old figures beside)")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON on stdout")] = False,
     config: Annotated[str | None, typer.Option("--config", help="path to line_config.yaml")] = None,
 ) -> None:
@@ -83,19 +88,33 @@ def evaluate_perception(
     if not lib_path.exists():
         raise TacpatError(f"{lib_path}: no pattern library there; build it (tacpat library build) or pass --library")
     summary = run_campaigns(lib_path, cfg, out, names, grasps=grasps, hard_grasps=hard_grasps, seed=seed,
-                            workers=workers, resolution=resolution, compare_registration=compare_registration)
+                            workers=workers, resolution=resolution, compare_registration=compare_registration,
+                            compare_exact=exact)
     if as_json:
         typer.echo(json.dumps(summary))
         return
-    typer.echo(f"{'campaign':<10} {'grasps':>6} {'correct':>8} {'rejected':>8} {'wrong':>6} "
-               f"{'xy p95 mm':>9} {'xy max':>7} {'th p95':>7}")
+    typer.echo(format_summary_table(summary))
+    typer.echo(f"-> {out}/summary.json (per campaign: results.csv, summary.json, errors.png, worst.png)")
+
+
+def format_summary_table(summary: dict) -> str:
+    """The campaigns as a text table: reconstructed depth, with the exact-depth figures beside."""
+    nan = float("nan")
+    header = (f"{'campaign':<14}{'grasps':>7}{'ident':>8}{'wrong':>6}{'xy p95':>8}{'xy max':>8}{'th p95':>7}"
+              f"{'th max':>7} | {'exact:ident':>11}{'wrong':>6}{'xy p95':>8}{'th p95':>7}  rejected (reconstructed)")
+    lines = [header]
     for name, s in summary["campaigns"].items():
         pe = s.get("pose_error", {})
         xy, th = pe.get("xy_mm", {}), pe.get("theta_deg", {})
-        typer.echo(f"{name:<10} {s['grasps']:>6} {s['share_correct']:>8.2%} {s['share_rejected']:>8.2%} "
-                   f"{s['identified_wrong']:>6} {xy.get('p95', float('nan')):>9.3f} {xy.get('max', float('nan')):>7.3f} "
-                   f"{th.get('p95', float('nan')):>7.3f}")
-    typer.echo(f"-> {out}/summary.json (per campaign: results.csv, summary.json, errors.png, worst.png)")
+        ex = s.get("exact_depth", {})
+        epe = ex.get("pose_error", {})
+        rej = ", ".join(f"{k} {v}" for k, v in s["rejected_by_reason"].items()) or "-"
+        lines.append(
+            f"{name:<14}{s['grasps']:>7}{s['share_correct']:>8.1%}{s['identified_wrong']:>6}"
+            f"{xy.get('p95', nan):>8.3f}{xy.get('max', nan):>8.3f}{th.get('p95', nan):>7.2f}{th.get('max', nan):>7.2f} | "
+            f"{ex.get('share_correct', nan):>11.1%}{ex.get('identified_wrong', -1):>6}"
+            f"{epe.get('xy_mm', {}).get('p95', nan):>8.3f}{epe.get('theta_deg', {}).get('p95', nan):>7.2f}  {rej}")
+    return "\n".join(lines)
 
 
 @evaluate_app.command("perception-segmentation")

@@ -29,8 +29,8 @@ import cv2
 import numpy as np
 
 from tacpat.atomic import atomic_save_npz
-from tacpat.errors import TacpatError
 from tacpat.coordinates import mm_from_px, rotation_2d
+from tacpat.errors import TacpatError
 from tacpat.pattern import Pattern, rasterize_mask
 
 CACHE_FORMAT = 4  # bump when the cached arrays change meaning
@@ -443,6 +443,8 @@ class RankParams:
     full_search_below : candidate sets this small skip the descriptor shortlist
     robust_top : in a robust or incomplete search, the best coarse candidates re-placed by the
         trimmed centroid
+    max_refined : at most this many candidates are refined (the best coarse ones): with a loose
+        imprint many candidates sit within the slack, and refining them all made the slow tail
     """
 
     shortlist: int = 24
@@ -451,6 +453,7 @@ class RankParams:
     margin: float = 0.05
     full_search_below: int = 64
     robust_top: int = 48
+    max_refined: int = 8
 
 
 def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, rows: np.ndarray | None,
@@ -519,7 +522,8 @@ def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, r
     done: list[Candidate] = []
     for c in coarse:
         best = min((r.loss for r in done), default=np.inf)
-        if done and len(done) >= 2 and c.loss - params.refine_slack > best + params.margin:
+        if done and len(done) >= 2 and (c.loss - params.refine_slack > best + params.margin
+                                         or len(done) >= params.max_refined):
             break
         done.append(scorer.refine(c))
     rest = [c for c in coarse[len(done):]]

@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -42,7 +43,24 @@ from tacpat.errors import TacpatError
 from tacpat.pattern import rasterize_mask
 
 # New campaigns go at the end: a campaign's grasps are seeded by its position here.
-CAMPAIGNS = ("paper30", "default", "outside10", "outside20", "outside30", "tilt", "noise2x", "edge")
+CAMPAIGNS = ("paper30", "default", "outside10", "outside20", "outside30", "tilt", "noise2x", "edge",
+             "noise4x", "blur000", "blur003", "blur006", "blur010", "blur015",
+             "fill03", "fill05", "fill07", "fill09", "press02", "press10", "drift10", "drift20",
+             "edge_stairs", "edge_cylinder", "edge_vane", "gelsight")
+# What a campaign changes in the simulator (SimParams fields), on top of the configured sensor.
+# Lighting drift is relative brightness: the taxim Mini background averages 98 levels, so 0.10 and
+# 0.20 are ~10 and ~20 levels against the stale background.
+SIM_OVERRIDES = {
+    "blur000": {"blur_sigma_mm": 0.0}, "blur003": {"blur_sigma_mm": 0.03}, "blur006": {"blur_sigma_mm": 0.06},
+    "blur010": {"blur_sigma_mm": 0.10}, "blur015": {"blur_sigma_mm": 0.15},
+    "fill03": {"recess_fill": 0.3}, "fill05": {"recess_fill": 0.5}, "fill07": {"recess_fill": 0.7},
+    "fill09": {"recess_fill": 0.9}, "press02": {"press_depth_mm": 0.2}, "press10": {"press_depth_mm": 1.0},
+    "drift10": {"lighting_drift": 0.10}, "drift20": {"lighting_drift": 0.20},
+    "gelsight": {"sensor_model": "gelsight"},
+}
+NOISE_SCALE = {"noise2x": 2.0, "noise4x": 4.0}
+# Campaigns rendered from a carved sample part (the part's edge in view), by part name.
+EDGE_PARTS = {"edge": "cube", "edge_stairs": "stairs", "edge_cylinder": "cylinder", "edge_vane": "vane"}
 RESOLUTIONS = {"320x240": (320, 240, 0.0634), "640x480": (640, 480, 0.0295)}
 
 
@@ -129,8 +147,8 @@ def make_grasps(campaign: str, library, n: int, seed: int, shape_hw: tuple[int, 
         elif campaign == "tilt":
             mag, axis = rng.uniform(1.0, 2.0), rng.uniform(0, 2 * np.pi)
             g.update(tilt_x_deg=float(mag * np.cos(axis)), tilt_y_deg=float(mag * np.sin(axis)))
-        elif campaign == "noise2x":
-            g.update(noise_scale=2.0)
+        elif campaign in NOISE_SCALE:
+            g.update(noise_scale=NOISE_SCALE[campaign])
         grasps.append(Grasp(**g))
     return grasps
 
@@ -139,7 +157,8 @@ def make_grasps(campaign: str, library, n: int, seed: int, shape_hw: tuple[int, 
 _W: dict = {}
 
 
-def _init_worker(catalog: str, config: LineConfig, resolution: str, compare: int) -> None:
+def _init_worker(catalog: str, config: LineConfig, resolution: str, compare: int,
+                 compare_exact: bool = True) -> None:
     from tacpat.library import load_library
     from tacpat.perception.pipeline import get_index
     from tacpat.sensor.sim import SimParams
@@ -148,13 +167,30 @@ def _init_worker(catalog: str, config: LineConfig, resolution: str, compare: int
     lib = load_library(catalog)
     params = SimParams.from_config(config.sensor.model_copy(update={"width_px": w, "height_px": h,
                                                                      "mm_per_px": mpp}))
-    _W.update(lib=lib, config=config, params=params, compare=compare,
+    _W.update(lib=lib, config=config, params=params, compare=compare, compare_exact=compare_exact,
               index=get_index(lib, params.mm_per_px, config.perception,
                               config.resolve(config.perception.cache_dir), show_progress=False))
 
 
+def campaign_params(campaign: str, params):
+    """The simulator parameters of a campaign: the configured ones with the campaign's changes."""
+    from dataclasses import replace
+
+    return replace(params, **SIM_OVERRIDES.get(campaign, {}))
+
+
+@lru_cache(maxsize=4)
+def _sample_part(name: str):
+    from tacpat import sample_parts
+
+    return getattr(sample_parts, name)()
+
+
 def render_grasp(g: Grasp, library, params):
-    """The simulator's frame of one grasp (the carved sample cube's mesh for the edge campaign)."""
+    """The simulator's frame of one grasp (a carved sample part's mesh for the edge campaigns).
+
+    ``params`` are the configured simulator parameters; the campaign's own changes are applied here.
+    """
     from tacpat.sensor.sim import (
         Contact,
         SimulatedGelSight,
@@ -162,23 +198,36 @@ def render_grasp(g: Grasp, library, params):
         render_pattern_press,
     )
 
+    params = campaign_params(g.campaign, params)
     pattern = library.by_id(int(g.pattern_id))
-    if g.campaign != "edge":
+    if g.campaign not in EDGE_PARTS:
         return render_pattern_press(pattern, g.x_mm, g.y_mm, g.theta_deg, params=params, seed=int(g.seed),
                                     tilt_x_deg=g.tilt_x_deg, tilt_y_deg=g.tilt_y_deg,
                                     noise_scale=g.noise_scale)
-    from tacpat import sample_parts
     from tacpat.augment.part import CarveSettings, carve, find_placement
 
-    cube = sample_parts.cube()
-    placement = find_placement(cube, pattern, CarveSettings())
-    part = carve(cube, pattern, placement).mesh
+    base = _sample_part(EDGE_PARTS[g.campaign])
+    placement = find_placement(base, pattern, CarveSettings())
+    part = carve(base, pattern, placement).mesh
     sensor = SimulatedGelSight(params, seed=int(g.seed))
     sensor.set_contact(Contact(pattern=pattern, x_mm=g.x_mm, y_mm=g.y_mm, theta_deg=g.theta_deg,
                                part_mesh=part, press_depth_mm=params.press_depth_mm,
                                T_sensor_part=T_sensor_part_face_on_gel(placement.T_part_pattern, g.x_mm,
                                                                        g.y_mm, g.theta_deg)))
     return sensor.capture()
+
+
+def exact_depth_frame(frame):
+    """Diagnosis only: the same frame with the simulator's exact indentation as its depth.
+
+    What perception would see if a sensor measured absolute indentation (none does); the evaluation
+    runs it beside the real path so the cost of relative, reconstructed depth shows.
+    """
+    from dataclasses import replace
+
+    if frame.true_depth_mm is None:
+        return None
+    return replace(frame, depth_mm=frame.true_depth_mm, depth_kind="exact")
 
 
 def _run_grasp(g: Grasp) -> dict:
@@ -198,6 +247,13 @@ def _run_grasp(g: Grasp) -> dict:
                if g.campaign.startswith("outside") else 0.0)
     for k, v in r.timings_ms.items():
         row[f"ms_{k}"] = v
+    exact = exact_depth_frame(frame) if _W.get("compare_exact") else None
+    if exact is not None:
+        e = identify_frame(exact, lib, config=cfg, index=_W["index"])
+        row.update(exact_status=e.status, exact_reason=(e.reason or "").split(":")[0], exact_predicted_id=e.pattern_id)
+        if e.identified:
+            row.update(exact_err_x_mm=e.x_mm - g.x_mm, exact_err_y_mm=e.y_mm - g.y_mm,
+                       exact_err_theta_deg=e.theta_deg - g.theta_deg)
     if r.identified:
         row.update(err_x_mm=r.x_mm - g.x_mm, err_y_mm=r.y_mm - g.y_mm, err_theta_deg=r.theta_deg - g.theta_deg)
         if r.iou_pose is not None:
@@ -218,13 +274,16 @@ def _run_grasp(g: Grasp) -> dict:
 # -------------------------------------------------------------------------------- campaigns
 def run_campaigns(library_path: Path, config: LineConfig, out_dir: Path, campaigns=CAMPAIGNS,
                   grasps: int = 10000, hard_grasps: int | None = None, seed: int = 0, workers: int = 2,
-                  resolution: str = "320x240", compare_registration: int = 0, progress: bool = True) -> dict:
+                  resolution: str = "320x240", compare_registration: int = 0, progress: bool = True,
+                  compare_exact: bool = True) -> dict:
     """Run the campaigns, write their results and plots, return the summary.
 
     Parameters
     ----------
     grasps : grasps of the ``default`` campaign
     hard_grasps : grasps of each harder campaign (default: ``grasps``)
+    compare_exact : also identify each frame with the simulator's exact indentation in place of the
+        reconstructed depth (diagnosis: the old figures, printed beside)
     compare_registration : for the first this many grasps of ``default`` (when identified
         correctly) also run every registration method (FilterReg, Open3D ICPs, contour) from the
         same initial pose and record their errors and times
@@ -251,13 +310,14 @@ def run_campaigns(library_path: Path, config: LineConfig, out_dir: Path, campaig
         rows = []
         with progress_bar(f"evaluate {name}", len(todo), progress) as advance:
             if workers == 1:
-                _init_worker(str(library_path), config, resolution, compare)
+                _init_worker(str(library_path), config, resolution, compare, compare_exact)
                 for g in todo:
                     rows.append(_run_grasp(g))
                     advance()
             else:
                 ctx = get_context("fork" if os.name == "posix" else "spawn")
-                with ctx.Pool(workers, _init_worker, (str(library_path), config, resolution, compare)) as pool:
+                with ctx.Pool(workers, _init_worker, (str(library_path), config, resolution, compare,
+                                                             compare_exact)) as pool:
                     for row in pool.imap(_run_grasp, todo, chunksize=8):
                         rows.append(row)
                         advance()
@@ -325,6 +385,20 @@ def summarize(df: pd.DataFrame) -> dict:
     for k in ("ms_segment", "ms_classify", "ms_register", "ms_total"):
         if k in df:
             s.setdefault("timings_ms", {})[k[3:]] = _stats(df[k])
+    rej = df.loc[~ident]
+    s["rejected_patterns"] = {int(p): str(r) for p, r in rej[["pattern_id", "reason"]].itertuples(index=False)}
+    if "exact_status" in df:
+        e_ident = df["exact_status"] == "identified"
+        e_correct = e_ident & (df["exact_predicted_id"] == df["pattern_id"])
+        ex = {"identified_correct": int(e_correct.sum()), "identified_wrong": int((e_ident & ~e_correct).sum()),
+              "share_correct": float(e_correct.mean()),
+              "rejected_by_reason": {str(k): int(v) for k, v in
+                                     df.loc[~e_ident, "exact_reason"].value_counts().items()}}
+        if e_correct.any():
+            c = df[e_correct]
+            ex["pose_error"] = {"xy_mm": _stats(np.hypot(c["exact_err_x_mm"], c["exact_err_y_mm"])),
+                                "theta_deg": _stats(c["exact_err_theta_deg"])}
+        s["exact_depth"] = ex
     return s
 
 

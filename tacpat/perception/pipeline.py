@@ -24,9 +24,9 @@ from typing import ClassVar
 import numpy as np
 
 from tacpat.config import LineConfig, PerceptionConfig, load_line_config
+from tacpat.coordinates import px_from_mm
 from tacpat.errors import TacpatError
 from tacpat.frame import TactileFrame
-from tacpat.coordinates import px_from_mm
 from tacpat.perception.classify import (
     IndexParams,
     LibraryIndex,
@@ -240,8 +240,7 @@ def identify_segmented(frame: TactileFrame, seg: Segmentation, library, candidat
     t0 = time.perf_counter()
     stats: dict = {}
     rp = rank_params(cfg)
-    ranked = rank_candidates(index, seg.mask, seg.window, rows, rp, stats=stats, incomplete=seg.incomplete,
-                             robust=True)
+    ranked = rank_candidates(index, seg.mask, seg.window, rows, rp, stats=stats, incomplete=seg.incomplete)
     full_search = False
     if (ranked[0].loss > cfg.full_search_above_loss and not seg.incomplete
             and rp.shortlist < n_cand <= cfg.full_search_max_candidates):

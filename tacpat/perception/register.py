@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from tacpat.errors import TacpatError
 from tacpat.coordinates import T_from_pose_2d
+from tacpat.errors import TacpatError
 
 METHODS = ("filterreg", "icp_point", "icp_generalized", "contour")
 

@@ -200,7 +200,7 @@ class ClassicalSegmenter:
         candidate &= window
         # Inside a wide recess the gel floor is flat again (no colour change): such a hole of the
         # outline lies below its rim; an island of face inside the pattern does not.
-        candidate = _fill_recess_holes(candidate, rel, window, mpp, self.min_island_mm2)
+        candidate = _fill_recess_holes(candidate, rel, window, mpp, self.min_island_mm2, thr)
         mask = _clean(candidate, mpp, self.min_component_mm2, self.pattern_diameter_mm)
         if not mask.any():
             return Segmentation(mask, window, "no pattern in the contact", False, face_level, plane, boundary,
@@ -259,7 +259,7 @@ def _touching(region: np.ndarray, seed: np.ndarray) -> np.ndarray:
 
 
 def _fill_recess_holes(mask: np.ndarray, rel: np.ndarray, window: np.ndarray, mm_per_px: float,
-                       min_island_mm2: float) -> np.ndarray:
+                       min_island_mm2: float, island_step_mm: float) -> np.ndarray:
     """``mask`` with its holes filled where the hole is tiny or lies lower than the mask around it."""
     n, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).view(np.uint8), connectivity=4)
     if n <= 2:
@@ -277,7 +277,7 @@ def _fill_recess_holes(mask: np.ndarray, rel: np.ndarray, window: np.ndarray, mm
             out |= hole  # smaller than any island of face a pattern can hold
             continue
         ring = cv2.dilate(hole.view(np.uint8), ring_k).view(bool) & mask
-        if ring.any() and np.median(rel[hole]) < np.median(rel[ring]):
+        if ring.any() and np.median(rel[hole]) < np.median(rel[ring]) - island_step_mm:
             out |= hole
     return out
 
