@@ -340,14 +340,16 @@ def face_surface(depth: np.ndarray, mm_per_px: float, sigma_mm: float = 2.5,
     # Pixel coordinates (full resolution) of the small grid's cells.
     vv, uu = np.mgrid[0:hs, 0:ws].astype(np.float32)
     uu, vv = (uu + 0.5) * (w / ws) - 0.5, (vv + 0.5) * (h / hs) - 0.5
+    # The height noise: spread of the fine detail (what a smooth face does not explain), robust
+    # to the few pixels of relief; large-scale shape (a domed gel, tilt, drift) does not count.
+    detail = depth - cv2.GaussianBlur(depth, (0, 0), 2.0)
+    noise = 1.4826 * float(np.median(np.abs(detail[::2, ::2] - np.median(detail[::2, ::2])))) + 1e-6
+    tol = max(3.0 * noise, min_mm)
     coef = np.array([0.0, 0.0, float(np.median(small))])
     keep = np.ones(small.shape, bool)
-    noise = min_mm
     for _ in range(4):
         res = small - (coef[0] * uu + coef[1] * vv + coef[2])
-        base = res[keep]
-        noise = max(1.4826 * float(np.median(np.abs(base - np.median(base)))), 1e-6)
-        keep = res > -max(3.0 * noise, min_mm)
+        keep = res > -tol if keep.sum() < keep.size else res > np.median(res) - tol
         if keep.sum() < 3:
             break
         a = np.column_stack([uu[keep], vv[keep], np.ones(int(keep.sum()), np.float32)])
@@ -355,22 +357,18 @@ def face_surface(depth: np.ndarray, mm_per_px: float, sigma_mm: float = 2.5,
     res = small - (coef[0] * uu + coef[1] * vv + coef[2])
     s = max(sigma_mm / (step * mm_per_px), 0.5)
     corr = np.zeros_like(res)
-    for _ in range(2):
+    # Start from every pixel: the smooth average follows a domed gel or a drift, the recess (a dip
+    # narrower than the scale) falls below it and is left out in the next rounds.
+    keep = np.ones(res.shape, bool)
+    for _ in range(4):
         wgt = keep.astype(np.float32)
         num = cv2.GaussianBlur(res * wgt, (0, 0), s)
         den = cv2.GaussianBlur(wgt, (0, 0), s)
         corr = np.where(den > 1e-3, num / np.maximum(den, 1e-3), 0.0).astype(np.float32)
-        rest = (res - corr)[keep]
-        noise = max(1.4826 * float(np.median(np.abs(rest - np.median(rest)))), 1e-6)
-        keep = (res - corr) > -max(3.0 * noise, min_mm)
+        keep = (res - corr) > -tol
     plane = tuple(float(c) for c in coef)
     face = _plane_image(plane, (h, w)) + cv2.resize(corr, (w, h), interpolation=cv2.INTER_LINEAR)
-    # The height noise at full resolution: spread of the face pixels about the face.
-    full_res = depth - face
-    sample = full_res[::2, ::2]
-    sample = sample[sample > -max(3.0 * noise * step, min_mm)]
-    noise_full = 1.4826 * float(np.median(np.abs(sample - np.median(sample)))) if sample.size else noise
-    return face.astype(np.float32), plane, noise_full
+    return face.astype(np.float32), plane, noise
 
 
 def _absent(low: np.ndarray, mm_per_px: float, pattern_diameter_mm: float) -> np.ndarray:
