@@ -72,6 +72,8 @@ def _grasp_trial(cell, job, perception, part_name: str, T_base_part: np.ndarray,
     ident = identify_frame(frame, perception.library, candidates=job.candidates, config=perception.config,
                            index=perception.index)
     out.update(grasp=None, identified=ident.identified and ident.pattern_id == wp.pattern_id,
+               reason=ident.reason if not ident.identified else (
+                   None if ident.pattern_id == wp.pattern_id else f"WRONG pattern {ident.pattern_id}"),
                y_ref_true_mm=paper_y_ref_mm(T_nom, T_true, T_part_pattern))
     T_est = None
     if out["identified"]:
@@ -101,19 +103,22 @@ def _grasp_trial(cell, job, perception, part_name: str, T_base_part: np.ndarray,
     return out
 
 
-def run_table1(config, trials: int, seed: int, out_dir: Path, echo=print) -> dict:
+def run_table1(config, trials: int, seed: int, out_dir: Path, cubes: int = 10, echo=print) -> dict:
+    """``trials`` grasps, cycling over ``cubes`` cubes each carved with its own pattern."""
     cc = config.cell
     boxes = [cc.box(b) for b in TABLE1_BOXES]
-    _library, job, perception = _setup(config, out_dir, {"cube": 1})
+    _library, job, perception = _setup(config, out_dir, {"cube": cubes})
     rng = np.random.default_rng(seed)
     recs = []
     with open_cell(config, seed=seed) as cell:
         cell.load_job(job.job_dir)
-        name = cell.world.parts[0].name
+        names = [p.name for p in cell.world.parts]
         T0 = translation(*PART_XY_MM, cc.table.height_mm)
         for i in range(trials):
             p = (float(rng.uniform(-2.5, 2.5)), float(rng.uniform(-2.5, 2.5)), float(rng.uniform(-3.0, 3.0)))
-            recs.append(_grasp_trial(cell, job, perception, name, T0, p, boxes))
+            name = names[i % len(names)]
+            recs.append({"cube": name, "pattern_id": cell.world.part(name).pattern_id,
+                         **_grasp_trial(cell, job, perception, name, T0, p, boxes)})
             if echo and (i + 1) % max(1, trials // 10) == 0:
                 echo(f"  table1: {i + 1}/{trials} trials")
     rows = []
@@ -136,22 +141,30 @@ def run_table1(config, trials: int, seed: int, out_dir: Path, echo=print) -> dic
                                                           95)) if errs.size else None,
                "theta_error_p95_deg": float(np.percentile([abs(r["theta_error_deg"]) for r in recs
                                                            if "theta_error_deg" in r], 95)) if errs.size else None}
-    result = {"rows": rows, "summary": summary, "seed": seed, "grasp_model": cc.grasp_sim.model_dump(),
+    by_pattern = {}
+    for r in recs:
+        d = by_pattern.setdefault(int(r["pattern_id"]), [0, 0])
+        d[0] += 1
+        d[1] += bool(r.get("identified"))
+    summary["identified_by_pattern"] = {k: f"{v[1]}/{v[0]}" for k, v in sorted(by_pattern.items())}
+    result = {"rows": rows, "summary": summary, "seed": seed, "cubes": cubes, "grasp_model": cc.grasp_sim.model_dump(),
               "depth_kind": _depth_kind(config)}
-    _write(out_dir, "table1", rows, result, _table1_md(rows, summary, trials, seed, config), trials_csv=recs)
+    _write(out_dir, "table1", rows, result, _table1_md(rows, summary, trials, seed, config, cubes), trials_csv=recs)
     return result
 
 
-def run_table2(config, seed: int, out_dir: Path, repeats: int = 5, echo=print) -> dict:
+def run_table2(config, seed: int, out_dir: Path, repeats: int = 5, cubes: int = 10, echo=print) -> dict:
+    """``repeats`` grasps per offset, cycling over ``cubes`` cubes each carved with its own pattern."""
     cc = config.cell
-    _library, job, perception = _setup(config, out_dir, {"cube": 1})
+    _library, job, perception = _setup(config, out_dir, {"cube": cubes})
     rows = []
     with open_cell(config, seed=seed) as cell:
         cell.load_job(job.job_dir)
-        name = cell.world.parts[0].name
+        names = [p.name for p in cell.world.parts]
         T0 = translation(*PART_XY_MM, cc.table.height_mm)
-        for off, paper in PAPER_TABLE2.items():
-            recs = [_grasp_trial(cell, job, perception, name, T0, (0.0, off, 0.0), [], ()) for _ in range(repeats)]
+        for k, (off, paper) in enumerate(PAPER_TABLE2.items()):
+            recs = [_grasp_trial(cell, job, perception, names[(k * repeats + j) % len(names)], T0, (0.0, off, 0.0),
+                                 [], ()) for j in range(repeats)]
             est = [r["y_ref_mm"] for r in recs if "y_ref_mm" in r]
             true = [r["y_ref_true_mm"] for r in recs if "y_ref_mm" in r]
             e = float(np.mean(est)) if est else float("nan")
@@ -163,8 +176,8 @@ def run_table2(config, seed: int, out_dir: Path, repeats: int = 5, echo=print) -
                          "identified": len(est), "repeats": repeats})
             if echo:
                 echo(f"  table2: offset {off:+.1f} mm -> Y_ref {e:+.3f} mm")
-    result = {"rows": rows, "seed": seed, "depth_kind": _depth_kind(config)}
-    _write(out_dir, "table2", rows, result, _table2_md(rows, seed, repeats, config))
+    result = {"rows": rows, "seed": seed, "cubes": cubes, "depth_kind": _depth_kind(config)}
+    _write(out_dir, "table2", rows, result, _table2_md(rows, seed, repeats, config, cubes))
     return result
 
 
@@ -214,8 +227,7 @@ def run_pack(config, seed: int, out_dir: Path, runs: int = 1, echo=print) -> dic
 
 
 def _depth_kind(config) -> str:
-    sim = config.sensor.sim
-    return str(getattr(sim, "depth_mode", "exact (simulator default on this branch)"))
+    return str(getattr(config.sensor.sim, "depth_mode", "exact"))
 
 
 def _csv(rows: list[dict]) -> str:
@@ -241,9 +253,10 @@ def _pct(x) -> str:
     return "" if x is None else f"{100 * x:.1f} %"
 
 
-def _table1_md(rows, s, trials, seed, config) -> str:
-    lines = [f"# Table I (simulated): cube 30.2 mm, {trials} trials, seed {seed}", "",
-             (f"Command: `tacpat experiment table1 --trials {trials} --seed {seed}`; tactile depth: "
+def _table1_md(rows, s, trials, seed, config, cubes) -> str:
+    lines = [f"# Table I (simulated): cube 30.2 mm, {trials} trials over {cubes} cubes (one pattern each), seed {seed}",
+             "",
+             (f"Command: `tacpat experiment table1 --trials {trials} --seed {seed} --cubes {cubes}`; tactile depth: "
               f"{_depth_kind(config)}; grasp model: `{config.cell.grasp_sim.model_dump()}`."), "",
              "| hole mm | correction | inserted | rate | paper | pure geometry |", "|---|---|---|---|---|---|"]
     for r in rows:
@@ -254,14 +267,15 @@ def _table1_md(rows, s, trials, seed, config) -> str:
               f"{s['y_ref_error_max_mm']:.4f} mm; error of the part's bottom centre p95 {s['bottom_error_p95_mm']:.4f} mm, "
               f"of the in-plane angle p95 {s['theta_error_p95_deg']:.3f} deg."
               if s["y_ref_error_p95_mm"] is not None else "", "",
+              f"Identified per pattern: {s['identified_by_pattern']}.", "",
               "`paper_y` corrects the paper's Y only (as the paper did); `full` corrects x, y, theta and height.",
               "The paper's with-refinement rate is shown beside both.", ""]
     return "\n".join(lines)
 
 
-def _table2_md(rows, seed, repeats, config) -> str:
-    lines = [f"# Table II (simulated): Y offset alone, {repeats} grasps per offset, seed {seed}", "",
-             (f"Command: `tacpat experiment table2 --seed {seed} --repeats {repeats}`; tactile depth: "
+def _table2_md(rows, seed, repeats, config, cubes) -> str:
+    lines = [f"# Table II (simulated): Y offset alone, {repeats} grasps per offset over {cubes} cubes, seed {seed}", "",
+             (f"Command: `tacpat experiment table2 --seed {seed} --repeats {repeats} --cubes {cubes}`; tactile depth: "
               f"{_depth_kind(config)}."), "",
              "| offset mm | Y_ref mm (mean) | error mm | error % | paper Y_ref mm | paper error mm | true Y_ref mm | max error vs truth mm |",
              "|---|---|---|---|---|---|---|---|"]

@@ -17,16 +17,23 @@ OutOpt = Annotated[Path, typer.Option("--out", help="results folder (markdown, C
 SeedOpt = Annotated[int, typer.Option("--seed", help="seed of perturbations, grasp physics and sensor noise")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object on stdout")]
 ConfigOpt = Annotated[str | None, typer.Option("--config", help="path to line_config.yaml")]
+DepthOpt = Annotated[str | None, typer.Option("--depth-mode", help="simulated tactile depth: reconstructed "
+                                                                   "(default, as a real sensor) | exact (diagnosis)")]
 GraspOpt = Annotated[list[str] | None, typer.Option("--grasp", help="override a cell.grasp_sim key, KEY=VALUE "
                                                                     "(repeatable), to vary the simulator's assumptions")]
 
 
-def _config(path: str | None, grasp: list[str] | None):
+def _config(path: str | None, grasp: list[str] | None, depth_mode: str | None = None):
     from pydantic import ValidationError
 
     from tacpat.config import GraspSimConfig, load_line_config
 
     cfg = load_line_config(path)
+    if depth_mode is not None:
+        if depth_mode not in ("reconstructed", "exact"):
+            raise TacpatError(f"--depth-mode {depth_mode!r}: use reconstructed or exact")
+        sim = cfg.sensor.sim.model_copy(update={"depth_mode": depth_mode})
+        cfg = cfg.model_copy(update={"sensor": cfg.sensor.model_copy(update={"sim": sim})})
     if not grasp:
         return cfg
     values = cfg.cell.grasp_sim.model_dump()
@@ -49,12 +56,15 @@ def _say(as_json: bool):
 
 @app.command("table1")
 def table1(trials: Annotated[int, typer.Option("--trials", min=1, help="grasps (each tried in both holes)")] = 1000,
-           seed: SeedOpt = 0, as_json: JsonOpt = False, out: OutOpt = Path("out/experiments"),
-           grasp: GraspOpt = None, config: ConfigOpt = None) -> None:
+           seed: SeedOpt = 0, cubes: Annotated[int, typer.Option("--cubes", min=1, help="cubes, each with its own "
+                                                                                   "pattern, cycled over")] = 10,
+           as_json: JsonOpt = False, out: OutOpt = Path("out/experiments"),
+           grasp: GraspOpt = None, depth_mode: DepthOpt = None,
+           config: ConfigOpt = None) -> None:
     """Table I: insertion of the 30.2 mm cube into the 31.6 / 30.7 mm holes, with and without refinement."""
     from tacpat.cell.experiments import run_table1
 
-    res = run_table1(_config(config, grasp), trials, seed, out, echo=_say(as_json))
+    res = run_table1(_config(config, grasp, depth_mode), trials, seed, out, cubes=cubes, echo=_say(as_json))
     if as_json:
         typer.echo(json.dumps(res, default=float))
         return
@@ -63,12 +73,13 @@ def table1(trials: Annotated[int, typer.Option("--trials", min=1, help="grasps (
 
 @app.command("table2")
 def table2(seed: SeedOpt = 0, repeats: Annotated[int, typer.Option("--repeats", min=1, help="grasps per offset")] = 5,
+           cubes: Annotated[int, typer.Option("--cubes", min=1, help="cubes, each with its own pattern")] = 10,
            as_json: JsonOpt = False, out: OutOpt = Path("out/experiments"), grasp: GraspOpt = None,
-           config: ConfigOpt = None) -> None:
+           depth_mode: DepthOpt = None, config: ConfigOpt = None) -> None:
     """Table II: Y offsets of +-1, +-2, +-3 mm alone; the estimated Y_ref and its error."""
     from tacpat.cell.experiments import run_table2
 
-    res = run_table2(_config(config, grasp), seed, out, repeats=repeats, echo=_say(as_json))
+    res = run_table2(_config(config, grasp, depth_mode), seed, out, repeats=repeats, cubes=cubes, echo=_say(as_json))
     if as_json:
         typer.echo(json.dumps(res, default=float))
         return
@@ -79,11 +90,12 @@ def table2(seed: SeedOpt = 0, repeats: Annotated[int, typer.Option("--repeats", 
 def pack(seed: SeedOpt = 0, runs: Annotated[int, typer.Option("--runs", min=1, help="independent packs "
                                                                                      "(seeds seed, seed+1, ...)")] = 1,
          as_json: JsonOpt = False, out: OutOpt = Path("out/experiments"),
-         grasp: GraspOpt = None, config: ConfigOpt = None) -> None:
+         grasp: GraspOpt = None, depth_mode: DepthOpt = None,
+           config: ConfigOpt = None) -> None:
     """§IV-C: stairs, cylinder and cube at random positions, identified against the whole library, packed."""
     from tacpat.cell.experiments import run_pack
 
-    res = run_pack(_config(config, grasp), seed, out, runs=runs, echo=_say(as_json))
+    res = run_pack(_config(config, grasp, depth_mode), seed, out, runs=runs, echo=_say(as_json))
     if as_json:
         typer.echo(json.dumps(res, default=float))
     else:
