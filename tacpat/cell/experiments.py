@@ -56,6 +56,7 @@ def _grasp_trial(cell, job, perception, part_name: str, T_base_part: np.ndarray,
     mount = cell.cfg.sensor_mount
     wp = cell.world.part(part_name)
     model = job.models[wp.model]
+    T_home = wp.pose                      # where it lay: it goes back there, out of the next trial's way
     cell.place_on_table(part_name, T_base_part)
     X, Y, th = perturb
     T_grasp = T_base_part @ nominal_grasp(model, mount) @ translation(X, Y, 0.0) @ rot_z(th)
@@ -64,7 +65,10 @@ def _grasp_trial(cell, job, perception, part_name: str, T_base_part: np.ndarray,
         grip = cell.pick(T_grasp)
     except DeviceFault as exc:
         cell.release()
+        cell.world.move(part_name, "table", T_home)
         return {**out, "grasp": str(exc)}
+    if cell.held != part_name:
+        raise RuntimeError(f"experiment bookkeeping: grasped {cell.held}, meant {part_name}")
     T_true = cell.T_tool_part_true
     T_nom = inv(nominal_grasp(model, mount))
     T_part_pattern = np.asarray(wp.T_part_pattern, float).reshape(4, 4)
@@ -99,7 +103,7 @@ def _grasp_trial(cell, job, perception, part_name: str, T_base_part: np.ndarray,
             out[key] = check_insertion(g.manifold, inv(T_base_box(box)) @ T_base_part_now, box).inserted
     cell.release()
     cell.held = None
-    cell.world.move(part_name, "table", T_base_part)
+    cell.world.move(part_name, "table", T_home)
     return out
 
 
