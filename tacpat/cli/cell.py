@@ -71,6 +71,7 @@ def run(job_dir: Annotated[Path, typer.Argument(help="augmented job folder (with
                                        "refinement_mm_deg": r.refinement_mm_deg,
                                        "insertion_reason": r.insertion_reason}))
             else:
-                ref = "" if r.refinement_mm_deg is None else \
-                    "correction x {:+.2f} y {:+.2f} mm theta {:+.2f} deg".format(*r.refinement_mm_deg)
+                ref = "" if r.refinement_mm_deg is None else (
+                    "Y_ref {:+.3f} mm (paper) | full: x {:+.2f} y {:+.2f} mm theta {:+.2f} deg".format(
+                        r.y_ref_mm, *r.refinement_mm_deg))
                 typer.echo(f"{r.detected_model:<10} -> {r.box:<14} {r.status:<9} {ref} {r.reason or r.insertion_reason}")
