@@ -148,6 +148,7 @@ cell:                         # the robot cell, docs/cell.md (all poses in the r
     hover_mm: 30.0            # clearance above the table / box before descending
   max_correction_mm: 6.0      # a tactile correction larger than this is implausible: reject bin
   max_correction_deg: 8.0
+  correction: full            # full: x, y, theta and height from the imprint | paper_y: the paper's Y only (docs/experiments.md)
   grasp_sim:                  # simulated grasp physics, docs/cell.md "grasp model"
     squaring_pivot: contact_corner  # contact_corner (part turns about the first finger contact) | centre
     residual_rotation_deg: 0.2      # +- rotation in the pad plane after lifting, unknown to the robot (docs/cell.md)

@@ -361,6 +361,7 @@ class CellConfig(_Section):
     speeds: SpeedsConfig = SpeedsConfig()
     max_correction_mm: float = Field(6.0, gt=0)  # larger tactile correction: implausible, reject
     max_correction_deg: float = Field(8.0, gt=0)
+    correction: Literal["full", "paper_y"] = "full"  # full: x, y, theta, height from the imprint; paper_y: Y only
     grasp_sim: GraspSimConfig = GraspSimConfig()
     detector: DetectorConfig = DetectorConfig()
     ur_rtde: URConfig = URConfig()

@@ -189,16 +189,17 @@ def correction(T_tool_part_nominal: np.ndarray, T_tool_part: np.ndarray) -> np.n
 
 
 def pack_part(cell: Cell, detection, job: JobContext, perception: PerceptionContext, events=None,
-              correct: str = "full") -> PartResult:
+              correct: str | None = None) -> PartResult:
     """Pick, identify, refine and insert one detected part (see the module doc).
 
-    ``correct``: "full" (x, y, theta, height: the default), "paper_y" (the paper's Y only) or
-    "none" (trust the nominal grasp); the last two exist for the experiments.
+    ``correct``: "full" (x, y, theta, height), "paper_y" (the paper's Y only) or "none" (trust
+    the nominal grasp, for experiments); None: ``cell.correction`` (default full).
     """
     from tacpat.perception.pipeline import identify_frame
 
     emit = events or (lambda stage, info: None)
     cc = cell.cfg
+    correct = correct or cc.correction
     mount = cc.sensor_mount
     durations: dict[str, float] = {"detect": float(cell.last_detect_ms)}
     poses: dict[str, np.ndarray] = {"T_base_part_camera": np.asarray(detection.T_base_part, float)}
