@@ -281,10 +281,10 @@ def _table2_md(rows, seed, repeats, config, cubes) -> str:
     lines = [f"# Table II (simulated): Y offset alone, {repeats} grasps per offset over {cubes} cubes, seed {seed}", "",
              (f"Command: `tacpat experiment table2 --seed {seed} --repeats {repeats} --cubes {cubes}`; tactile depth: "
               f"{_depth_kind(config)}."), "",
-             "| offset mm | Y_ref mm (mean) | error mm | error % | paper Y_ref mm | paper error mm | true Y_ref mm | max error vs truth mm |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| offset mm | identified | Y_ref mm (mean) | error mm | error % | paper Y_ref mm | paper error mm | true Y_ref mm | max error vs truth mm |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['offset_mm']:+.1f} | {r['estimated_mm']:+.3f} | {r['error_mm']:.3f} | {r['error_pct']:.1f} | "
+        lines.append(f"| {r['offset_mm']:+.1f} | {r['identified']}/{r['repeats']} | {r['estimated_mm']:+.3f} | {r['error_mm']:.3f} | {r['error_pct']:.1f} | "
                      f"{r['paper_estimated_mm']:+.3f} | {r['paper_error_mm']:.3f} | {r['true_y_ref_mm']:+.3f} | "
                      f"{r['error_vs_truth_max_mm']:.3f} |")
     lines += ["", ("The error column compares with the commanded offset, as the paper does; the last column with "
