@@ -35,13 +35,16 @@ def test_table1_json_and_files(tmp_path):
 
 @pytest.mark.slow
 def test_table2_json(tmp_path):
-    res = _run(["experiment", "table2", "--repeats", "1", "--json", "--out", str(tmp_path)])
+    # exact depth: this checks the experiment, not perception's rate on reconstructed depth
+    res = _run(["experiment", "table2", "--repeats", "2", "--depth-mode", "exact", "--json", "--out", str(tmp_path)])
     assert res.exit_code == 0, res.output
     rows = json.loads(res.output)["rows"]
     assert [r["offset_mm"] for r in rows] == [1.0, 2.0, 3.0, -1.0, -2.0, -3.0]
+    assert sum(r["identified"] for r in rows) >= 6
     for r in rows:
         assert set(r) >= {"offset_mm", "estimated_mm", "error_mm", "error_pct", "paper_error_mm"}
-        assert r["error_mm"] < 0.2 and r["estimated_mm"] * r["offset_mm"] > 0   # the sign of Y holds
+        if r["identified"]:
+            assert r["error_mm"] < 0.2 and r["estimated_mm"] * r["offset_mm"] > 0   # the sign of Y holds
     assert (tmp_path / "table2.csv").read_text().startswith("offset_mm,")
 
 

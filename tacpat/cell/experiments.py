@@ -171,15 +171,15 @@ def run_table2(config, seed: int, out_dir: Path, repeats: int = 5, cubes: int = 
                                  [], ()) for j in range(repeats)]
             est = [r["y_ref_mm"] for r in recs if "y_ref_mm" in r]
             true = [r["y_ref_true_mm"] for r in recs if "y_ref_mm" in r]
-            e = float(np.mean(est)) if est else float("nan")
-            rows.append({"offset_mm": off, "estimated_mm": e, "error_mm": abs(e - off),
-                         "error_pct": 100 * abs(e - off) / abs(off), "paper_estimated_mm": paper,
-                         "paper_error_mm": round(abs(paper - off), 3),
-                         "true_y_ref_mm": float(np.mean(true)) if true else float("nan"),
-                         "error_vs_truth_max_mm": float(np.max(np.abs(np.subtract(est, true)))) if est else float("nan"),
+            e = float(np.mean(est)) if est else None       # None (JSON null) when no grasp was identified
+            rows.append({"offset_mm": off, "estimated_mm": e, "error_mm": None if e is None else abs(e - off),
+                         "error_pct": None if e is None else 100 * abs(e - off) / abs(off),
+                         "paper_estimated_mm": paper, "paper_error_mm": round(abs(paper - off), 3),
+                         "true_y_ref_mm": float(np.mean(true)) if true else None,
+                         "error_vs_truth_max_mm": float(np.max(np.abs(np.subtract(est, true)))) if est else None,
                          "identified": len(est), "repeats": repeats})
             if echo:
-                echo(f"  table2: offset {off:+.1f} mm -> Y_ref {e:+.3f} mm")
+                echo(f"  table2: offset {off:+.1f} mm -> Y_ref " + ("not identified" if e is None else f"{e:+.3f} mm"))
     result = {"rows": rows, "seed": seed, "cubes": cubes, "depth_kind": _depth_kind(config)}
     _write(out_dir, "table2", rows, result, _table2_md(rows, seed, repeats, config, cubes))
     return result
@@ -283,10 +283,12 @@ def _table2_md(rows, seed, repeats, config, cubes) -> str:
               f"{_depth_kind(config)}."), "",
              "| offset mm | identified | Y_ref mm (mean) | error mm | error % | paper Y_ref mm | paper error mm | true Y_ref mm | max error vs truth mm |",
              "|---|---|---|---|---|---|---|---|---|"]
+    def f(v, fmt):
+        return "-" if v is None else format(v, fmt)
     for r in rows:
-        lines.append(f"| {r['offset_mm']:+.1f} | {r['identified']}/{r['repeats']} | {r['estimated_mm']:+.3f} | {r['error_mm']:.3f} | {r['error_pct']:.1f} | "
-                     f"{r['paper_estimated_mm']:+.3f} | {r['paper_error_mm']:.3f} | {r['true_y_ref_mm']:+.3f} | "
-                     f"{r['error_vs_truth_max_mm']:.3f} |")
+        lines.append(f"| {r['offset_mm']:+.1f} | {r['identified']}/{r['repeats']} | {f(r['estimated_mm'], '+.3f')} | "
+                     f"{f(r['error_mm'], '.3f')} | {f(r['error_pct'], '.1f')} | {r['paper_estimated_mm']:+.3f} | "
+                     f"{r['paper_error_mm']:.3f} | {f(r['true_y_ref_mm'], '+.3f')} | {f(r['error_vs_truth_max_mm'], '.3f')} |")
     lines += ["", ("The error column compares with the commanded offset, as the paper does; the last column with "
                    "the simulator's true offset of the part in the gripper."), ""]
     return "\n".join(lines)
