@@ -44,3 +44,10 @@ lock: $(VENV)/.installed
 # (prefect.yaml, nightly schedule included) until Ctrl-C; docs/flows.md.
 serve: $(VENV)/.installed
 	bash flows/serve.sh
+
+# The paper's experiments in the simulated cell (docs/experiments.md); results in out/experiments.
+.PHONY: experiments
+experiments: $(VENV)/.installed
+	$(VENV)/bin/tacpat experiment table1 --trials 1000 --seed 0
+	$(VENV)/bin/tacpat experiment table2 --seed 0 --repeats 5
+	$(VENV)/bin/tacpat experiment pack --seed 0 --runs 20

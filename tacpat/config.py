@@ -55,6 +55,12 @@ class SimSensorConfig(_Section):
     marker_radius_mm: float = Field(0.2, gt=0)
     supersample: int = Field(8, ge=1, le=32)
     lookup_reference: Literal["flat", "taxim"] = "flat"
+    depth_mode: Literal["reconstructed", "exact"] = "reconstructed"  # exact: diagnosis only
+    blur_sigma_mm: float = Field(0.0, ge=0)       # measurement blur of optics and coating
+    recess_fill: float | None = Field(None, ge=0, le=1)  # None: the elastic model's own
+    noise_scale: float = Field(1.0, ge=0)         # multiplies the measured colour noise
+    sensor_model: Literal["mini", "gelsight"] = "mini"   # which real taxim calibration
+    calibration_source: Literal["simulated", "real"] = "simulated"  # presses the LUT is made from
 
 
 class GelSightMiniConfig(_Section):
@@ -88,20 +94,22 @@ class PerceptionConfig(_Section):
 
     segmenter: Literal["classical", "fastsam"] = "classical"
     fastsam_weights: Path | None = None          # local FastSAM .pt file (optional segmenter)
-    contact_min_depth_mm: float = Field(0.02, gt=0)
-    min_face_depth_mm: float = Field(0.08, gt=0)
-    edge_fraction: float = Field(0.995, gt=0, lt=1)  # pattern: depth < edge_fraction x face depth
+    contact_sigmas: float = Field(8.0, gt=0)      # contact: colour change > this x the frame's colour noise
+    recess_sigmas: float = Field(6.0, gt=0)       # low: below the local face by > this x its height noise
+    recess_min_mm: float = Field(0.015, ge=0)     # ... and by more than this
+    boundary_fraction: float = Field(0.25, gt=0, lt=1)  # outline: this share of the way to the local floor
+    floor_radius_mm: float = Field(0.5, gt=0)     # local floor: lowest relief within this radius
     dilate_mm: float = Field(0.0, ge=0)          # elliptical dilation of library masks
-    shortlist: int = Field(24, ge=2)             # descriptor-nearest patterns given an aligned IoU
+    shortlist: int = Field(200, ge=2)            # descriptor-nearest patterns given an aligned IoU
     max_theta_deg: float = Field(10.0, gt=0, le=180)
     accept_fraction: float = Field(0.5, gt=0, le=0.5)  # loss < accept_fraction x nn separation
     max_loss: float = Field(0.35, gt=0, lt=1)
     max_loss_incomplete: float = Field(0.08, gt=0, lt=1)  # stricter when part is out of view
     min_visible_fraction: float = Field(0.6, ge=0, le=1)  # ... and at least this much of it seen
     min_margin: float = Field(0.05, ge=0, lt=1)
-    relative_margin: float = Field(1.0, ge=0)    # ... and >= relative_margin x best loss
+    relative_margin: float = Field(0.5, ge=0)    # ... and >= relative_margin x best loss
     identify_incomplete: bool = True             # try patterns partly outside the view
-    full_search_above_loss: float = Field(0.06, ge=0, le=1)  # shortlist result this poor -> try all
+    full_search_above_loss: float = Field(0.3, ge=0, le=1)  # shortlist result this poor -> try all
     full_search_max_candidates: int = Field(2000, ge=1)   # ... when there are at most this many
     registration: Literal["contour", "filterreg", "icp_point", "icp_generalized"] = "contour"
     voxel_mm: float = Field(0.1, gt=0)
@@ -364,6 +372,7 @@ class CellConfig(_Section):
     speeds: SpeedsConfig = SpeedsConfig()
     max_correction_mm: float = Field(6.0, gt=0)  # larger tactile correction: implausible, reject
     max_correction_deg: float = Field(8.0, gt=0)
+    correction: Literal["full", "paper_y"] = "full"  # full: x, y, theta, height from the imprint; paper_y: Y only
     grasp_sim: GraspSimConfig = GraspSimConfig()
     detector: DetectorConfig = DetectorConfig()
     ur_rtde: URConfig = URConfig()

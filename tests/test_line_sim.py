@@ -26,7 +26,8 @@ def test_carved_cube_with_its_top_edge_in_view_is_identified(library, pattern_id
     cube = sample_parts.cube()
     placement = find_placement(cube, pattern, CarveSettings.from_config(config.augment))
     part = carve(cube, pattern, placement).mesh
-    params = SimParams.from_config(config.sensor)
+    # exact indentation (diagnosis mode): the segmenter still reads absolute depth (issue 8)
+    params = replace(SimParams.from_config(config.sensor), depth_mode="exact")
     sensor = SimulatedGelSight(params, seed=pattern_id)
     sensor.set_contact(Contact(pattern=pattern, x_mm=pose[0], y_mm=pose[1], theta_deg=pose[2],
                                part_mesh=part,

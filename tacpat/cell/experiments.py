@@ -56,6 +56,7 @@ def _grasp_trial(cell, job, perception, part_name: str, T_base_part: np.ndarray,
     mount = cell.cfg.sensor_mount
     wp = cell.world.part(part_name)
     model = job.models[wp.model]
+    T_home = wp.pose                      # where it lay: it goes back there, out of the next trial's way
     cell.place_on_table(part_name, T_base_part)
     X, Y, th = perturb
     T_grasp = T_base_part @ nominal_grasp(model, mount) @ translation(X, Y, 0.0) @ rot_z(th)
@@ -64,7 +65,10 @@ def _grasp_trial(cell, job, perception, part_name: str, T_base_part: np.ndarray,
         grip = cell.pick(T_grasp)
     except DeviceFault as exc:
         cell.release()
+        cell.world.move(part_name, "table", T_home)
         return {**out, "grasp": str(exc)}
+    if cell.held != part_name:
+        raise RuntimeError(f"experiment bookkeeping: grasped {cell.held}, meant {part_name}")
     T_true = cell.T_tool_part_true
     T_nom = inv(nominal_grasp(model, mount))
     T_part_pattern = np.asarray(wp.T_part_pattern, float).reshape(4, 4)
@@ -72,6 +76,8 @@ def _grasp_trial(cell, job, perception, part_name: str, T_base_part: np.ndarray,
     ident = identify_frame(frame, perception.library, candidates=job.candidates, config=perception.config,
                            index=perception.index)
     out.update(grasp=None, identified=ident.identified and ident.pattern_id == wp.pattern_id,
+               reason=ident.reason if not ident.identified else (
+                   None if ident.pattern_id == wp.pattern_id else f"WRONG pattern {ident.pattern_id}"),
                y_ref_true_mm=paper_y_ref_mm(T_nom, T_true, T_part_pattern))
     T_est = None
     if out["identified"]:
@@ -97,23 +103,26 @@ def _grasp_trial(cell, job, perception, part_name: str, T_base_part: np.ndarray,
             out[key] = check_insertion(g.manifold, inv(T_base_box(box)) @ T_base_part_now, box).inserted
     cell.release()
     cell.held = None
-    cell.world.move(part_name, "table", T_base_part)
+    cell.world.move(part_name, "table", T_home)
     return out
 
 
-def run_table1(config, trials: int, seed: int, out_dir: Path, echo=print) -> dict:
+def run_table1(config, trials: int, seed: int, out_dir: Path, cubes: int = 10, echo=print) -> dict:
+    """``trials`` grasps, cycling over ``cubes`` cubes each carved with its own pattern."""
     cc = config.cell
     boxes = [cc.box(b) for b in TABLE1_BOXES]
-    _library, job, perception = _setup(config, out_dir, {"cube": 1})
+    _library, job, perception = _setup(config, out_dir, {"cube": cubes})
     rng = np.random.default_rng(seed)
     recs = []
     with open_cell(config, seed=seed) as cell:
         cell.load_job(job.job_dir)
-        name = cell.world.parts[0].name
+        names = [p.name for p in cell.world.parts]
         T0 = translation(*PART_XY_MM, cc.table.height_mm)
         for i in range(trials):
             p = (float(rng.uniform(-2.5, 2.5)), float(rng.uniform(-2.5, 2.5)), float(rng.uniform(-3.0, 3.0)))
-            recs.append(_grasp_trial(cell, job, perception, name, T0, p, boxes))
+            name = names[i % len(names)]
+            recs.append({"cube": name, "pattern_id": cell.world.part(name).pattern_id,
+                         **_grasp_trial(cell, job, perception, name, T0, p, boxes)})
             if echo and (i + 1) % max(1, trials // 10) == 0:
                 echo(f"  table1: {i + 1}/{trials} trials")
     rows = []
@@ -136,66 +145,84 @@ def run_table1(config, trials: int, seed: int, out_dir: Path, echo=print) -> dic
                                                           95)) if errs.size else None,
                "theta_error_p95_deg": float(np.percentile([abs(r["theta_error_deg"]) for r in recs
                                                            if "theta_error_deg" in r], 95)) if errs.size else None}
-    result = {"rows": rows, "summary": summary, "seed": seed, "grasp_model": cc.grasp_sim.model_dump(),
+    by_pattern = {}
+    for r in recs:
+        d = by_pattern.setdefault(int(r["pattern_id"]), [0, 0])
+        d[0] += 1
+        d[1] += bool(r.get("identified"))
+    summary["identified_by_pattern"] = {k: f"{v[1]}/{v[0]}" for k, v in sorted(by_pattern.items())}
+    result = {"rows": rows, "summary": summary, "seed": seed, "cubes": cubes, "grasp_model": cc.grasp_sim.model_dump(),
               "depth_kind": _depth_kind(config)}
-    _write(out_dir, "table1", rows, result, _table1_md(rows, summary, trials, seed, config), trials_csv=recs)
+    _write(out_dir, "table1", rows, result, _table1_md(rows, summary, trials, seed, config, cubes), trials_csv=recs)
     return result
 
 
-def run_table2(config, seed: int, out_dir: Path, repeats: int = 5, echo=print) -> dict:
+def run_table2(config, seed: int, out_dir: Path, repeats: int = 5, cubes: int = 10, echo=print) -> dict:
+    """``repeats`` grasps per offset, cycling over ``cubes`` cubes each carved with its own pattern."""
     cc = config.cell
-    _library, job, perception = _setup(config, out_dir, {"cube": 1})
+    _library, job, perception = _setup(config, out_dir, {"cube": cubes})
     rows = []
     with open_cell(config, seed=seed) as cell:
         cell.load_job(job.job_dir)
-        name = cell.world.parts[0].name
+        names = [p.name for p in cell.world.parts]
         T0 = translation(*PART_XY_MM, cc.table.height_mm)
-        for off, paper in PAPER_TABLE2.items():
-            recs = [_grasp_trial(cell, job, perception, name, T0, (0.0, off, 0.0), [], ()) for _ in range(repeats)]
+        for k, (off, paper) in enumerate(PAPER_TABLE2.items()):
+            recs = [_grasp_trial(cell, job, perception, names[(k * repeats + j) % len(names)], T0, (0.0, off, 0.0),
+                                 [], ()) for j in range(repeats)]
             est = [r["y_ref_mm"] for r in recs if "y_ref_mm" in r]
             true = [r["y_ref_true_mm"] for r in recs if "y_ref_mm" in r]
-            e = float(np.mean(est)) if est else float("nan")
-            rows.append({"offset_mm": off, "estimated_mm": e, "error_mm": abs(e - off),
-                         "error_pct": 100 * abs(e - off) / abs(off), "paper_estimated_mm": paper,
-                         "paper_error_mm": round(abs(paper - off), 3),
-                         "true_y_ref_mm": float(np.mean(true)) if true else float("nan"),
-                         "error_vs_truth_max_mm": float(np.max(np.abs(np.subtract(est, true)))) if est else float("nan"),
+            e = float(np.mean(est)) if est else None       # None (JSON null) when no grasp was identified
+            rows.append({"offset_mm": off, "estimated_mm": e, "error_mm": None if e is None else abs(e - off),
+                         "error_pct": None if e is None else 100 * abs(e - off) / abs(off),
+                         "paper_estimated_mm": paper, "paper_error_mm": round(abs(paper - off), 3),
+                         "true_y_ref_mm": float(np.mean(true)) if true else None,
+                         "error_vs_truth_max_mm": float(np.max(np.abs(np.subtract(est, true)))) if est else None,
                          "identified": len(est), "repeats": repeats})
             if echo:
-                echo(f"  table2: offset {off:+.1f} mm -> Y_ref {e:+.3f} mm")
-    result = {"rows": rows, "seed": seed, "depth_kind": _depth_kind(config)}
-    _write(out_dir, "table2", rows, result, _table2_md(rows, seed, repeats, config))
+                echo(f"  table2: offset {off:+.1f} mm -> Y_ref " + ("not identified" if e is None else f"{e:+.3f} mm"))
+    result = {"rows": rows, "seed": seed, "cubes": cubes, "depth_kind": _depth_kind(config)}
+    _write(out_dir, "table2", rows, result, _table2_md(rows, seed, repeats, config, cubes))
     return result
 
 
-def run_pack(config, seed: int, out_dir: Path, echo=print) -> dict:
+def run_pack(config, seed: int, out_dir: Path, runs: int = 1, echo=print) -> dict:
+    """``runs`` independent packs (seeds seed .. seed + runs - 1) of stairs, cylinder and cube."""
     _library, job, perception = _setup(config, out_dir, {"stairs": 1, "cylinder": 1, "cube": 1})
     full = dataclasses.replace(job, candidates=None)       # identified against the whole library
-    rows = []
-    with open_cell(config, seed=seed, world_dir=out_dir / "work" / f"world-{seed}") as cell:
-        cell.load_job(job.job_dir)
-        for _attempt in range(2 * len(job.rows)):          # each part at most twice
-            dets = cell.detect()
-            if not dets:
-                break
-            r = pack_part(cell, dets[0], full, perception)
-            row = {"part": r.part, "detected_model": r.detected_model, "expected_pattern": r.expected_pattern,
-                   "identified_pattern": r.identified_pattern, "box": r.box, "status": r.status,
-                   "reason": r.reason, "y_ref_mm": r.y_ref_mm,
-                   "refinement_x_mm": None if r.refinement_mm_deg is None else r.refinement_mm_deg[0],
-                   "refinement_y_mm": None if r.refinement_mm_deg is None else r.refinement_mm_deg[1],
-                   "refinement_theta_deg": None if r.refinement_mm_deg is None else r.refinement_mm_deg[2],
-                   "insertion": r.insertion_reason,
-                   "destination": (job.row_for_pattern(r.expected_pattern) or {}).get("destination")
-                   if r.expected_pattern is not None else None}
-            rows.append(row)
-            if echo:
-                echo(f"  pack: {r.detected_model}: {r.status} -> {r.box} ({r.reason or r.insertion_reason})")
-    packed = sum(r["status"] == "inserted" for r in rows)
-    wrong = sum(r["status"] == "inserted" and r["box"] != r["destination"] for r in rows)
-    result = {"parts": len(job.rows), "packed": packed, "wrong_box": wrong,
-              "rejected": sum(r["status"] != "inserted" for r in rows), "rows": rows, "seed": seed,
-              "depth_kind": _depth_kind(config)}
+    rows, finals = [], []
+    for run in range(runs):
+        s = seed + run
+        world_dir = out_dir / "work" / f"world-{s}"
+        if (world_dir / "world.json").is_file():
+            (world_dir / "world.json").unlink()              # a fresh table for every run
+        with open_cell(config, seed=s, world_dir=world_dir) as cell:
+            cell.load_job(job.job_dir)
+            tried: dict[str, int] = {}
+            while True:
+                dets = [d for d in cell.detect() if tried.get(d.truth_name, 0) < 2]   # each part at most twice
+                if not dets:
+                    break
+                tried[dets[0].truth_name] = tried.get(dets[0].truth_name, 0) + 1
+                r = pack_part(cell, dets[0], full, perception)
+                rows.append({"run": run, "seed": s, "attempt": tried[dets[0].truth_name], "part": r.part,
+                             "truth_part": dets[0].truth_name, "detected_model": r.detected_model,
+                             "expected_pattern": r.expected_pattern, "identified_pattern": r.identified_pattern,
+                             "box": r.box, "status": r.status, "reason": r.reason, "y_ref_mm": r.y_ref_mm,
+                             "refinement_x_mm": None if r.refinement_mm_deg is None else r.refinement_mm_deg[0],
+                             "refinement_y_mm": None if r.refinement_mm_deg is None else r.refinement_mm_deg[1],
+                             "refinement_theta_deg": None if r.refinement_mm_deg is None else r.refinement_mm_deg[2],
+                             "insertion": r.insertion_reason})
+                if echo:
+                    echo(f"  pack run {run}: {r.detected_model}: {r.status} -> {r.box} "
+                         f"({r.reason or r.insertion_reason})")
+            finals += [{"run": run, "part": p.name, "destination": p.destination, "location": p.location}
+                       for p in cell.world.parts]
+    packed = sum(f["location"] == f["destination"] for f in finals)
+    wrong = sum(f["location"] not in (f["destination"], "REJECT", "table") for f in finals)
+    result = {"parts": len(finals), "packed": packed, "wrong_box": wrong,
+              "rejected": sum(f["location"] == "REJECT" for f in finals),
+              "left_on_table": sum(f["location"] == "table" for f in finals),
+              "attempts": len(rows), "runs": runs, "rows": rows, "seed": seed, "depth_kind": _depth_kind(config)}
     _write(out_dir, "pack", rows, result, _pack_md(result, config))
     return result
 
@@ -204,8 +231,7 @@ def run_pack(config, seed: int, out_dir: Path, echo=print) -> dict:
 
 
 def _depth_kind(config) -> str:
-    sim = config.sensor.sim
-    return str(getattr(sim, "depth_mode", "exact (simulator default on this branch)"))
+    return str(getattr(config.sensor.sim, "depth_mode", "exact"))
 
 
 def _csv(rows: list[dict]) -> str:
@@ -231,9 +257,10 @@ def _pct(x) -> str:
     return "" if x is None else f"{100 * x:.1f} %"
 
 
-def _table1_md(rows, s, trials, seed, config) -> str:
-    lines = [f"# Table I (simulated): cube 30.2 mm, {trials} trials, seed {seed}", "",
-             (f"Command: `tacpat experiment table1 --trials {trials} --seed {seed}`; tactile depth: "
+def _table1_md(rows, s, trials, seed, config, cubes) -> str:
+    lines = [f"# Table I (simulated): cube 30.2 mm, {trials} trials over {cubes} cubes (one pattern each), seed {seed}",
+             "",
+             (f"Command: `tacpat experiment table1 --trials {trials} --seed {seed} --cubes {cubes}`; tactile depth: "
               f"{_depth_kind(config)}; grasp model: `{config.cell.grasp_sim.model_dump()}`."), "",
              "| hole mm | correction | inserted | rate | paper | pure geometry |", "|---|---|---|---|---|---|"]
     for r in rows:
@@ -244,21 +271,24 @@ def _table1_md(rows, s, trials, seed, config) -> str:
               f"{s['y_ref_error_max_mm']:.4f} mm; error of the part's bottom centre p95 {s['bottom_error_p95_mm']:.4f} mm, "
               f"of the in-plane angle p95 {s['theta_error_p95_deg']:.3f} deg."
               if s["y_ref_error_p95_mm"] is not None else "", "",
+              f"Identified per pattern: {s['identified_by_pattern']}.", "",
               "`paper_y` corrects the paper's Y only (as the paper did); `full` corrects x, y, theta and height.",
               "The paper's with-refinement rate is shown beside both.", ""]
     return "\n".join(lines)
 
 
-def _table2_md(rows, seed, repeats, config) -> str:
-    lines = [f"# Table II (simulated): Y offset alone, {repeats} grasps per offset, seed {seed}", "",
-             (f"Command: `tacpat experiment table2 --seed {seed} --repeats {repeats}`; tactile depth: "
+def _table2_md(rows, seed, repeats, config, cubes) -> str:
+    lines = [f"# Table II (simulated): Y offset alone, {repeats} grasps per offset over {cubes} cubes, seed {seed}", "",
+             (f"Command: `tacpat experiment table2 --seed {seed} --repeats {repeats} --cubes {cubes}`; tactile depth: "
               f"{_depth_kind(config)}."), "",
-             "| offset mm | Y_ref mm (mean) | error mm | error % | paper Y_ref mm | paper error mm | true Y_ref mm | max error vs truth mm |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| offset mm | identified | Y_ref mm (mean) | error mm | error % | paper Y_ref mm | paper error mm | true Y_ref mm | max error vs truth mm |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    def f(v, fmt):
+        return "-" if v is None else format(v, fmt)
     for r in rows:
-        lines.append(f"| {r['offset_mm']:+.1f} | {r['estimated_mm']:+.3f} | {r['error_mm']:.3f} | {r['error_pct']:.1f} | "
-                     f"{r['paper_estimated_mm']:+.3f} | {r['paper_error_mm']:.3f} | {r['true_y_ref_mm']:+.3f} | "
-                     f"{r['error_vs_truth_max_mm']:.3f} |")
+        lines.append(f"| {r['offset_mm']:+.1f} | {r['identified']}/{r['repeats']} | {f(r['estimated_mm'], '+.3f')} | "
+                     f"{f(r['error_mm'], '.3f')} | {f(r['error_pct'], '.1f')} | {r['paper_estimated_mm']:+.3f} | "
+                     f"{r['paper_error_mm']:.3f} | {f(r['true_y_ref_mm'], '+.3f')} | {f(r['error_vs_truth_max_mm'], '.3f')} |")
     lines += ["", ("The error column compares with the commanded offset, as the paper does; the last column with "
                    "the simulator's true offset of the part in the gripper."), ""]
     return "\n".join(lines)
@@ -266,16 +296,17 @@ def _table2_md(rows, seed, repeats, config) -> str:
 
 def _pack_md(res, config) -> str:
     lines = [f"# Pack (§IV-C, simulated): seed {res['seed']}", "",
-             (f"Command: `tacpat experiment pack --seed {res['seed']}`; tactile depth: {_depth_kind(config)}; "
-              "identified against the whole library."), "",
-             (f"Parts {res['parts']}, packed {res['packed']}, wrong box {res['wrong_box']}, rejected {res['rejected']} "
-              "(paper: 3 of 3 packed)."), "",
-             "| detected | part | pattern (true / identified) | status | box | Y_ref mm | correction x / y mm, theta deg | reason |",
-             "|---|---|---|---|---|---|---|---|"]
+             (f"Command: `tacpat experiment pack --seed {res['seed']} --runs {res['runs']}`; tactile depth: "
+              f"{_depth_kind(config)}; identified against the whole library; each part tried at most twice."), "",
+             (f"Parts {res['parts']} ({res['runs']} runs of 3), packed {res['packed']}, wrong box {res['wrong_box']}, "
+              f"rejected {res['rejected']}, left on the table {res['left_on_table']}, attempts {res['attempts']} "
+              "(paper: 3 of 3 packed, one run)."), "",
+             "| run | detected | part | pattern (true / identified) | status | box | Y_ref mm | correction x / y mm, theta deg | reason |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         ref = "" if r["refinement_y_mm"] is None else (f"{r['refinement_x_mm']:+.2f} / {r['refinement_y_mm']:+.2f}, "
                                                       f"{r['refinement_theta_deg']:+.2f}")
         yref = "" if r["y_ref_mm"] is None else f"{r['y_ref_mm']:+.3f}"
-        lines.append(f"| {r['detected_model']} | {r['part']} | {r['expected_pattern']} / {r['identified_pattern']} | "
+        lines.append(f"| {r['run']} | {r['detected_model']} | {r['part']} | {r['expected_pattern']} / {r['identified_pattern']} | "
                      f"{r['status']} | {r['box']} | {yref} | {ref} | {r['reason'] or r['insertion'] or ''} |")
     return "\n".join(lines) + "\n"

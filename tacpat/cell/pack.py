@@ -31,6 +31,9 @@ from tacpat.cell.transforms import angle_about_deg, inv, rot_z, translation
 from tacpat.errors import TacpatError
 
 REJECT = "REJECT"
+# A footprint whose radius varies less than this about its centre looks round to a depth camera
+# with millimetres of noise (the sample cylinder's 0.6 mm gripping flat): its yaw comes from the layout.
+ROUND_TOL_MM = 1.0
 STAGES = ("detect", "pick", "tactile", "identify", "move", "insert")
 
 
@@ -43,6 +46,7 @@ class ModelInfo:
     source_stl: str
     width_mm: float
     z_min_mm: float
+    round_footprint: bool = False       # within ROUND_TOL_MM of a circle: the camera cannot tell its yaw
 
 
 @dataclass(frozen=True)
@@ -77,7 +81,8 @@ class JobContext:
                 continue
             T = np.asarray(r["T_part_pattern"], float).reshape(4, 4)
             v = np.asarray(trimesh.load(job_dir / r["output_stl"], force="mesh").vertices, float)
-            models[r["line"]] = ModelInfo(r["line"], T, r["source_stl"], closing_width_mm(v, T), float(v[:, 2].min()))
+            models[r["line"]] = ModelInfo(r["line"], T, r["source_stl"], closing_width_mm(v, T), float(v[:, 2].min()),
+                                          _round_footprint(v))
         return cls(rows[0]["job"], job_dir, rows, sorted({int(r["pattern_id"]) for r in rows}),
                    str(library.version), models)
 
@@ -130,6 +135,17 @@ class PartResult:
     refinement_mm_deg: tuple[float, float, float] | None = None
 
 
+def _round_footprint(vertices_mm: np.ndarray) -> bool:
+    from scipy.spatial import ConvexHull
+
+    xy = vertices_mm[:, :2]
+    hull = xy[ConvexHull(xy).vertices]
+    c = 0.5 * (hull.min(axis=0) + hull.max(axis=0))
+    r = np.hypot(*(hull - c).T)
+    # the hull's vertices lie on the outline; the radius between them dips only by the sagitta
+    return bool(r.max() - r.min() < ROUND_TOL_MM)
+
+
 def nominal_grasp(model: ModelInfo, mount) -> np.ndarray:
     """T_part_tool of the planned grasp: pattern centred on the gel, part centred between the pads."""
     return inv(T_tool_part_from_imprint(mount, model.T_part_pattern, model.width_mm))
@@ -173,16 +189,17 @@ def correction(T_tool_part_nominal: np.ndarray, T_tool_part: np.ndarray) -> np.n
 
 
 def pack_part(cell: Cell, detection, job: JobContext, perception: PerceptionContext, events=None,
-              correct: str = "full") -> PartResult:
+              correct: str | None = None) -> PartResult:
     """Pick, identify, refine and insert one detected part (see the module doc).
 
-    ``correct``: "full" (x, y, theta, height: the default), "paper_y" (the paper's Y only) or
-    "none" (trust the nominal grasp); the last two exist for the experiments.
+    ``correct``: "full" (x, y, theta, height), "paper_y" (the paper's Y only) or "none" (trust
+    the nominal grasp, for experiments); None: ``cell.correction`` (default full).
     """
     from tacpat.perception.pipeline import identify_frame
 
     emit = events or (lambda stage, info: None)
     cc = cell.cfg
+    correct = correct or cc.correction
     mount = cc.sensor_mount
     durations: dict[str, float] = {"detect": float(cell.last_detect_ms)}
     poses: dict[str, np.ndarray] = {"T_base_part_camera": np.asarray(detection.T_base_part, float)}
@@ -218,7 +235,8 @@ def pack_part(cell: Cell, detection, job: JobContext, perception: PerceptionCont
         return result("fault", f"detected model {detection.model!r} is not in job {job.job_id} "
                                f"(models: {sorted(job.models)})")
     T_tool_part_nominal = inv(nominal_grasp(model, mount))
-    T_base_part_grasp = resolve_symmetry(poses["T_base_part_camera"], getattr(detection, "yaw_symmetry_deg", 360.0),
+    symmetry = 0.0 if model.round_footprint else getattr(detection, "yaw_symmetry_deg", 360.0)
+    T_base_part_grasp = resolve_symmetry(poses["T_base_part_camera"], symmetry,
                                          cc.detector.layout_yaw_deg, cc.grasp_sim.max_yaw_deg)
     T_base_tool_grasp = T_base_part_grasp @ nominal_grasp(model, mount)
     try:
@@ -278,10 +296,12 @@ def pack_part(cell: Cell, detection, job: JobContext, perception: PerceptionCont
         return result("inserted", None, box=box.id, inserted=True, insertion_reason=ins.reason, **idk)
     except CellStopped:
         raise
-    except (DeviceFault, WorkspaceViolation) as exc:
+    except TacpatError as exc:   # a device fault, a refused move, a sensor read error: this part only
         if cell.held is not None:
             try:
                 cell.to_reject_bin()
-            except (DeviceFault, WorkspaceViolation):
-                pass
+            except CellStopped:
+                raise
+            except TacpatError as again:
+                return result("fault", f"{exc}; and the reject bin could not be reached: {again}")
         return result("fault", str(exc))

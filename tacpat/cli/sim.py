@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -32,6 +33,15 @@ def frame_cmd(
     noise_scale: Annotated[float, typer.Option("--noise-scale", help="sensor noise multiplier")] = 1.0,
     lighting_drift: Annotated[float | None, typer.Option(
         "--lighting-drift", help="LED brightness change, 0.05 = +5 % (default: sensor.sim)")] = None,
+    depth_mode: Annotated[str | None, typer.Option(
+        "--depth-mode", help="reconstructed (depth from colour, as a real sensor; default) or "
+                             "exact (the simulator's indentation, diagnosis only)")] = None,
+    sensor_model: Annotated[str | None, typer.Option(
+        "--sensor-model", help="mini (GelSight Mini) or gelsight (taxim's other GelSight)")] = None,
+    blur_sigma_mm: Annotated[float | None, typer.Option(
+        "--blur-sigma-mm", help="measurement blur of what the camera sees, mm")] = None,
+    recess_fill: Annotated[float | None, typer.Option(
+        "--recess-fill", help="how far the gel enters the recess, 0..1 of the press depth")] = None,
     seed: Annotated[int, typer.Option("--seed", help="noise seed")] = 0,
     catalog: Annotated[Path | None, typer.Option(
         "--catalog", help="pattern catalog (default: library.catalog in line_config.yaml)")] = None,
@@ -59,6 +69,13 @@ def frame_cmd(
         w, h, pitch = RESOLUTIONS[resolution]
         sensor_cfg = sensor_cfg.model_copy(update={"width_px": w, "height_px": h, "mm_per_px": pitch})
     params = SimParams.from_config(sensor_cfg)
+    overrides = {k: v for k, v in (("depth_mode", depth_mode), ("sensor_model", sensor_model),
+                                   ("blur_sigma_mm", blur_sigma_mm), ("recess_fill", recess_fill))
+                 if v is not None}
+    if overrides:
+        if sensor_model is not None and sensor_model != params.sensor_model:
+            overrides.update(noise_std_rgb=None, sensor_id="")  # the other sensor's own noise, id
+        params = replace(params, **overrides)
     frame = render_pattern_press(pattern, x_mm, y_mm, theta_deg, params=params, seed=seed,
                                  tilt_x_deg=tilt_x_deg, tilt_y_deg=tilt_y_deg,
                                  press_depth_mm=press_depth_mm, noise_scale=noise_scale,
@@ -68,14 +85,19 @@ def frame_cmd(
         _write_png(png, frame.rgb)
     summary = {"out": str(out), "pattern_id": pattern_id, "x_mm": x_mm, "y_mm": y_mm,
                "theta_deg": theta_deg, "shape_hw": list(frame.shape_hw), "mm_per_px": frame.mm_per_px,
+               "depth_kind": frame.depth_kind, "sensor_id": frame.sensor_id,
+               "depth_min_mm": round(float(frame.depth_mm.min()), 4),
                "max_depth_mm": round(float(frame.depth_mm.max()), 4),
+               "true_max_depth_mm": round(float(frame.true_depth_mm.max()), 4),
                "usable": frame.usable, "unusable_reason": frame.unusable_reason}
     if as_json:
         typer.echo(json.dumps(summary))
     else:
         typer.echo(f"wrote {out}: pattern {pattern_id} at ({x_mm}, {y_mm}) mm, {theta_deg} deg, "
-                   f"{frame.shape_hw[1]}x{frame.shape_hw[0]} px, max indentation "
-                   f"{summary['max_depth_mm']} mm", err=True)
+                   f"{frame.shape_hw[1]}x{frame.shape_hw[0]} px, {frame.depth_kind} depth "
+                   f"{summary['depth_min_mm']} .. {summary['max_depth_mm']} mm (true indentation "
+                   f"up to {summary['true_max_depth_mm']} mm)"
+                   + ("" if frame.usable else f", UNUSABLE: {frame.unusable_reason}"), err=True)
 
 
 def _write_png(path: Path, rgb) -> None:
@@ -97,18 +119,37 @@ def validate_cmd(
         "--reference", help="lookup reference: flat (default) or taxim")] = "flat",
     downsample: Annotated[int, typer.Option(
         "--downsample", help="compare on a grid this many times coarser (2: 320x240 at 0.059 mm/px)")] = 1,
+    sensor_model: Annotated[str, typer.Option(
+        "--sensor-model", help="mini (24 real presses) or gelsight (48 real presses)")] = "mini",
+    reconstruction: Annotated[bool, typer.Option(
+        "--reconstruction/--no-reconstruction",
+        help="also the depth errors of the reconstruction on simulated vs real presses")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="print the full result as JSON on stdout")] = False,
 ) -> None:
-    """Render the 24 real GelSight Mini ball presses and compare with the real images."""
+    """Render the real ball presses of a GelSight and compare with the real images.
+
+    Then (default) reconstruct depth from colour with the simulated sensor's own calibration on
+    new simulated presses and on the real presses, at 320x240, and compare both with the balls.
+    """
     from tacpat.progress import progress_bar
-    from tacpat.sensor.validate_sim import validate
+    from tacpat.sensor.sim import SimParams
+    from tacpat.sensor.taxim_data import SENSOR_MODELS, load_ball_presses
+    from tacpat.sensor.validate_sim import reconstruction_agreement, validate
 
     if reference not in ("flat", "taxim"):
         raise TacpatError(f"--reference {reference!r}: choose flat or taxim")
     if downsample not in (1, 2, 4, 8):
         raise TacpatError(f"--downsample {downsample}: choose 1, 2, 4 or 8")
-    with progress_bar("rendering ball presses", 24, enabled=not as_json) as advance:
-        result = validate(reference, progress=advance, downsample=downsample)
+    if sensor_model not in SENSOR_MODELS:
+        raise TacpatError(f"--sensor-model {sensor_model!r}: choose one of {', '.join(SENSOR_MODELS)}")
+    presses = load_ball_presses(sensor_model)
+    with progress_bar("rendering ball presses", len(presses), enabled=not as_json) as advance:
+        result = validate(reference, presses=presses, progress=advance, downsample=downsample,
+                          sensor_model=sensor_model)
+    if reconstruction:
+        with progress_bar("reconstructing presses", 2, enabled=not as_json) as advance:
+            result["reconstruction"] = reconstruction_agreement(SimParams(sensor_model=sensor_model),
+                                                                progress=advance)
     if as_json:
         typer.echo(json.dumps(result, indent=2))
         return
@@ -118,14 +159,27 @@ def validate_cmd(
 def format_validation(result: dict) -> str:
     """The validation means as a small text table."""
     h, w = result["shape_hw"]
-    lines = [(f"{result['n_presses']} real GelSight Mini ball presses (ball {result['ball_diameter_mm']} mm, "
-              f"{w}x{h} at {result['mm_per_px']} mm/px), lookup reference {result['lookup_reference']!r}"),
+    lines = [(f"{result['n_presses']} real ball presses of sensor {result.get('sensor_model', 'mini')!r} "
+              f"(ball {result['ball_diameter_mm']} mm, {w}x{h} at {result['mm_per_px']} mm/px), lookup "
+              f"reference {result['lookup_reference']!r}"),
              (f"{'':12s} {'MAE R,G,B (frame)':>22s} {'MAE R,G,B (contact)':>24s} {'SSIM frame':>11s} "
              f"{'SSIM contact':>13s}")]
     for kind, name in (("sim", "simulator"), ("background", "background")):
         r = result[kind]
         lines.append(f"{name:12s} {_rgb(r['mae_rgb']):>22s} {_rgb(r['mae_contact_rgb']):>24s} "
                      f"{r['ssim']:11.4f} {r['ssim_contact']:13.4f}")
+    rec = result.get("reconstruction")
+    if rec:
+        hh, ww = rec["shape_hw"]
+        lines += ["", (f"depth from colour ({ww}x{hh}, calibration from {rec['calibration_source']} "
+                       f"presses of the simulated sensor), against the balls the labels imply:"),
+                  (f"{'':18s} {'n':>3s} {'press mm':>9s} {'peak err mm':>12s} {'cap MAE mm':>11s} "
+                   f"{'sphere R mm':>12s}")]
+        for key, name in (("simulated_presses", "simulated (new)"), ("real_presses", "real")):
+            r = rec[key]
+            lines.append(f"{name:18s} {r['n']:3d} {r['press_depth_mm_mean']:9.3f} "
+                         f"{r['peak_depth_error_mm_mean']:+12.3f} {r['cap_depth_mae_mm']:11.3f} "
+                         f"{r['sphere_radius_mm_mean']:8.3f}+-{r['sphere_radius_mm_std']:.2f}")
     return "\n".join(lines)
 
 
