@@ -330,3 +330,57 @@ def test_realsense_wrong_frame_size_is_a_clear_error(monkeypatch):
     with pytest.raises(TacpatError, match="1024x768"):
         cam.capture()
     cam.close()
+
+
+# --- the commands ---------------------------------------------------------------------------
+
+def _tacpat(*args, cwd=ROOT):
+    import subprocess
+    return subprocess.run([str(Path(sys.executable).parent / "tacpat"), *args], check=False, capture_output=True,
+                          text=True, cwd=cwd, timeout=600)
+
+
+def _small_config(tmp_path) -> Path:
+    p = tmp_path / "line.yaml"
+    p.write_text("cell:\n  camera:\n    width_px: 640\n    height_px: 480\n")
+    return p
+
+
+def test_camera_evaluate_command_prints_the_error_per_part(tmp_path):
+    out = tmp_path / "eval.json"
+    run = _tacpat("camera", "evaluate", "--trials", "1", "--seed", "2", "--variants", "default",
+                  "--config", str(_small_config(tmp_path)), "--out", str(out), "--json")
+    assert run.returncode == 0, run.stderr
+    printed = __import__("json").loads(run.stdout)
+    assert printed == __import__("json").loads(out.read_text())
+    rows = {r["part"]: r for r in printed["variants"]["default"]["rows"]}
+    assert set(rows) == {"cube", "cylinder", "stairs"}
+    assert all(r["placed"] == 1 for r in rows.values())
+    assert rows["cube"]["detected"] == 1 and rows["cube"]["xy_mm_max"] < 2.5
+
+
+def test_camera_detect_command_finds_the_sample_parts(tmp_path):
+    save = tmp_path / "depth.npz"
+    run = _tacpat("camera", "detect", "--seed", "4", "--config", str(_small_config(tmp_path)),
+                  "--save", str(save), "--json")
+    assert run.returncode == 0, run.stderr
+    dets = __import__("json").loads(run.stdout)["detections"]
+    assert sorted(d["model"] for d in dets) == ["cube", "cylinder", "stairs"]
+    for d in dets:
+        assert d["truth"] == d["model"]
+        assert np.hypot(d["x_mm"] - d["true_x_mm"], d["y_mm"] - d["true_y_mm"]) < 2.5
+    with np.load(save) as z:
+        assert z["depth_mm"].shape == (480, 640) and z["K"].shape == (3, 3)
+
+
+def test_camera_commands_refuse_bad_input_with_one_line(tmp_path):
+    run = _tacpat("camera", "evaluate", "--variants", "noise3x")
+    assert run.returncode == 2 and run.stderr.startswith("error: unknown camera variant 'noise3x'")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("cell:\n  camera:\n    backend: kinect\n")
+    run = _tacpat("camera", "detect", "--config", str(bad))
+    assert run.returncode == 2 and "cell.camera.backend" in run.stderr
+    run = _tacpat("camera", "detect", "--parts", str(tmp_path))
+    assert run.returncode == 2 and "no .stl files" in run.stderr
+    run = _tacpat("camera", "evaluate", "--trials", "0")
+    assert run.returncode == 2 and "--trials" in run.stderr

@@ -3,7 +3,7 @@
 1. Back-project the depth image to points in the robot base (the image's calibrated pose).
 2. Table: the dominant plane by RANSAC (``segment_plane``), refined by least squares on its
    inliers; points higher than ``min_height_mm`` above it are part points.
-3. Parts: DBSCAN clusters of the part points; clusters smaller than ``min_cluster_points`` are
+3. Parts: DBSCAN clusters of the part points' footprints on the table; clusters smaller than ``min_cluster_points`` are
    noise (flying pixels, specks).
 4. Which model: the cluster's height above the table and the extents of its footprint along its
    principal axes, against each model's, within ``max_size_error_mm``.
@@ -266,7 +266,11 @@ def detect_parts(image: DepthImage, models: dict[str, object], cfg) -> list[Dete
     idx = np.nonzero((pts_t[:, 2] > dc.min_height_mm) & (pts_t[:, 2] < max_h))[0]
     if len(idx) < dc.min_cluster_points:
         return []
-    part_pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_t[idx]))
+    # Cluster the footprints (points dropped onto the table): parts stand apart on the table, while
+    # one part's own surfaces can be far apart in height (a stair's treads with the risers hidden).
+    flat = pts_t[idx].copy()
+    flat[:, 2] = 0.0
+    part_pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(flat))
     labels = np.asarray(part_pcd.cluster_dbscan(eps=dc.cluster_eps_mm, min_points=dc.cluster_min_points))
     clusters = [np.nonzero(labels == k)[0] for k in range(labels.max() + 1)] if labels.size else []
     detections = []

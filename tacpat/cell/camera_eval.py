@@ -4,6 +4,8 @@ The error reported here is what the tactile refinement has to correct (paper §I
 gives the initial pose for the grasp). Each trial puts every sample part on the table at a random
 upright pose (x, y within ``region_mm`` of the point below the camera, parts at least
 ``min_gap_mm`` apart, yaw uniform), captures one simulated frame and runs ``detect_parts``.
+Each trial is a new camera (its own depth scale error and calibration error, drawn from the
+configured bounds), so the figures spread over camera units, not over one unit's frames.
 """
 
 from __future__ import annotations
@@ -64,14 +66,16 @@ def evaluate_camera(cfg, models: dict[str, object], *, trials: int, seed: int) -
     if trials < 1:
         raise TacpatError(f"--trials must be >= 1, got {trials}")
     rng = np.random.default_rng(seed)
-    cam = SimulatedDepthCamera(cfg, rng)
     names = list(models)
     sym = {n: model_info(m, cfg.detect.model_points).symmetry_deg for n, m in models.items()}
     z_min = {n: float(np.asarray(m.vertices)[:, 2].min()) for n, m in models.items()}
     errors = {n: PartErrors() for n in names}
     capture_s, detect_s, false_detections = [], [], 0
-    centre = cam.T_base_camera[:2, 3]
+    centre = np.asarray(cfg.position_mm[:2])
+    scale_errors = []
     for _ in range(trials):
+        cam = SimulatedDepthCamera(cfg, rng)
+        scale_errors.append(cam.depth_scale_error)
         layout = random_layout(rng, names, centre)
         for n in names:
             layout[n][2, 3] = -z_min[n]
@@ -114,7 +118,38 @@ def evaluate_camera(cfg, models: dict[str, object], *, trials: int, seed: int) -
                      "mean_dx_mm": _mean(e.dx_mm), "mean_dy_mm": _mean(e.dy_mm)})
     return {"trials": trials, "seed": seed, "rows": rows, "false_detections": false_detections,
             "capture_s_median": float(np.median(capture_s)), "detect_s_median": float(np.median(detect_s)),
-            "depth_scale_error": cam.depth_scale_error}
+            "depth_scale_error_max": float(np.max(np.abs(scale_errors)))}
+
+
+def _scaled(cfg, **noise):
+    return cfg.model_copy(update={"noise": cfg.noise.model_copy(update=noise)})
+
+
+def _noise_x(factor: float):
+    return lambda c: _scaled(c, depth_std_at_1m_mm=c.noise.depth_std_at_1m_mm * factor)
+
+
+# name -> (what changes, cfg -> cfg): the simulator's assumptions varied one at a time.
+VARIANTS = {
+    "default": ("line_config.yaml as it is", lambda c: c),
+    "noise0.5x": ("depth noise std x 0.5", _noise_x(0.5)),
+    "noise2x": ("depth noise std x 2", _noise_x(2.0)),
+    "dropout": ("5 % random dropout, 80 % of edge pixels missing",
+                lambda c: _scaled(c, dropout_fraction=0.05, edge_dropout_fraction=0.8,
+                                  flying_pixel_fraction=0.2)),
+    "no_bias": ("no depth scale error", lambda c: _scaled(c, depth_bias_at_1m_mm=0.0)),
+    "calib1mm": ("hand-eye calibration error 1 mm, 0.2 deg (std per axis)",
+                 lambda c: _scaled(c, extrinsic_error_mm=1.0, extrinsic_error_deg=0.2)),
+    "vga": ("640 x 480 depth instead of 1024 x 768",
+            lambda c: c.model_copy(update={"width_px": 640, "height_px": 480})),
+}
+
+
+def variant_config(cfg, name: str):
+    """``cfg`` with one of :data:`VARIANTS` applied."""
+    if name not in VARIANTS:
+        raise TacpatError(f"unknown camera variant {name!r}; choose from {', '.join(VARIANTS)}")
+    return VARIANTS[name][1](cfg)
 
 
 def _mean(v) -> float | None:

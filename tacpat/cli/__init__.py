@@ -48,12 +48,13 @@ def demo(out: str = typer.Option("out/demo", "--out", help="folder for everythin
 
 def _register_subcommands() -> None:
     """Each area of the line owns its sub-command module; they are attached here."""
-    from tacpat.cli import augment, library, perception, sensor, sim
+    from tacpat.cli import augment, camera, library, perception, sensor, sim
 
     app.add_typer(library.app, name="library")
     app.add_typer(augment.app, name="augment")
     app.add_typer(sensor.app, name="sensor")
     app.add_typer(sim.app, name="sim")
+    app.add_typer(camera.app, name="camera")
     perception.register(app)  # `tacpat identify` and `tacpat evaluate ...`
 
 
