@@ -29,7 +29,10 @@ from tacpat.cell.camera_types import DepthImage, Detection
 from tacpat.errors import TacpatError
 
 _PROJECT_ROUNDS = 3          # ICP -> project onto upright poses, repeated
-_SYMMETRY_TOL_MM = 0.3       # a turn that moves no surface point farther than this is a symmetry
+# A turn that moves no surface point farther than this is a symmetry *for the camera*: smaller
+# features (an engraved 1 mm pattern, the sample cylinder's 0.6 mm flat) are below its depth noise
+# (~2 mm std per pixel on a part at 0.6 m), so they cannot fix the yaw; the detection says so.
+_SYMMETRY_TOL_MM = 1.5
 _COARSE_VOXEL_MM = 2.0       # cluster thinned to this for the coarse search over initial poses
 _REFINED = 2                 # coarse results refined on the full cluster
 _RECT_STEP_DEG = 1.0        # side directions tried for the footprint's rectangle
@@ -186,10 +189,9 @@ def _refine(src, tgt, T: np.ndarray, model: _Model, distances, max_iteration: in
 def _candidates(cluster_table: np.ndarray, model: _Model, cfg) -> list[np.ndarray]:
     """Initial upright poses: footprint centre and principal axis, turned as the footprint allows."""
     centre, axis_deg, _ = _footprint(cluster_table[:, :2], robust=True)
-    if model.elongated:
-        yaws = [axis_deg - model.axis_deg + k for k in (0.0, 180.0)]
-    else:
-        yaws = list(axis_deg - model.axis_deg + np.arange(0.0, 360.0, cfg.yaw_step_deg))
+    step = 180.0 if model.elongated else cfg.yaw_step_deg
+    span = model.symmetry_deg if model.symmetry_deg > 0 else step  # round: one yaw is as good as any
+    yaws = list(axis_deg - model.axis_deg + np.arange(0.0, span - 1e-9, step))
     out = []
     for yaw_deg in yaws:
         a = np.deg2rad(yaw_deg)
