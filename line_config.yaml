@@ -110,9 +110,10 @@ cell:
       min_height_mm: 5.0      # points this far above the table belong to parts
       cluster_eps_mm: 4.0     # DBSCAN neighbour distance
       cluster_min_points: 10  # DBSCAN neighbours of a core point
+      speckle_open_px: 3      # part pixels not in a 3 x 3 block of part pixels are speckle (1 = off)
       min_cluster_points: 150 # smaller clusters are noise, not parts
       max_size_error_mm: 8.0  # a cluster matches a model if height and footprint agree this well
-      icp_max_distance_mm: 4.0  # ICP correspondence distance (final rounds)
+      icp_max_distance_mm: 4.0  # ICP correspondence distance (final rounds; at least 2x the table's noise)
       yaw_step_deg: 30.0      # initial yaws tried for square or round footprints
       model_points: 6000      # points sampled on each model mesh for the registration
       min_fitness: 0.6        # detections whose fitted share of points is lower are dropped

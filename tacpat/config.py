@@ -153,9 +153,11 @@ class CameraDetectConfig(_Section):
     min_height_mm: float = Field(5.0, gt=0)             # points this far above the table are parts
     cluster_eps_mm: float = Field(4.0, gt=0)            # DBSCAN neighbour distance
     cluster_min_points: int = Field(10, ge=1)           # DBSCAN core point neighbours
+    speckle_open_px: int = Field(3, ge=1, le=15)        # part pixels outside a k x k block of them: speckle
     min_cluster_points: int = Field(150, ge=1)          # smaller clusters are not parts
     max_size_error_mm: float = Field(8.0, gt=0)         # footprint / height mismatch to a model
-    icp_max_distance_mm: float = Field(4.0, gt=0)       # ICP correspondence distance (final)
+    icp_max_distance_mm: float = Field(4.0, gt=0)       # ICP correspondence distance (final; at least
+    #                                                     2x the depth noise measured on the table)
     yaw_step_deg: float = Field(30.0, gt=0, le=180)     # yaw candidates for round footprints
     model_points: int = Field(6000, ge=500)             # points sampled on each model mesh
     min_fitness: float = Field(0.6, ge=0, le=1)         # detections below are dropped

@@ -138,17 +138,20 @@ def test_flying_pixels_lie_between_part_and_table(models):
 
 
 def test_detection_recovers_the_poses(models):
-    # Bounds from `tacpat camera evaluate --trials 100 --seed 0` (docs/camera.md): p95 of the xy
-    # error <= 1.6 mm, yaw p95 <= 1.0 deg (cube) and <= 4.5 deg (stairs); with margin here.
+    # Measured with `tacpat camera evaluate --trials 100 --seed 0` (docs/camera.md), 300 parts:
+    # xy error p95 1.39 / 1.34 / 1.71 mm (cube / cylinder / stairs), max 1.89 mm; |z| max 2.9 mm
+    # (the depth scale error moves the table); yaw p95 1.4 deg (cube, modulo 90), 3.0 deg
+    # (stairs), max 2.2 / 3.5 deg. The bounds below leave a margin over those maxima.
     result = evaluate_camera(load_line_config().cell.camera, models, trials=3, seed=5)
     rows = {r["part"]: r for r in result["rows"]}
     assert result["false_detections"] == 0
     for name in ("cube", "cylinder", "stairs"):
         assert rows[name]["detected"] == 3 and rows[name]["wrong_model"] == 0
         assert rows[name]["xy_mm_max"] < 2.5
-        assert rows[name]["z_mm_max"] < 2.5
-    assert rows["cube"]["yaw_deg_max"] < 2.0
-    assert rows["stairs"]["yaw_deg_max"] < 8.0
+        assert rows[name]["z_mm_max"] < 3.5
+    assert rows["cube"]["yaw_deg_max"] < 3.0
+    assert rows["stairs"]["yaw_deg_max"] < 5.0
+    assert rows["cylinder"]["yaw_symmetry_deg"] == 0.0   # its 0.6 mm flat is below the noise
 
 
 def test_detection_names_each_part_and_pose(models):
@@ -163,9 +166,10 @@ def test_detection_names_each_part_and_pose(models):
     assert by_truth["c"].yaw_symmetry_deg == 90.0 and by_truth["s"].yaw_symmetry_deg == 360.0
     for k, d in by_truth.items():
         assert np.linalg.norm(d.T_base_part[:2, 3] - poses[k][:2, 3]) < 2.5
+        assert abs(d.T_base_part[2, 3]) < 3.5                   # resting on the table (z = 0)
         assert d.fitness > 0.8 and d.n_points > 500
     err = yaw_error_deg(yaw_deg_of(by_truth["s"].T_base_part), 125.0, 360.0)
-    assert abs(err) < 8.0
+    assert abs(err) < 5.0
 
 
 def test_empty_table_detects_nothing(models):

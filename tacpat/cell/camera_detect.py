@@ -3,8 +3,9 @@
 1. Back-project the depth image to points in the robot base (the image's calibrated pose).
 2. Table: the dominant plane by RANSAC (``segment_plane``), refined by least squares on its
    inliers; points higher than ``min_height_mm`` above it are part points.
-3. Parts: DBSCAN clusters of the part points' footprints on the table; clusters smaller than ``min_cluster_points`` are
-   noise (flying pixels, specks).
+3. Parts: part pixels not in a ``speckle_open_px`` square of part pixels are speckle (table
+   noise above the threshold; a morphological opening of the image mask); DBSCAN clusters the
+   rest's footprints on the table; clusters smaller than ``min_cluster_points`` are noise.
 4. Which model: the cluster's height above the table and the extents of its footprint along its
    principal axes, against each model's, within ``max_size_error_mm``.
 5. Pose: the part is assumed to rest upright on the table, on the face its part frame stands on
@@ -28,7 +29,7 @@ import numpy as np
 from tacpat.cell.camera_types import DepthImage, Detection
 from tacpat.errors import TacpatError
 
-_PROJECT_ROUNDS = 3          # ICP -> project onto upright poses, repeated
+_PROJECT_ROUNDS = 8          # ICP -> project onto upright poses, repeated (3 left the yaw unconverged)
 # A turn that moves no surface point farther than this is a symmetry *for the camera*: smaller
 # features (an engraved 1 mm pattern, the sample cylinder's 0.6 mm flat) are below its depth noise
 # (~2 mm std per pixel on a part at 0.6 m), so they cannot fix the yaw; the detection says so.
@@ -224,7 +225,7 @@ def _match(cluster_table: np.ndarray, models: dict[str, _Model], cfg):
     best = None
     for _, _, name, T in sorted(coarse, key=lambda c: (c[0], c[1]), reverse=True)[:_REFINED]:
         m = models[name]
-        T = _refine(src, targets[name], T, m, (d_final,) * _PROJECT_ROUNDS, max_iteration=15)
+        T = _refine(src, targets[name], T, m, (d_final,) * _PROJECT_ROUNDS, max_iteration=30)
         ev = reg.evaluate_registration(src, targets[name], d_final, np.linalg.inv(T))
         if best is None or (ev.fitness, -ev.inlier_rmse) > (best[2], -best[3]):
             best = (name, T, float(ev.fitness), float(ev.inlier_rmse))
@@ -263,6 +264,12 @@ def detect_parts(image: DepthImage, models: dict[str, object], cfg) -> list[Dete
     T_base_table = _plane_frame(pts[on_plane], T_bc[:3, 3])
     T_table_base = np.linalg.inv(T_base_table)
     pts_t = pts @ T_table_base[:3, :3].T + T_table_base[:3, 3]
+    # The frame's own depth noise, measured on the table (robust std of the heights near it): the
+    # ICP's correspondence distance must not be tighter than the noise, or a noisier camera loses
+    # its parts to a low fitness.
+    near = np.abs(pts_t[:, 2]) < 3 * dc.plane_distance_mm
+    table_std_mm = 1.4826 * float(np.median(np.abs(pts_t[near, 2]))) if near.any() else 0.0
+    dc = dc.model_copy(update={"icp_max_distance_mm": max(dc.icp_max_distance_mm, 2.0 * table_std_mm)})
 
     max_h = max(m.height_mm for m in infos.values()) + 3 * dc.max_size_error_mm
     idx = np.nonzero((pts_t[:, 2] > dc.min_height_mm) & (pts_t[:, 2] < max_h))[0]
@@ -270,6 +277,22 @@ def detect_parts(image: DepthImage, models: dict[str, object], cfg) -> list[Dete
         return []
     # Cluster the footprints (points dropped onto the table): parts stand apart on the table, while
     # one part's own surfaces can be far apart in height (a stair's treads with the risers hidden).
+    # Table noise reaching above min_height_mm is speckle: isolated pixels in the image, whereas a
+    # part's top and walls are solid regions. A morphological opening of the part-pixel mask keeps
+    # every pixel of a k x k block of part pixels and drops the rest (image-space filtering, as a
+    # depth camera's own post-processing does; a 3D radius filter would strip the sparse walls).
+    k = dc.speckle_open_px
+    if k > 1:
+        import cv2
+
+        h, w = -(-image.depth_mm.shape[0] // dc.stride_px), -(-image.depth_mm.shape[1] // dc.stride_px)
+        rows, cols = pix[idx, 0] // dc.stride_px, pix[idx, 1] // dc.stride_px
+        mask = np.zeros((h, w), np.uint8)
+        mask[rows, cols] = 1
+        opened = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
+        idx = idx[opened[rows, cols] > 0]
+        if len(idx) < dc.min_cluster_points:
+            return []
     flat = pts_t[idx].copy()
     flat[:, 2] = 0.0
     part_pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(flat))
