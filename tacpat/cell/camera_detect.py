@@ -25,11 +25,12 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from tacpat.cell.camera_types import DepthImage, Detection
 from tacpat.errors import TacpatError
 
-_PROJECT_ROUNDS = 8          # ICP -> project onto upright poses, repeated (3 left the yaw unconverged)
+_REFINE_ITERATIONS = 50      # upright ICP iterations on the whole cluster (stops when converged)
 # A turn that moves no surface point farther than this is a symmetry *for the camera*: smaller
 # features (an engraved 1 mm pattern, the sample cylinder's 0.6 mm flat) are below its depth noise
 # (~2 mm std per pixel on a part at 0.6 m), so they cannot fix the yaw; the detection says so.
@@ -51,6 +52,7 @@ class _Model:
     centre_xy_mm: np.ndarray  # footprint centre in the part frame (box centre along the axes)
     elongated: bool
     symmetry_deg: float       # 360: none; 0: any turn (round)
+    tree: object = None       # scipy cKDTree of points
 
 
 def _footprint(xy: np.ndarray, robust: bool) -> tuple[np.ndarray, float, tuple[float, float]]:
@@ -104,7 +106,7 @@ def _model_cached(key: str, n_points: int) -> _Model:
     return _Model(points=pts, normals=nrm, z_min_mm=float(v[:, 2].min()),
                   height_mm=float(v[:, 2].max() - v[:, 2].min()), footprint_mm=ext,
                   axis_deg=axis_deg, centre_xy_mm=centre, elongated=ext[0] > 1.15 * ext[1],
-                  symmetry_deg=_yaw_symmetry_deg(om, pts, centre))
+                  symmetry_deg=_yaw_symmetry_deg(om, pts, centre), tree=cKDTree(pts))
 
 
 def _yaw_symmetry_deg(o3d_mesh, points: np.ndarray, centre_xy: np.ndarray) -> float:
@@ -174,17 +176,57 @@ def _upright(T_table_part: np.ndarray, model: _Model) -> np.ndarray:
     return T
 
 
-def _refine(src, tgt, T: np.ndarray, model: _Model, distances, max_iteration: int) -> np.ndarray:
-    """Point-to-plane ICP rounds, each result projected back onto the upright poses."""
-    import open3d as o3d
+def _icp_upright(src: np.ndarray, model: _Model, T: np.ndarray, d_mm: float,
+                 max_iteration: int) -> np.ndarray:
+    """ICP over the upright poses only: x, y and yaw about the table normal.
 
-    reg = o3d.pipelines.registration
-    for d in distances:
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
-        res = reg.registration_icp(src, tgt, d, np.linalg.inv(T), est,
-                                   reg.ICPConvergenceCriteria(max_iteration=max_iteration))
-        T = _upright(np.linalg.inv(res.transformation), model)
+    Each iteration pairs every cluster point (table frame) with its nearest model point within
+    ``d_mm`` and solves the linearised least squares (point-to-plane plus horizontal
+    point-to-point residuals) for a small turn about z and a shift in x, y, with Tukey weights
+    from the point-to-plane distance (k = ``d_mm``). The base stays on the table. (Open3D's 6-DoF
+    ICP projected back onto the upright poses converged to tilted optima whose projection was
+    off by degrees in yaw: see docs/camera.md.)
+    """
+    tree = model.tree
+    for _ in range(max_iteration):
+        T_inv = np.linalg.inv(T)
+        p_part = src @ T_inv[:3, :3].T + T_inv[:3, 3]
+        dist, j = tree.query(p_part, distance_upper_bound=d_mm)
+        ok = np.isfinite(dist)
+        if ok.sum() < 10:
+            break
+        s = src[ok]
+        q = model.points[j[ok]] @ T[:3, :3].T + T[:3, 3]
+        n = model.normals[j[ok]] @ T[:3, :3].T
+        r = np.einsum("ij,ij->i", n, s - q)
+        w = np.where(np.abs(r) < d_mm, (1 - (r / d_mm) ** 2) ** 2, 0.0)
+        # Moving the cluster by a turn a about z and a shift (tx, ty): r' = r + J (a, tx, ty).
+        # Point-to-plane rows (walls fix x, y, yaw) plus the horizontal point-to-point rows: a
+        # part right below the camera shows no walls (grazing), only its top face, whose outline
+        # point-to-plane cannot see.
+        J = np.column_stack([n[:, 0] * -s[:, 1] + n[:, 1] * s[:, 0], n[:, 0], n[:, 1]])
+        dx, dy = s[:, 0] - q[:, 0], s[:, 1] - q[:, 1]
+        one, zero = np.ones_like(dx), np.zeros_like(dx)
+        J = np.vstack([J, np.column_stack([-s[:, 1], one, zero]), np.column_stack([s[:, 0], zero, one])])
+        r = np.concatenate([r, dx, dy])
+        w = np.concatenate([w, w, w])
+        A = (J * w[:, None]).T @ J + 1e-9 * np.eye(3)
+        a, tx, ty = np.linalg.solve(A, -(J * w[:, None]).T @ r)
+        D = np.eye(4)
+        D[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        D[:2, 3] = (tx, ty)
+        T = _upright(np.linalg.inv(D) @ T, model)   # the model moves by the inverse
+        if abs(a) < 1e-6 and np.hypot(tx, ty) < 1e-4:
+            break
     return T
+
+
+def _fit(src: np.ndarray, model: _Model, T: np.ndarray, d_mm: float) -> tuple[float, float]:
+    """Fitness (share of cluster points within d_mm of the model) and their RMS distance, mm."""
+    T_inv = np.linalg.inv(T)
+    dist, _ = model.tree.query(src @ T_inv[:3, :3].T + T_inv[:3, 3], distance_upper_bound=d_mm)
+    ok = np.isfinite(dist)
+    return float(ok.mean()), float(np.sqrt(np.mean(dist[ok] ** 2))) if ok.any() else np.inf
 
 
 def _candidates(cluster_table: np.ndarray, model: _Model, cfg) -> list[np.ndarray]:
@@ -206,29 +248,30 @@ def _candidates(cluster_table: np.ndarray, model: _Model, cfg) -> list[np.ndarra
 
 
 def _match(cluster_table: np.ndarray, models: dict[str, _Model], cfg):
-    """Best (name, T_table_part, fitness, rmse_mm) among the size-compatible models, or None."""
+    """Best (name, T_table_part, fitness, rmse_mm) among the size-compatible models, or None.
+
+    Every initial pose of every model gets a coarse ICP on the voxel-thinned cluster; the two
+    best coarse results are refined on the whole cluster.
+    """
     import open3d as o3d
 
-    reg = o3d.pipelines.registration
     d_final = cfg.icp_max_distance_mm
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cluster_table))
-    coarse_src = src.voxel_down_sample(_COARSE_VOXEL_MM)
-    targets, coarse = {}, []
+    coarse_src = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cluster_table))
+                            .voxel_down_sample(_COARSE_VOXEL_MM).points)
+    coarse = []
     for name, m in models.items():
-        tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(m.points))
-        tgt.normals = o3d.utility.Vector3dVector(m.normals)
-        targets[name] = tgt
         for T0 in _candidates(cluster_table, m, cfg):
-            T = _refine(coarse_src, tgt, T0, m, (2.5 * d_final, d_final), max_iteration=10)
-            ev = reg.evaluate_registration(coarse_src, tgt, d_final, np.linalg.inv(T))
-            coarse.append((ev.fitness, -ev.inlier_rmse, name, T))
+            T = _icp_upright(coarse_src, m, T0, 2.5 * d_final, 10)
+            T = _icp_upright(coarse_src, m, T, d_final, 10)
+            fit, rmse = _fit(coarse_src, m, T, d_final)
+            coarse.append((fit, -rmse, name, T))
     best = None
     for _, _, name, T in sorted(coarse, key=lambda c: (c[0], c[1]), reverse=True)[:_REFINED]:
         m = models[name]
-        T = _refine(src, targets[name], T, m, (d_final,) * _PROJECT_ROUNDS, max_iteration=30)
-        ev = reg.evaluate_registration(src, targets[name], d_final, np.linalg.inv(T))
-        if best is None or (ev.fitness, -ev.inlier_rmse) > (best[2], -best[3]):
-            best = (name, T, float(ev.fitness), float(ev.inlier_rmse))
+        T = _icp_upright(cluster_table, m, T, d_final, _REFINE_ITERATIONS)
+        fit, rmse = _fit(cluster_table, m, T, d_final)
+        if best is None or (fit, -rmse) > (best[2], -best[3]):
+            best = (name, T, fit, rmse)
     return best
 
 
