@@ -1,6 +1,8 @@
 """The line end to end on the simulated cell: carve -> grasp the carved mesh -> identify."""
 
 
+from dataclasses import replace
+
 import pytest
 
 from tacpat import sample_parts

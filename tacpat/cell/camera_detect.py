@@ -3,8 +3,9 @@
 1. Back-project the depth image to points in the robot base (the image's calibrated pose).
 2. Table: the dominant plane by RANSAC (``segment_plane``), refined by least squares on its
    inliers; points higher than ``min_height_mm`` above it are part points.
-3. Parts: DBSCAN clusters of the part points; clusters smaller than ``min_cluster_points`` are
-   noise (flying pixels, specks).
+3. Parts: part pixels not in a ``speckle_open_px`` square of part pixels are speckle (table
+   noise above the threshold; a morphological opening of the image mask); DBSCAN clusters the
+   rest's footprints on the table; clusters smaller than ``min_cluster_points`` are noise.
 4. Which model: the cluster's height above the table and the extents of its footprint along its
    principal axes, against each model's, within ``max_size_error_mm``.
 5. Pose: the part is assumed to rest upright on the table, on the face its part frame stands on
@@ -24,12 +25,16 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from tacpat.cell.camera_types import DepthImage, Detection
 from tacpat.errors import TacpatError
 
-_PROJECT_ROUNDS = 3          # ICP -> project onto upright poses, repeated
-_SYMMETRY_TOL_MM = 0.3       # a turn that moves no surface point farther than this is a symmetry
+_REFINE_ITERATIONS = 50      # upright ICP iterations on the whole cluster (stops when converged)
+# A turn that moves no surface point farther than this is a symmetry *for the camera*: smaller
+# features (an engraved 1 mm pattern, the sample cylinder's 0.6 mm flat) are below its depth noise
+# (~2 mm std per pixel on a part at 0.6 m), so they cannot fix the yaw; the detection says so.
+_SYMMETRY_TOL_MM = 1.5
 _COARSE_VOXEL_MM = 2.0       # cluster thinned to this for the coarse search over initial poses
 _REFINED = 2                 # coarse results refined on the full cluster
 _RECT_STEP_DEG = 1.0        # side directions tried for the footprint's rectangle
@@ -47,6 +52,7 @@ class _Model:
     centre_xy_mm: np.ndarray  # footprint centre in the part frame (box centre along the axes)
     elongated: bool
     symmetry_deg: float       # 360: none; 0: any turn (round)
+    tree: object = None       # scipy cKDTree of points
 
 
 def _footprint(xy: np.ndarray, robust: bool) -> tuple[np.ndarray, float, tuple[float, float]]:
@@ -100,7 +106,7 @@ def _model_cached(key: str, n_points: int) -> _Model:
     return _Model(points=pts, normals=nrm, z_min_mm=float(v[:, 2].min()),
                   height_mm=float(v[:, 2].max() - v[:, 2].min()), footprint_mm=ext,
                   axis_deg=axis_deg, centre_xy_mm=centre, elongated=ext[0] > 1.15 * ext[1],
-                  symmetry_deg=_yaw_symmetry_deg(om, pts, centre))
+                  symmetry_deg=_yaw_symmetry_deg(om, pts, centre), tree=cKDTree(pts))
 
 
 def _yaw_symmetry_deg(o3d_mesh, points: np.ndarray, centre_xy: np.ndarray) -> float:
@@ -170,26 +176,65 @@ def _upright(T_table_part: np.ndarray, model: _Model) -> np.ndarray:
     return T
 
 
-def _refine(src, tgt, T: np.ndarray, model: _Model, distances, max_iteration: int) -> np.ndarray:
-    """Point-to-plane ICP rounds, each result projected back onto the upright poses."""
-    import open3d as o3d
+def _icp_upright(src: np.ndarray, model: _Model, T: np.ndarray, d_mm: float,
+                 max_iteration: int) -> np.ndarray:
+    """ICP over the upright poses only: x, y and yaw about the table normal.
 
-    reg = o3d.pipelines.registration
-    for d in distances:
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d))
-        res = reg.registration_icp(src, tgt, d, np.linalg.inv(T), est,
-                                   reg.ICPConvergenceCriteria(max_iteration=max_iteration))
-        T = _upright(np.linalg.inv(res.transformation), model)
+    Each iteration pairs every cluster point (table frame) with its nearest model point within
+    ``d_mm`` and solves the linearised least squares (point-to-plane plus horizontal
+    point-to-point residuals) for a small turn about z and a shift in x, y, with Tukey weights
+    from the point-to-plane distance (k = ``d_mm``). The base stays on the table. (Open3D's 6-DoF
+    ICP projected back onto the upright poses converged to tilted optima whose projection was
+    off by degrees in yaw: see docs/camera.md.)
+    """
+    tree = model.tree
+    for _ in range(max_iteration):
+        T_inv = np.linalg.inv(T)
+        p_part = src @ T_inv[:3, :3].T + T_inv[:3, 3]
+        dist, j = tree.query(p_part, distance_upper_bound=d_mm)
+        ok = np.isfinite(dist)
+        if ok.sum() < 10:
+            break
+        s = src[ok]
+        q = model.points[j[ok]] @ T[:3, :3].T + T[:3, 3]
+        n = model.normals[j[ok]] @ T[:3, :3].T
+        r = np.einsum("ij,ij->i", n, s - q)
+        w = np.where(np.abs(r) < d_mm, (1 - (r / d_mm) ** 2) ** 2, 0.0)
+        # Moving the cluster by a turn a about z and a shift (tx, ty): r' = r + J (a, tx, ty).
+        # Point-to-plane rows (walls fix x, y, yaw) plus the horizontal point-to-point rows: a
+        # part right below the camera shows no walls (grazing), only its top face, whose outline
+        # point-to-plane cannot see.
+        J = np.column_stack([n[:, 0] * -s[:, 1] + n[:, 1] * s[:, 0], n[:, 0], n[:, 1]])
+        dx, dy = s[:, 0] - q[:, 0], s[:, 1] - q[:, 1]
+        one, zero = np.ones_like(dx), np.zeros_like(dx)
+        J = np.vstack([J, np.column_stack([-s[:, 1], one, zero]), np.column_stack([s[:, 0], zero, one])])
+        r = np.concatenate([r, dx, dy])
+        w = np.concatenate([w, w, w])
+        A = (J * w[:, None]).T @ J + 1e-9 * np.eye(3)
+        a, tx, ty = np.linalg.solve(A, -(J * w[:, None]).T @ r)
+        D = np.eye(4)
+        D[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        D[:2, 3] = (tx, ty)
+        T = _upright(np.linalg.inv(D) @ T, model)   # the model moves by the inverse
+        if abs(a) < 1e-6 and np.hypot(tx, ty) < 1e-4:
+            break
     return T
+
+
+def _fit(src: np.ndarray, model: _Model, T: np.ndarray, d_mm: float) -> tuple[float, float]:
+    """Fitness (share of cluster points within d_mm of the model) and their RMS distance, mm."""
+    T_inv = np.linalg.inv(T)
+    dist, _ = model.tree.query(src @ T_inv[:3, :3].T + T_inv[:3, 3], distance_upper_bound=d_mm)
+    ok = np.isfinite(dist)
+    return float(ok.mean()), float(np.sqrt(np.mean(dist[ok] ** 2))) if ok.any() else np.inf
 
 
 def _candidates(cluster_table: np.ndarray, model: _Model, cfg) -> list[np.ndarray]:
     """Initial upright poses: footprint centre and principal axis, turned as the footprint allows."""
     centre, axis_deg, _ = _footprint(cluster_table[:, :2], robust=True)
-    if model.elongated:
-        yaws = [axis_deg - model.axis_deg + k for k in (0.0, 180.0)]
-    else:
-        yaws = list(axis_deg - model.axis_deg + np.arange(0.0, 360.0, cfg.yaw_step_deg))
+    step = 180.0 if model.elongated else cfg.yaw_step_deg
+    span = model.symmetry_deg if model.symmetry_deg > 0 else step  # round: one yaw is as good as any
+    yaws = list(axis_deg - model.axis_deg + np.arange(0.0, span - 1e-9, step))
     out = []
     for yaw_deg in yaws:
         a = np.deg2rad(yaw_deg)
@@ -203,29 +248,30 @@ def _candidates(cluster_table: np.ndarray, model: _Model, cfg) -> list[np.ndarra
 
 
 def _match(cluster_table: np.ndarray, models: dict[str, _Model], cfg):
-    """Best (name, T_table_part, fitness, rmse_mm) among the size-compatible models, or None."""
+    """Best (name, T_table_part, fitness, rmse_mm) among the size-compatible models, or None.
+
+    Every initial pose of every model gets a coarse ICP on the voxel-thinned cluster; the two
+    best coarse results are refined on the whole cluster.
+    """
     import open3d as o3d
 
-    reg = o3d.pipelines.registration
     d_final = cfg.icp_max_distance_mm
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cluster_table))
-    coarse_src = src.voxel_down_sample(_COARSE_VOXEL_MM)
-    targets, coarse = {}, []
+    coarse_src = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cluster_table))
+                            .voxel_down_sample(_COARSE_VOXEL_MM).points)
+    coarse = []
     for name, m in models.items():
-        tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(m.points))
-        tgt.normals = o3d.utility.Vector3dVector(m.normals)
-        targets[name] = tgt
         for T0 in _candidates(cluster_table, m, cfg):
-            T = _refine(coarse_src, tgt, T0, m, (2.5 * d_final, d_final), max_iteration=10)
-            ev = reg.evaluate_registration(coarse_src, tgt, d_final, np.linalg.inv(T))
-            coarse.append((ev.fitness, -ev.inlier_rmse, name, T))
+            T = _icp_upright(coarse_src, m, T0, 2.5 * d_final, 10)
+            T = _icp_upright(coarse_src, m, T, d_final, 10)
+            fit, rmse = _fit(coarse_src, m, T, d_final)
+            coarse.append((fit, -rmse, name, T))
     best = None
     for _, _, name, T in sorted(coarse, key=lambda c: (c[0], c[1]), reverse=True)[:_REFINED]:
         m = models[name]
-        T = _refine(src, targets[name], T, m, (d_final,) * _PROJECT_ROUNDS, max_iteration=15)
-        ev = reg.evaluate_registration(src, targets[name], d_final, np.linalg.inv(T))
-        if best is None or (ev.fitness, -ev.inlier_rmse) > (best[2], -best[3]):
-            best = (name, T, float(ev.fitness), float(ev.inlier_rmse))
+        T = _icp_upright(cluster_table, m, T, d_final, _REFINE_ITERATIONS)
+        fit, rmse = _fit(cluster_table, m, T, d_final)
+        if best is None or (fit, -rmse) > (best[2], -best[3]):
+            best = (name, T, fit, rmse)
     return best
 
 
@@ -261,12 +307,38 @@ def detect_parts(image: DepthImage, models: dict[str, object], cfg) -> list[Dete
     T_base_table = _plane_frame(pts[on_plane], T_bc[:3, 3])
     T_table_base = np.linalg.inv(T_base_table)
     pts_t = pts @ T_table_base[:3, :3].T + T_table_base[:3, 3]
+    # The frame's own depth noise, measured on the table (robust std of the heights near it): the
+    # ICP's correspondence distance must not be tighter than the noise, or a noisier camera loses
+    # its parts to a low fitness.
+    near = np.abs(pts_t[:, 2]) < 3 * dc.plane_distance_mm
+    table_std_mm = 1.4826 * float(np.median(np.abs(pts_t[near, 2]))) if near.any() else 0.0
+    dc = dc.model_copy(update={"icp_max_distance_mm": max(dc.icp_max_distance_mm, 2.0 * table_std_mm)})
 
     max_h = max(m.height_mm for m in infos.values()) + 3 * dc.max_size_error_mm
     idx = np.nonzero((pts_t[:, 2] > dc.min_height_mm) & (pts_t[:, 2] < max_h))[0]
     if len(idx) < dc.min_cluster_points:
         return []
-    part_pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_t[idx]))
+    # Cluster the footprints (points dropped onto the table): parts stand apart on the table, while
+    # one part's own surfaces can be far apart in height (a stair's treads with the risers hidden).
+    # Table noise reaching above min_height_mm is speckle: isolated pixels in the image, whereas a
+    # part's top and walls are solid regions. A morphological opening of the part-pixel mask keeps
+    # every pixel of a k x k block of part pixels and drops the rest (image-space filtering, as a
+    # depth camera's own post-processing does; a 3D radius filter would strip the sparse walls).
+    k = dc.speckle_open_px
+    if k > 1:
+        import cv2
+
+        h, w = -(-image.depth_mm.shape[0] // dc.stride_px), -(-image.depth_mm.shape[1] // dc.stride_px)
+        rows, cols = pix[idx, 0] // dc.stride_px, pix[idx, 1] // dc.stride_px
+        mask = np.zeros((h, w), np.uint8)
+        mask[rows, cols] = 1
+        opened = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
+        idx = idx[opened[rows, cols] > 0]
+        if len(idx) < dc.min_cluster_points:
+            return []
+    flat = pts_t[idx].copy()
+    flat[:, 2] = 0.0
+    part_pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(flat))
     labels = np.asarray(part_pcd.cluster_dbscan(eps=dc.cluster_eps_mm, min_points=dc.cluster_min_points))
     clusters = [np.nonzero(labels == k)[0] for k in range(labels.max() + 1)] if labels.size else []
     detections = []
