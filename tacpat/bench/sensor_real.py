@@ -110,12 +110,14 @@ def reconstruction_speed(n_frames: int = 60, seed: int = 3) -> dict:
     frames = [render_pattern_press(lib.patterns[int(rng.integers(len(lib.patterns)))],
                                    *rng.uniform(-2, 2, 2), float(rng.uniform(-180, 180)),
                                    params=params, seed=k) for k in range(n_frames)]
-    now, before, solve_now, solve_before = [], [], [], []
+    now, before, solve_now, solve_before, cpu_now, cpu_before = [], [], [], [], [], []
     for f in frames:
-        for fn, out in ((cal.depth_mm, now), (lambda a, b: _previous_depth_mm(cal, a, b), before)):
-            t0 = time.perf_counter()
+        for fn, out, cpu in ((cal.depth_mm, now, cpu_now),
+                             (lambda a, b: _previous_depth_mm(cal, a, b), before, cpu_before)):
+            t0, c0 = time.perf_counter(), time.process_time()
             fn(f.rgb, f.background_rgb)
             out.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)  # CPU time: what it costs, load or not
         gx, gy = cal.gradients(f.rgb, f.background_rgb)
         for fn, out in ((poisson_depth_px, solve_now), (poisson_depth_px_dirichlet, solve_before)):
             t0 = time.perf_counter()
@@ -128,6 +130,8 @@ def reconstruction_speed(n_frames: int = 60, seed: int = 3) -> dict:
         "reconstruct_median_ms": round(1e3 * float(np.median(now)), 2),
         "reconstruct_p95_ms": round(1e3 * float(np.percentile(now, 95)), 2),
         "previous_median_ms": round(1e3 * float(np.median(before)), 2),
+        "reconstruct_cpu_median_ms": round(1e3 * float(np.median(cpu_now)), 2),
+        "previous_cpu_median_ms": round(1e3 * float(np.median(cpu_before)), 2),
         "speedup_vs_previous": round(float(np.median(before / now)), 2),
         "poisson_dct_median_ms": round(1e3 * float(np.median(solve_now)), 2),
         "poisson_dst_previous_median_ms": round(1e3 * float(np.median(solve_before)), 2),
@@ -254,6 +258,7 @@ def run(out_dir: Path) -> dict:
         f"{r['reconstruct_median_ms']} ms (p95 {r['reconstruct_p95_ms']}), previous "
         f"{r['previous_median_ms']} ms: {r['speedup_vs_previous']}x; Poisson DCT "
         f"{r['poisson_dct_median_ms']} ms vs DST {r['poisson_dst_previous_median_ms']} ms: "
-        f"{r['poisson_speedup']}x"
+        f"{r['poisson_speedup']}x; CPU time median {r['reconstruct_cpu_median_ms']} ms vs "
+        f"{r['previous_cpu_median_ms']} ms"
     )
     return figures
