@@ -230,6 +230,8 @@ def capture_cmd(
                     "sensor_id": frame.sensor_id,
                     "usable": frame.usable,
                     "unusable_reason": frame.unusable_reason,
+                    "depth_kind": frame.depth_kind,
+                    "min_depth_mm": round(float(frame.depth_mm.min()), 4),
                     "max_depth_mm": round(float(frame.depth_mm.max()), 4),
                 }
             )
@@ -238,4 +240,7 @@ def capture_cmd(
         return
     for r in rows:
         state = "usable" if r["usable"] else f"UNUSABLE: {r['unusable_reason']}"
-        typer.echo(f"{r['out']}: {r['sensor_id']}, max depth {r['max_depth_mm']} mm, {state}")
+        typer.echo(
+            f"{r['out']}: {r['sensor_id']}, {r['depth_kind']} depth {r['min_depth_mm']} .. "
+            f"{r['max_depth_mm']} mm, {state}"
+        )
