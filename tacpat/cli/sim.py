@@ -124,6 +124,13 @@ def validate_cmd(
     reconstruction: Annotated[bool, typer.Option(
         "--reconstruction/--no-reconstruction",
         help="also the depth errors of the reconstruction on simulated vs real presses")] = True,
+    labels: Annotated[str, typer.Option(
+        "--labels", help="dataset (the dataPack's hand-drawn circles) or remeasured (measured on the "
+                         "images by estimators calibrated on the simulator)")] = "dataset",
+    taxim_reference: Annotated[bool, typer.Option(
+        "--taxim-reference/--no-taxim-reference",
+        help="also render the presses with Taxim's own renderer (numpy transcription; mini, full "
+             "resolution only)")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the full result as JSON on stdout")] = False,
 ) -> None:
     """Render the real ball presses of a GelSight and compare with the real images.
@@ -134,7 +141,11 @@ def validate_cmd(
     from tacpat.progress import progress_bar
     from tacpat.sensor.sim import SimParams
     from tacpat.sensor.taxim_data import SENSOR_MODELS, load_ball_presses
-    from tacpat.sensor.validate_sim import reconstruction_agreement, validate
+    from tacpat.sensor.validate_sim import (
+        reconstruction_agreement,
+        validate,
+        validate_taxim_reference,
+    )
 
     if reference not in ("flat", "taxim"):
         raise TacpatError(f"--reference {reference!r}: choose flat or taxim")
@@ -142,10 +153,17 @@ def validate_cmd(
         raise TacpatError(f"--downsample {downsample}: choose 1, 2, 4 or 8")
     if sensor_model not in SENSOR_MODELS:
         raise TacpatError(f"--sensor-model {sensor_model!r}: choose one of {', '.join(SENSOR_MODELS)}")
+    if labels not in ("dataset", "remeasured"):
+        raise TacpatError(f"--labels {labels!r}: choose dataset or remeasured")
+    if taxim_reference and (sensor_model != "mini" or downsample != 1):
+        raise TacpatError("--taxim-reference: only for --sensor-model mini at --downsample 1")
     presses = load_ball_presses(sensor_model)
     with progress_bar("rendering ball presses", len(presses), enabled=not as_json) as advance:
         result = validate(reference, presses=presses, progress=advance, downsample=downsample,
-                          sensor_model=sensor_model)
+                          sensor_model=sensor_model, labels=labels)
+    if taxim_reference:
+        with progress_bar("Taxim's own renderer", len(presses), enabled=not as_json) as advance:
+            result["taxim_reference"] = validate_taxim_reference(presses, labels=labels, progress=advance)
     if reconstruction:
         with progress_bar("reconstructing presses", 2, enabled=not as_json) as advance:
             result["reconstruction"] = reconstruction_agreement(SimParams(sensor_model=sensor_model),
@@ -161,13 +179,21 @@ def format_validation(result: dict) -> str:
     h, w = result["shape_hw"]
     lines = [(f"{result['n_presses']} real ball presses of sensor {result.get('sensor_model', 'mini')!r} "
               f"(ball {result['ball_diameter_mm']} mm, {w}x{h} at {result['mm_per_px']} mm/px), lookup "
-              f"reference {result['lookup_reference']!r}"),
+              f"reference {result['lookup_reference']!r}, labels {result.get('labels', 'dataset')!r}"),
              (f"{'':12s} {'MAE R,G,B (frame)':>22s} {'MAE R,G,B (contact)':>24s} {'SSIM frame':>11s} "
              f"{'SSIM contact':>13s}")]
     for kind, name in (("sim", "simulator"), ("background", "background")):
         r = result[kind]
         lines.append(f"{name:12s} {_rgb(r['mae_rgb']):>22s} {_rgb(r['mae_contact_rgb']):>24s} "
                      f"{r['ssim']:11.4f} {r['ssim_contact']:13.4f}")
+    tx = result.get("taxim_reference")
+    if tx:
+        lines.append(f"{'taxim (own)':12s} {_rgb(tx['mae_rgb']):>22s} {_rgb(tx['mae_contact_rgb']):>24s} "
+                     f"{tx['ssim']:11.4f} {tx['ssim_contact']:13.4f}")
+    target = 5.0
+    worst = max(result["sim"]["mae_contact_rgb"])
+    lines.append(f"target: contact MAE <= {target:g} on every channel: "
+                 f"{'reached' if worst <= target else 'not reached'} (worst channel {worst:.2f})")
     rec = result.get("reconstruction")
     if rec:
         hh, ww = rec["shape_hw"]

@@ -64,16 +64,20 @@ class PressScore:
     ssim_contact: float                           # crop of 4 x contact radius
 
 
-def score(image_rgb: np.ndarray, real: BallPress) -> PressScore:
-    """Colour MAE and SSIM of an image against a real press (see the module docstring)."""
+def score(image_rgb: np.ndarray, real: BallPress, region: BallPress | None = None) -> PressScore:
+    """Colour MAE and SSIM of an image against a real press (see the module docstring).
+
+    The contact region is drawn around ``region``'s centre and radius (default: ``real``'s labels).
+    """
     a = image_rgb.astype(np.float64)
     b = real.rgb.astype(np.float64)
     err = np.abs(a - b)
     h, w = real.rgb.shape[:2]
     v, u = np.mgrid[:h, :w]
-    cu, cv = real.centre_px
-    disk = (u - cu) ** 2 + (v - cv) ** 2 <= (2.0 * real.radius_px) ** 2
-    half = round(2.0 * real.radius_px)
+    region = real if region is None else region
+    cu, cv = region.centre_px
+    disk = (u - cu) ** 2 + (v - cv) ** 2 <= (2.0 * region.radius_px) ** 2
+    half = round(2.0 * region.radius_px)
     u0, u1 = max(0, int(cu) - half), min(w, int(cu) + half + 1)
     v0, v1 = max(0, int(cv) - half), min(h, int(cv) + half + 1)
     ssim_full = structural_similarity(image_rgb, real.rgb, channel_axis=2, data_range=255)
@@ -100,15 +104,24 @@ def downsample_press(press: BallPress, factor: int) -> BallPress:
 
 
 def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = None,
-             progress=None, downsample: int = 1, sensor_model: str = "mini") -> dict:
+             progress=None, downsample: int = 1, sensor_model: str = "mini",
+             labels: str = "dataset") -> dict:
     """Score the simulator and the unshaded-background baseline on the real ball presses.
 
     ``downsample`` > 1 compares on a coarser grid (the real images area-averaged, the simulator
     rendering directly at ``downsample`` x 0.0295 mm/px): 2 gives 320 x 240 at 0.059 mm/px, the
     line's resolution over the calibration's field of view.
 
+    ``labels``: "dataset" renders each press at the dataPack's hand-drawn contact circle;
+    "remeasured" at the circle :func:`remeasure_labels` measures on the image (estimators
+    calibrated on the simulator's own renders only, nothing fitted to the real presses). With
+    "remeasured" the contact region follows the remeasured circle; ``sim_dataset_region`` gives the
+    simulator's errors over the dataset labels' region as well.
+
     Returns a dict with per-press rows and the means (``sim`` and ``background`` entries).
     """
+    if labels not in ("dataset", "remeasured"):
+        raise ValueError(f"labels must be 'dataset' or 'remeasured', got {labels!r}")
     presses = load_ball_presses(sensor_model) if presses is None else presses
     params = SimParams.calibration_grid(lookup_reference=lookup_reference, sensor_model=sensor_model)
     if downsample > 1:
@@ -118,11 +131,14 @@ def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = N
                            sensor_model=sensor_model)
     background = render_colour(np.full(render_grid(params).padded_hw, _FAR_Z_MM, np.float32),
                                 params=params, noise_scale=0.0).background_rgb
+    rendered_at = remeasure_labels(presses, params) if labels == "remeasured" else presses
     rows = []
-    for i, press in enumerate(presses):
-        sim = score(render_ball_press(press, params), press)
-        base = score(background, press)
-        rows.append({"press": i, "radius_px": press.radius_px, "sim": sim, "background": base})
+    for i, (press, at) in enumerate(zip(presses, rendered_at)):
+        image = render_ball_press(at, params)
+        sim = score(image, press, region=at)
+        base = score(background, press, region=at)
+        rows.append({"press": i, "radius_px": at.radius_px, "centre_px": list(map(float, at.centre_px)),
+                     "sim": sim, "background": base, "sim_dataset_region": score(image, press)})
         if progress is not None:
             progress()
 
@@ -136,13 +152,67 @@ def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = N
     return {"n_presses": len(rows), "sensor_model": sensor_model, "ball_diameter_mm": BALL_DIAMETER_MM,
             "shape_hw": list(params.shape_hw),
             "mm_per_px": params.mm_per_px, "lookup_reference": lookup_reference,
-            "sim": mean("sim"), "background": mean("background"),
-            "per_press": [{"press": r["press"], "radius_px": r["radius_px"],
+            "labels": labels, "sim": mean("sim"), "background": mean("background"),
+            "sim_dataset_region": mean("sim_dataset_region"),
+            "per_press": [{"press": r["press"], "radius_px": r["radius_px"], "centre_px": r["centre_px"],
                            "sim_mae_contact_rgb": [round(v, 3) for v in r["sim"].mae_contact_rgb],
                            "background_mae_contact_rgb": [round(v, 3) for v in r["background"].mae_contact_rgb],
                            "sim_ssim_contact": round(r["sim"].ssim_contact, 4),
                            "background_ssim_contact": round(r["background"].ssim_contact, 4)}
                           for r in rows]}
+
+
+def _colour_change_stats(image_rgb: np.ndarray, background_smooth: np.ndarray) -> tuple[np.ndarray, float]:
+    """Model-free measures of a press on an image: (centroid u, v) px and an equivalent radius px.
+
+    Colour change = |image - background| (Euclidean over R, G, B, after a 1 px Gaussian against
+    the noise). Centroid: weighted by the change above 10 levels; radius: that of the disk whose
+    area equals the pixels changed by more than 20 levels.
+    """
+    img = cv2.GaussianBlur(image_rgb.astype(np.float32), (0, 0), 1.0)
+    change = np.linalg.norm(img - background_smooth, axis=2)
+    weight = np.clip(change - 10.0, 0.0, None)
+    if weight.sum() <= 0:
+        raise ValueError("no colour change above 10 levels: no press to measure")
+    v, u = np.mgrid[:change.shape[0], :change.shape[1]]
+    centre = np.array([(weight * u).sum(), (weight * v).sum()]) / weight.sum()
+    return centre, float(np.sqrt((change > 20.0).sum() / np.pi))
+
+
+def remeasure_labels(presses: list[BallPress], params: SimParams) -> list[BallPress]:
+    """Contact circles measured on the real images, by estimators calibrated on the simulator.
+
+    The dataPack's circles were drawn by hand (Taxim's calibration procedure) and disagree with
+    the images (docs/sensor_sim.md: the presses sit at two fixed spots while the labelled centres
+    scatter by up to 22 px). Here each press's centroid and equivalent radius
+    (:func:`_colour_change_stats`) are measured on the real image and converted to a contact
+    circle with the relation the *simulator's own* renders give: the centroid's offset from the
+    true centre (mean over simulated presses) is removed, and the radius is read off the
+    simulated (equivalent radius -> contact radius) curve. Nothing is fitted to the real presses;
+    the real images only supply the two statistics.
+    """
+    background = render_colour(np.full(render_grid(params).padded_hw, _FAR_Z_MM, np.float32),
+                               params=params, noise_scale=0.0).background_rgb
+    bg = cv2.GaussianBlur(background.astype(np.float32), (0, 0), 1.0)
+    h, w = params.shape_hw
+    scale = 640.0 / w   # the calibration grid's pixels per output pixel, for the sampled radii
+    offsets, curve = [], []
+    ball_r_cal_px = 0.5 * ball_surface_z_mm.__defaults__[0] / 0.0295
+    # contact radii from below the dataPack's range to the ball's size, calibration px
+    for a_cal in np.arange(27.0, min(90.0, 0.99 * ball_r_cal_px), 3.0):
+        for frac in ((0.52, 0.45), (0.54, 0.5)):  # two spots near the view's centre
+            c = np.array([frac[0] * (w - 1), frac[1] * (h - 1)])
+            sim = BallPress(background, c, a_cal / scale)
+            centroid, r_eq = _colour_change_stats(render_ball_press(sim, params), bg)
+            offsets.append(centroid - c)
+            curve.append((r_eq, a_cal / scale))
+    offset = np.mean(offsets, axis=0)
+    curve = np.array(sorted(curve))
+    out = []
+    for press in presses:
+        centroid, r_eq = _colour_change_stats(press.rgb, bg)
+        out.append(BallPress(press.rgb, centroid - offset, float(np.interp(r_eq, curve[:, 0], curve[:, 1]))))
+    return out
 
 
 def slope_scale_sensitivity(scales=(0.7, 1.0, 1.4, 2.0), presses: list[BallPress] | None = None) -> dict:
@@ -238,3 +308,36 @@ def reconstruction_agreement(params: SimParams | None = None, n_sim_presses: int
     return {"sensor_model": params.sensor_model, "calibration_source": params.calibration_source,
             "shape_hw": list(params.shape_hw), "mm_per_px": params.mm_per_px,
             "simulated_presses": sim, "real_presses": real}
+
+
+# ---------------------------------------------------------------------------------------------
+# Taxim's own renderer on the same presses (the reference for the method itself)
+
+
+def validate_taxim_reference(presses: list[BallPress] | None = None, with_shadow: bool = True,
+                             lookup_zero_bin: bool = True, labels: str = "dataset",
+                             progress=None) -> dict:
+    """The same scores for Taxim's own renderer (:mod:`tacpat.sensor.taxim_reference`).
+
+    Mini only, on the calibration grid (640 x 480). ``with_shadow`` and ``lookup_zero_bin`` are
+    Taxim's defaults; switching them off measures those two differences to our simulator inside
+    Taxim's own pipeline. ``labels`` as in :func:`validate`.
+    """
+    from tacpat.sensor import taxim_reference
+
+    presses = load_ball_presses("mini") if presses is None else presses
+    params = SimParams.calibration_grid()
+    rendered_at = remeasure_labels(presses, params) if labels == "remeasured" else presses
+    scores = []
+    for press, at in zip(presses, rendered_at):
+        hm, press_mm = taxim_reference.ball_height_map_mm(at.centre_px, at.radius_px, BALL_DIAMETER_MM)
+        image = taxim_reference.render(hm, press_mm, with_shadow=with_shadow, lookup_zero_bin=lookup_zero_bin)
+        scores.append(score(image, press, region=at))
+        if progress is not None:
+            progress()
+    return {"n_presses": len(scores), "renderer": "taxim (numpy transcription of taxim_torch.py)",
+            "with_shadow": with_shadow, "lookup_zero_bin": lookup_zero_bin, "labels": labels,
+            "mae_rgb": np.mean([s.mae_rgb for s in scores], axis=0).round(3).tolist(),
+            "mae_contact_rgb": np.mean([s.mae_contact_rgb for s in scores], axis=0).round(3).tolist(),
+            "ssim": round(float(np.mean([s.ssim for s in scores])), 4),
+            "ssim_contact": round(float(np.mean([s.ssim_contact for s in scores])), 4)}
