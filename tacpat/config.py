@@ -34,6 +34,9 @@ class LibraryConfig(_Section):
     alpha: float = Field(0.1, gt=0)
     symmetric_check: bool = True     # also require d(P_j, P_new) > alpha (d is asymmetric)
     min_iou_loss: float = Field(0.0, ge=0, lt=1)  # > 0: also refuse near-duplicate masks
+    min_piece_triangles: int = Field(1, ge=1)     # readability rule; 1 = off (the paper's library)
+    min_feature_mm: float = Field(0.0, ge=0, lt=2.5)  # readability rule; 0 = off
+    first_id: int = Field(0, ge=0)                # id of a new library's first pattern
     seed: int = 1095
     size: int = Field(1095, ge=1)
 

@@ -42,6 +42,7 @@ from tacpat.library.catalog import (
     load_library,
     save_library,
 )
+from tacpat.library.features import ReadabilityRule
 from tacpat.library.grid import GRID_KIND, TriangleGrid, staggered_grid
 from tacpat.library.hu import HU_CLAMP, MOMENT_PQ, hu_from_raw, log_hu, triangle_raw_moments
 from tacpat.library.iou import MASK_MM_PER_PX, IoUIndex, packed_masks
@@ -173,13 +174,14 @@ class GrowStats:
     candidates: int = 0
     rejected_dispersion: int = 0
     rejected_iou: int = 0
+    rejected_readability: int = 0
     failed_anneal: int = 0
     acceptance_curve: list = field(default_factory=list)  # (library size, acceptance rate in window)
 
     def as_dict(self) -> dict:
         return {"requested": self.requested, "accepted": self.accepted,
                 "candidates": self.candidates, "rejected_dispersion": self.rejected_dispersion,
-                "rejected_iou": self.rejected_iou, "failed_anneal": self.failed_anneal,
+                "rejected_iou": self.rejected_iou, "rejected_readability": self.rejected_readability, "failed_anneal": self.failed_anneal,
                 "acceptance_curve": self.acceptance_curve}
 
 
@@ -204,11 +206,13 @@ def check_params(rows: int, cols: int, size_mm: float, n_min: int, n_max: int, a
 def _grow(grid: TriangleGrid, index: DispersionIndex, k: int, seed: int, stream: int,
           first_id: int, n_min: int, n_max: int, depth_mm: float, max_candidates: int | None,
           progress: bool, label: str, iou_index: IoUIndex | None = None,
-          min_iou_loss: float = 0.0) -> tuple[pd.DataFrame, GrowStats]:
+          min_iou_loss: float = 0.0, rule: ReadabilityRule | None = None
+          ) -> tuple[pd.DataFrame, GrowStats]:
     """Accept k new patterns (or stop after max_candidates); returns their rows and the stats.
 
-    With ``iou_index`` (and ``min_iou_loss`` > 0), a candidate that passes the dispersion check
-    is also refused if its centroid-aligned mask IoU loss to any pattern is <= min_iou_loss.
+    A candidate is checked, cheapest first: annealing converged; the readability ``rule`` (its
+    own geometry only); dispersion against the library; with ``iou_index`` (and
+    ``min_iou_loss`` > 0) its centroid-aligned mask IoU loss to every pattern > min_iou_loss.
     """
     stats = GrowStats(requested=k)
     tri_mm = grid.triangles_mm
@@ -226,11 +230,15 @@ def _grow(grid: TriangleGrid, index: DispersionIndex, k: int, seed: int, stream:
             h = hu_from_raw(raw)
             H = log_hu(h)
             hits, n_indexed = index.tree_hits(H)
+            readable = (rule.admits(grid, res.selected) if rule is not None and rule.active
+                        else np.ones(count, dtype=bool))
             for i in range(count):
                 stats.candidates += 1
                 window_tot += 1
                 if not res.converged[i]:
                     stats.failed_anneal += 1
+                elif not readable[i]:
+                    stats.rejected_readability += 1
                 elif not index.accepts(H[i], hits[i], n_indexed):
                     stats.rejected_dispersion += 1
                 elif iou_index is not None and not _iou_ok(iou_index, grid, res.selected[i],
@@ -290,8 +298,9 @@ def _iou_ok(iou_index: IoUIndex, grid: TriangleGrid, selected: np.ndarray, raw: 
 
 
 def _spec(grid: TriangleGrid, n_min: int, n_max: int, alpha: float, depth_mm: float,
-          symmetric: bool, min_iou_loss: float = 0.0) -> dict:
-    return {"grid": grid.spec(), "n_triangles_min": int(n_min), "n_triangles_max": int(n_max),
+          symmetric: bool, min_iou_loss: float = 0.0, rule: ReadabilityRule | None = None,
+          first_id: int = 0) -> dict:
+    spec = {"grid": grid.spec(), "n_triangles_min": int(n_min), "n_triangles_max": int(n_max),
             "alpha": float(alpha), "symmetric_check": bool(symmetric),
             "min_iou_loss": float(min_iou_loss), "iou_mask_mm_per_px": MASK_MM_PER_PX,
             "depth_mm": float(depth_mm),
@@ -299,6 +308,39 @@ def _spec(grid: TriangleGrid, n_min: int, n_max: int, alpha: float, depth_mm: fl
                 f"m{p}{q}" for p, q in MOMENT_PQ),
             "anneal": {"t0": _anneal.T0, "cooling_a": _anneal.COOLING_A,
                        "max_steps": _anneal.MAX_STEPS}, "history": []}
+    # Only libraries that use them record the new rules, so the paper's library keeps its
+    # format-1 metadata (tacpat.library.catalog.catalog_format).
+    if rule is not None and rule.active:
+        spec["readability"] = rule.spec()
+    if first_id:
+        spec["first_id"] = int(first_id)
+    return spec
+
+
+def rule_of(spec: dict) -> ReadabilityRule:
+    """The readability rule a library was built with (none for format-1 catalogs)."""
+    r = spec.get("readability") or {}
+    return ReadabilityRule(int(r.get("min_piece_triangles", 1)), float(r.get("min_feature_mm", 0.0)))
+
+
+def build_params(lib: PatternLibrary) -> dict:
+    """Keyword arguments of :func:`build_library` that rebuild ``lib`` from its recorded
+    parameters (its first build: seed, size requested, rules). Expansions are not replayed."""
+    s = lib.spec
+    first = next((h for h in s.get("history", []) if h.get("op") == "build"), None)
+    if first is None or "seed" not in s:
+        raise TacpatError(f"library {lib.version} records no build (seed and size); it cannot "
+                          "be rebuilt from its metadata")
+    rule = rule_of(s)
+    g = s["grid"]
+    return {"size": int(first["requested"]), "seed": int(s["seed"]),
+            "grid_rows": g["grid_rows"], "grid_cols": g["grid_cols"],
+            "pattern_size_mm": g["pattern_size_mm"], "depth_mm": s["depth_mm"],
+            "n_triangles_min": s["n_triangles_min"], "n_triangles_max": s["n_triangles_max"],
+            "alpha": s["alpha"], "symmetric_check": s.get("symmetric_check", True),
+            "min_iou_loss": float(s.get("min_iou_loss", 0.0)),
+            "min_piece_triangles": rule.min_piece_triangles, "min_feature_mm": rule.min_feature_mm,
+            "first_id": int(s.get("first_id", 0))}
 
 
 def build_library(size: int | None = None, seed: int | None = None, *,
@@ -306,7 +348,8 @@ def build_library(size: int | None = None, seed: int | None = None, *,
                   pattern_size_mm: float | None = None, depth_mm: float | None = None,
                   n_triangles_min: int | None = None, n_triangles_max: int | None = None,
                   alpha: float | None = None, symmetric_check: bool | None = None,
-                  min_iou_loss: float | None = None,
+                  min_iou_loss: float | None = None, min_piece_triangles: int | None = None,
+                  min_feature_mm: float | None = None, first_id: int | None = None,
                   max_candidates: int | None = None, progress: bool = True,
                   config=None) -> PatternLibrary:
     """Build a new library of ``size`` patterns; unset parameters come from line_config.yaml.
@@ -325,6 +368,10 @@ def build_library(size: int | None = None, seed: int | None = None, *,
         the paper's check).
     min_iou_loss : also refuse candidates whose centroid-aligned mask IoU loss to a library
         pattern is <= this (config default 0: off, the paper's library; see tacpat.library.iou).
+    min_piece_triangles, min_feature_mm : the readability rule (tacpat.library.features.
+        ReadabilityRule; 1 and 0 = off, the paper's library).
+    first_id : id of the first pattern (ids of different libraries should not overlap, so that a
+        pattern id alone never names two patterns on the line).
     max_candidates : stop after this many candidates even if fewer than ``size`` were accepted
         (then the library is smaller; its history says so). Default: no limit.
     progress : show a progress bar on stderr.
@@ -344,17 +391,23 @@ def build_library(size: int | None = None, seed: int | None = None, *,
          "alpha": _pick(alpha, cfg.alpha), "depth_mm": _pick(depth_mm, cfg.depth_mm)}
     symmetric_check = _pick(symmetric_check, cfg.symmetric_check)
     min_iou_loss = float(_pick(min_iou_loss, cfg.min_iou_loss))
+    rule = _check_rule(_pick(min_piece_triangles, cfg.min_piece_triangles),
+                       _pick(min_feature_mm, cfg.min_feature_mm))
+    first_id = _pick(first_id, cfg.first_id)
     if int(size) != size or size < 1:
         raise TacpatError(f"size = {size}: a library needs a whole number >= 1 of patterns")
+    if int(first_id) != first_id or first_id < 0:
+        raise TacpatError(f"first_id = {first_id}: must be a whole number >= 0 (library.first_id)")
+    first_id = int(first_id)
     grid = check_params(**p)
     _check_iou(min_iou_loss)
     index = DispersionIndex(np.zeros((0, 7)), p["alpha"], symmetric_check)
     iou_index = IoUIndex(packed_masks([], grid.size_mm)) if min_iou_loss > 0 else None
-    rows, stats = _grow(grid, index, int(size), int(seed), 0, 0, p["n_min"], p["n_max"],
+    rows, stats = _grow(grid, index, int(size), int(seed), 0, first_id, p["n_min"], p["n_max"],
                         p["depth_mm"], max_candidates, progress, f"build {size} patterns",
-                        iou_index, min_iou_loss)
+                        iou_index, min_iou_loss, rule)
     spec = _spec(grid, p["n_min"], p["n_max"], p["alpha"], p["depth_mm"], symmetric_check,
-                 min_iou_loss)
+                 min_iou_loss, rule, first_id)
     spec["seed"] = int(seed)
     spec["history"] = [_history("build", seed, 0, stats)]
     return library_from_rows(rows, spec)
@@ -382,7 +435,7 @@ def expand_library(lib: PatternLibrary, k: int, seed: int, *, max_candidates: in
     rows, stats = _grow(grid, index, int(k), int(seed), first_id, first_id,
                         s["n_triangles_min"], s["n_triangles_max"], s["depth_mm"],
                         max_candidates, progress, f"expand by {k} patterns", iou_index,
-                        min_iou_loss)
+                        min_iou_loss, rule_of(s))
     spec = dict(s)
     spec["history"] = list(s.get("history", [])) + [_history("expand", seed, first_id, stats)]
     table = pd.concat([lib.table, rows], ignore_index=True) if len(rows) else lib.table.copy()
@@ -411,6 +464,16 @@ def _check_iou(min_iou_loss: float) -> None:
     if not np.isfinite(min_iou_loss) or not 0 <= min_iou_loss < 1:
         raise TacpatError(f"min_iou_loss = {min_iou_loss}: must be in [0, 1) (0 turns the IoU "
                           "check off; library.min_iou_loss)")
+
+
+def _check_rule(min_piece_triangles, min_feature_mm) -> ReadabilityRule:
+    if int(min_piece_triangles) != min_piece_triangles or min_piece_triangles < 1:
+        raise TacpatError(f"min_piece_triangles = {min_piece_triangles}: must be a whole number "
+                          ">= 1 (1 turns the rule off; library.min_piece_triangles)")
+    if not np.isfinite(min_feature_mm) or not 0 <= min_feature_mm < 2.5:
+        raise TacpatError(f"min_feature_mm = {min_feature_mm}: must be in [0, 2.5) mm (0 turns "
+                          "the rule off; library.min_feature_mm)")
+    return ReadabilityRule(int(min_piece_triangles), float(min_feature_mm))
 
 
 def _pick(value, default):

@@ -43,7 +43,11 @@ from tacpat.library.grid import GRID_KIND, TriangleGrid, staggered_grid
 from tacpat.pattern import Pattern
 
 CATALOG_FORMAT = "tacpat.pattern_catalog"
-FORMAT_VERSION = 1
+# Format 2 = format 1 + build rules an expansion must honour that a format-1 reader does not know
+# (``readability``). A catalog is written in the oldest format that holds its rules, so the
+# paper's library stays format 1 (and keeps its version string) and an old tacpat refuses a
+# format-2 catalog instead of expanding it without its rules.
+FORMAT_VERSION = 2
 META_KEY = b"tacpat"
 STATUSES = ("available", "leased", "retired")
 HU_COLS = [f"hu_{m}" for m in range(1, 8)]
@@ -131,6 +135,11 @@ class PatternLibrary:
         return staggered_grid(g["grid_rows"], g["grid_cols"], g["pattern_size_mm"])
 
     @cached_property
+    def format_version(self) -> int:
+        """The catalog format this library needs (see :func:`catalog_format`)."""
+        return catalog_format(self.spec)
+
+    @cached_property
     def version(self) -> str:
         """``v<format>-<hash8>``: changes whenever ids, triangles or statuses change."""
         h = hashlib.sha256()
@@ -138,7 +147,7 @@ class PatternLibrary:
         for tri in self.table["triangles_mm"]:
             h.update(np.round(np.asarray(tri, dtype=float), 9).tobytes())
         h.update("\0".join(self.table["status"].astype(str)).encode())
-        return f"v{FORMAT_VERSION}-{h.hexdigest()[:8]}"
+        return f"v{self.format_version}-{h.hexdigest()[:8]}"
 
     @cached_property
     def patterns(self) -> list[Pattern]:
@@ -196,6 +205,14 @@ class PatternLibrary:
         return PatternLibrary(table, self.spec, self.source)
 
 
+def catalog_format(spec: dict) -> int:
+    """Oldest catalog format that holds a library's build rules: 2 with a readability rule, else 1."""
+    rules = spec.get("readability") or {}
+    active = (int(rules.get("min_piece_triangles", 1)) > 1
+              or float(rules.get("min_feature_mm", 0.0)) > 0)
+    return 2 if active else 1
+
+
 def library_from_rows(rows: pd.DataFrame, spec: dict) -> PatternLibrary:
     """A library from catalog rows (validated), e.g. freshly generated ones."""
     _validate_table(rows, "<new rows>")
@@ -210,7 +227,7 @@ def save_library(lib: PatternLibrary, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = dict(lib.spec)
-    meta.update(format=CATALOG_FORMAT, format_version=FORMAT_VERSION, library_version=lib.version,
+    meta.update(format=CATALOG_FORMAT, format_version=lib.format_version, library_version=lib.version,
                 n_patterns=len(lib))
     table = pa.Table.from_pandas(lib.table[[f.name for f in SCHEMA]], schema=SCHEMA,
                                  preserve_index=False)
@@ -305,3 +322,36 @@ def _validate_table(table: pd.DataFrame, where: str) -> None:
                           "(x0 y0 x1 y1 x2 y2); the catalog is corrupt")
     if len(table) and set(table["grid_kind"]) != {GRID_KIND}:
         raise TacpatError(f"{where}: unknown grid kind {sorted(set(table['grid_kind']))}")
+
+
+def catalog_version(path: str | Path) -> str | None:
+    """The library version recorded in a catalog's metadata (no data read); None if unreadable."""
+    try:
+        meta = json.loads((pq.ParquetFile(path).schema_arrow.metadata or {})[META_KEY])
+    except (KeyError, ValueError, OSError, pa.ArrowException):
+        return None
+    if meta.get("format") != CATALOG_FORMAT:
+        return None
+    return meta.get("library_version")
+
+
+def load_library_version(version: str, folder: str | Path | None = None) -> PatternLibrary:
+    """The library with this version, from the catalogs in ``folder`` (``*.parquet``).
+
+    A job augmented with one library must be identified against that library, not whatever is
+    the default today: job catalogs, leases and outcome rows record ``library_version``, and
+    this finds its catalog. ``folder`` defaults to the folder of ``library.catalog``.
+    Raises TacpatError naming the version and the folder when no catalog has it.
+    """
+    if folder is None:
+        from tacpat.config import load_line_config
+        cfg = load_line_config()
+        folder = cfg.resolve(cfg.library.catalog).parent
+    folder = Path(folder)
+    for path in sorted(folder.glob("*.parquet")):
+        if catalog_version(path) == version:
+            lib = load_library(path)
+            if lib.version == version:
+                return lib
+    raise TacpatError(f"no pattern catalog with library version {version!r} in {folder}; "
+                      "restore the catalog the job was augmented with (git) or pass its folder")
