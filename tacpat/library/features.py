@@ -15,6 +15,8 @@ face around it. The features here describe that, cheaply enough to check every b
     any of its points to the face), minimum over the pieces: the pattern's smallest *feature*. A
     lone triangle of the default 4 x 4 grid on 5 mm has 0.39 mm (a half triangle at the square's
     side 0.28 mm); two triangles joined by an edge ~0.56 mm.
+``max_piece_inradius_mm``
+    The same, maximum over the pieces: the widest recess (the gel sags deepest into it).
 ``thin_area_fraction``
     Share of the pattern's area farther than ``FEATURE_PROBE_MM`` from any disc of that radius
     inside the pattern (the area a morphological opening by that disc removes): narrow spikes of
@@ -50,6 +52,7 @@ class PatternFeatures:
     min_piece_triangles: int
     n_single_pieces: int
     min_piece_inradius_mm: float
+    max_piece_inradius_mm: float
     thin_area_fraction: float
 
     def as_dict(self) -> dict:
@@ -57,6 +60,7 @@ class PatternFeatures:
                 "min_piece_triangles": self.min_piece_triangles,
                 "n_single_pieces": self.n_single_pieces,
                 "min_piece_inradius_mm": self.min_piece_inradius_mm,
+                "max_piece_inradius_mm": self.max_piece_inradius_mm,
                 "thin_area_fraction": self.thin_area_fraction}
 
 
@@ -94,7 +98,7 @@ def _inradius_mm(mask: np.ndarray, mm_per_px: float) -> float:
 
 def pattern_features(grid: TriangleGrid, triangle_index, triangles_mm: np.ndarray,
                      mm_per_px: float = FEATURE_MM_PER_PX,
-                     probe_mm: float = FEATURE_PROBE_MM) -> PatternFeatures:
+                     probe_mm: float | None = FEATURE_PROBE_MM) -> PatternFeatures:
     """The readability features of one pattern.
 
     Parameters
@@ -102,23 +106,28 @@ def pattern_features(grid: TriangleGrid, triangle_index, triangles_mm: np.ndarra
     grid : the grid the pattern was drawn from
     triangle_index : (N,) grid triangle numbers
     triangles_mm : (N, 3, 2) the same triangles in any frame, mm (in ``triangle_index`` order)
+    probe_mm : disc radius for ``thin_area_fraction`` (None: skip it, NaN; the rest is cached
+        per piece and ~20x cheaper)
     """
     idx = np.asarray(triangle_index, dtype=np.int64)
     labels = piece_labels(grid, idx)
-    tris, shape = _canvas(triangles_mm, mm_per_px)
     sizes = np.bincount(labels)
     # Each piece rasterised in the grid's own frame, as the build rule does (same numbers).
     radii = [_piece_inradius_mm(grid, tuple(idx[labels == k])) for k in range(len(sizes))]
-    whole = rasterize_mask(tris, mm_per_px, shape).astype(np.uint8)
-    r_px = max(1, round(probe_mm / mm_per_px))
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_px + 1, 2 * r_px + 1))
-    opened = cv2.morphologyEx(whole, cv2.MORPH_OPEN, disc)
-    area = int(whole.sum())
-    thin = float(1.0 - opened.sum() / area) if area else 0.0
+    thin = float("nan")
+    if probe_mm is not None:
+        tris, shape = _canvas(triangles_mm, mm_per_px)
+        whole = rasterize_mask(tris, mm_per_px, shape).astype(np.uint8)
+        r_px = max(1, round(probe_mm / mm_per_px))
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_px + 1, 2 * r_px + 1))
+        opened = cv2.morphologyEx(whole, cv2.MORPH_OPEN, disc)
+        area = int(whole.sum())
+        thin = float(1.0 - opened.sum() / area) if area else 0.0
     return PatternFeatures(n_triangles=len(labels), n_pieces=len(sizes),
                            min_piece_triangles=int(sizes.min()),
                            n_single_pieces=int((sizes == 1).sum()),
-                           min_piece_inradius_mm=float(min(radii)), thin_area_fraction=thin)
+                           min_piece_inradius_mm=float(min(radii)),
+                           max_piece_inradius_mm=float(max(radii)), thin_area_fraction=thin)
 
 
 def piece_sizes(grid: TriangleGrid, selected: np.ndarray) -> list[np.ndarray]:
@@ -192,14 +201,16 @@ def _piece_inradius_mm(grid: TriangleGrid, piece: tuple[int, ...]) -> float:
     return r
 
 
-def library_features(library) -> pd.DataFrame:  # noqa: F821 (pandas imported lazily)
-    """One row of features per pattern of a library (``pattern_id`` first), ~2 ms per pattern."""
+def library_features(library, thin_area: bool = True) -> pd.DataFrame:  # noqa: F821
+    """One row of features per pattern of a library (``pattern_id`` first): ~3 ms per pattern,
+    ~0.1 ms without ``thin_area_fraction`` (``thin_area=False``)."""
     import pandas as pd
 
     grid = library.grid
     rows = []
+    probe = FEATURE_PROBE_MM if thin_area else None
     for p in library.patterns:
-        f = pattern_features(grid, p.meta["triangle_index"], p.triangles_mm)
+        f = pattern_features(grid, p.meta["triangle_index"], p.triangles_mm, probe_mm=probe)
         rows.append({"pattern_id": int(p.pattern_id),
                      "achieved_connectivity": int(p.meta["achieved_connectivity"]), **f.as_dict()})
     return pd.DataFrame(rows)

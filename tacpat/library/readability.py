@@ -230,10 +230,12 @@ def write_readability(out_dir: str | Path, grasps: pd.DataFrame, per: pd.DataFra
 
 def _exact_indentation_mm(frame) -> np.ndarray:
     """The simulator's exact gel indentation of a frame (ground truth, evaluation only)."""
-    truth = getattr(frame, "truth", None)
-    exact = getattr(truth, "true_depth_mm", None) if truth is not None else None
+    exact = getattr(frame, "true_depth_mm", None)         # simulated frames with reconstructed depth
     if exact is not None:
         return np.asarray(exact, dtype=float)
+    if getattr(frame, "depth_kind", "exact") != "exact":
+        raise TacpatError("the frame carries reconstructed depth and no true_depth_mm: the gel's "
+                          "exact indentation is only known to the simulator")
     return np.asarray(frame.depth_mm, dtype=float)      # frames whose depth is the exact one
 
 

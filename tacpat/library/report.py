@@ -33,8 +33,11 @@ from scipy.spatial import cKDTree
 from tacpat.atomic import atomic_write_bytes
 from tacpat.library.build import _g_coords
 from tacpat.library.catalog import STATUSES, PatternLibrary
+from tacpat.library.features import library_features
 from tacpat.library.hu import dispersion_matrix
 from tacpat.pattern import rasterize_mask
+
+FEATURES_MAX = 5000     # readability features of at most this many patterns (seeded subset)
 
 BRUTE_MAX = 5000
 
@@ -223,6 +226,17 @@ def library_report(lib: PatternLibrary, mm_per_px: float = 0.0634, **iou_kwargs)
     rep["alpha"] = lib.spec.get("alpha")
     rep["symmetric_check"] = lib.spec.get("symmetric_check")
     rep["min_iou_loss"] = lib.spec.get("min_iou_loss", 0.0)
+    rep["readability_rule"] = lib.spec.get("readability")
+    sub = lib
+    if len(lib) > FEATURES_MAX:      # ~3 ms per pattern: a seeded random subset of big libraries
+        rows = np.sort(np.random.default_rng(0).choice(len(lib), FEATURES_MAX, replace=False))
+        sub = PatternLibrary(lib.table.iloc[rows], lib.spec)
+    feats = library_features(sub, thin_area=False)
+    rep["features"] = {c: _quantiles(feats[c].to_numpy(dtype=float))
+                       for c in ("min_piece_inradius_mm", "max_piece_inradius_mm")}
+    rep["features"]["patterns"] = len(sub)
+    rep["features"]["min_piece_triangles"] = {
+        int(k): int(v) for k, v in zip(*np.unique(feats["min_piece_triangles"], return_counts=True))}
     if len(lib) >= 2:
         i = int(np.argmin(nn_d))
         rep["delta_S"] = round(float(nn_d[i]), 6)
@@ -341,6 +355,12 @@ def format_report(rep: dict) -> str:
         q = rep["nn_d"]
         lines.append("nearest-neighbour d: " + ", ".join(
             f"{k} {q[k]:.3f}" for k in ("min", "p05", "median", "p95", "max")))
+    rule = rep.get("readability_rule")
+    feats = rep.get("features", {}).get("min_piece_inradius_mm")
+    if feats:
+        lines.append(f"readability rule: {rule or 'none (the paper library)'}; smallest feature "
+                     f"(inradius of the narrowest piece) min {feats['min']:.2f} mm, "
+                     f"median {feats['median']:.2f} mm")
     iou = rep["iou"]
     if iou.get("closest_best_aligned"):
         lines.append(f"IoU separability ({iou['patterns_screened']} patterns, "
@@ -353,5 +373,6 @@ def format_report(rep: dict) -> str:
     for h in rep.get("history", []):
         lines.append(f"{h['op']} seed {h['seed']}: {h['accepted']} accepted of {h['candidates']} "
                      f"candidates ({h['rejected_dispersion']} rejected by dispersion, "
-                     f"{h.get('rejected_iou', 0)} by IoU, {h['failed_anneal']} failed annealing)")
+                     f"{h.get('rejected_iou', 0)} by IoU, {h.get('rejected_readability', 0)} by "
+                     f"readability, {h['failed_anneal']} failed annealing)")
     return "\n".join(lines)
