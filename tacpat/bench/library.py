@@ -2,8 +2,12 @@
 
 Run with ``.venv/bin/python -m tacpat.bench library`` (part of ``make bench``).
 
-* Build time of the default library (and that it reproduces the committed catalog's version).
-* Expansion 1095 -> 10,000 -> 100,000 (seed BENCH_SEED), with the acceptance rate along the way:
+* Build time of the paper library v1 (``catalogs/patterns.parquet``) and of the readable
+  library v2 (``catalogs/patterns_v2.parquet``: readability rule + IoU separation) from their
+  recorded parameters, in the same run (v2 / v1 ratio), and that both reproduce the committed
+  catalogs' versions.
+* Expansion of v1 1095 -> 10,000 -> 100,000 (seed BENCH_SEED; v1's rules, which can grow that
+  far: v2's IoU check is linear in the library size), with the acceptance rate along the way:
   where acceptance collapses, if it does. The libraries are cached as
   ``out/bench/library_10000.parquet`` and ``out/bench/library_100000.parquet`` for other
   benchmarks (``bench_library(size)``).
@@ -29,12 +33,15 @@ from tacpat.library import (
     save_library,
 )
 from tacpat.library.anneal import anneal_candidates
-from tacpat.library.build import candidate_seeds
+from tacpat.library.build import build_params, candidate_seeds
 from tacpat.library.hu import hu_from_raw, log_hu, triangle_raw_moments
 
 BENCH_SEED = 2026
 CACHE_DIR = Path(__file__).resolve().parents[2] / "out" / "bench"
 SIZES = (1_000, 10_000, 100_000)
+CATALOGS = Path(__file__).resolve().parents[2] / "catalogs"
+V1_CATALOG = CATALOGS / "patterns.parquet"        # the paper's rules; the scale benchmarks grow it
+V2_CATALOG = CATALOGS / "patterns_v2.parquet"     # readability rule + IoU separation
 
 
 def _cache_path(size: int, cache_dir: Path = CACHE_DIR) -> Path:
@@ -42,19 +49,22 @@ def _cache_path(size: int, cache_dir: Path = CACHE_DIR) -> Path:
 
 
 def bench_library(size: int, cache_dir: Path = CACHE_DIR, progress: bool = True) -> PatternLibrary:
-    """A library of ``size`` patterns: the committed default library expanded with BENCH_SEED.
+    """A library of ``size`` patterns: up to the default library's size, its first ``size``
+    patterns; beyond, the committed paper library v1 expanded with BENCH_SEED (v2's IoU rule is
+    linear in the library size and does not grow to 100k).
 
     Loaded from ``out/bench/library_<size>.parquet`` when cached there, else built (10k and 100k
     are built in steps 1095 -> 10,000 -> 100,000 so they share their first patterns) and cached.
     """
+    default = load_library()
+    if size <= len(default):
+        return PatternLibrary(default.table.iloc[:size], default.spec)
     path = _cache_path(size, cache_dir)
     if path.is_file():
         lib = load_library(path)
         if len(lib) == size:
             return lib
-    base = load_library()
-    if size <= len(base):
-        return PatternLibrary(base.table.iloc[:size], base.spec)
+    base = load_library(V1_CATALOG)
     start = bench_library(10_000, cache_dir, progress) if size > 10_000 else base
     lib = expand_library(start, size - len(start), seed=BENCH_SEED, progress=progress)
     save_library(lib, path)
@@ -133,15 +143,27 @@ def check_cost(lib: PatternLibrary, n: int, cand: np.ndarray, n_loop: int) -> di
 def run(out_dir: Path) -> dict:
     out_dir = Path(out_dir)
     figures: dict = {}
-    # 1. build the default library
-    base = load_library()
+    # 1. build the paper library v1 and the readable library v2 from their recorded parameters
+    base = load_library(V1_CATALOG)
     # wall time, and this process's CPU time (the machine is shared: CPU time is steadier)
     t0, c0 = time.perf_counter(), time.process_time()
-    built = build_library(len(base), seed=base.spec["seed"], progress=False)
+    built = build_library(**build_params(base), progress=False)
     figures["build_1095_s"] = round(time.perf_counter() - t0, 2)
     figures["build_1095_cpu_s"] = round(time.process_time() - c0, 2)
     figures["build_reproduces_committed_catalog"] = built.version == base.version
     figures["build_1095_candidates"] = built.spec["history"][0]["candidates"]
+    v2 = load_library(V2_CATALOG)
+    t0, c0 = time.perf_counter(), time.process_time()
+    built_v2 = build_library(**build_params(v2), progress=False)
+    op = built_v2.spec["history"][0]
+    figures["build_v2"] = {
+        "version": built_v2.version, "reproduces_committed_catalog": built_v2.version == v2.version,
+        "wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(time.process_time() - c0, 2),
+        "candidates": op["candidates"], "acceptance": round(op["accepted"] / op["candidates"], 4),
+        "rejected_readability": op["rejected_readability"], "rejected_iou": op["rejected_iou"],
+        "rejected_dispersion": op["rejected_dispersion"]}
+    figures["build_v2"]["cpu_over_v1"] = round(figures["build_v2"]["cpu_s"]
+                                               / max(figures["build_1095_cpu_s"], 1e-3), 1)
     # 2. expand to 10k and 100k (measured every run; the results refresh the cache)
     t0, c0 = time.perf_counter(), time.process_time()
     lib10k = expand_library(built, 10_000 - len(built), seed=BENCH_SEED, progress=False)
@@ -169,6 +191,12 @@ def run(out_dir: Path) -> dict:
           f"(CPU {figures['build_1095_cpu_s']} s) "
           f"({figures['build_1095_candidates']} candidates), reproduces committed catalog: "
           f"{figures['build_reproduces_committed_catalog']}")
+    b2 = figures["build_v2"]
+    print(f"build v2 {len(v2)} patterns: {b2['wall_s']} s (CPU {b2['cpu_s']} s, x{b2['cpu_over_v1']} "
+          f"v1's) ({b2['candidates']} candidates, acceptance {b2['acceptance']}; refused "
+          f"{b2['rejected_readability']} by readability, {b2['rejected_iou']} by IoU, "
+          f"{b2['rejected_dispersion']} by dispersion), reproduces committed catalog: "
+          f"{b2['reproduces_committed_catalog']}")
     print(f"expand 1095 -> 10,000: {figures['expand_to_10000_s']} s "
           f"(CPU {figures['expand_to_10000_cpu_s']} s);  10,000 -> 100,000: "
           f"{figures['expand_10000_to_100000_s']} s (CPU {figures['expand_10000_to_100000_cpu_s']} s)")
