@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from skimage.metrics import structural_similarity
 
-from tacpat.sensor.sim import SimParams, grid_xy_mm, render_grid, render_surface
+from tacpat.sensor.sim import SimParams, grid_xy_mm, render_colour, render_grid
 from tacpat.sensor.taxim_data import BALL_DIAMETER_MM, BallPress, load_ball_presses
 
 _FAR_Z_MM = 5.0
@@ -85,8 +85,10 @@ def score(image_rgb: np.ndarray, real: BallPress) -> PressScore:
 
 def render_ball_press(real: BallPress, params: SimParams) -> np.ndarray:
     """The simulator's noise-free image of one labelled ball press (calibration grid)."""
-    z, _ = ball_surface_z_mm(real.centre_px, real.radius_px, params)
-    return render_surface(z, params=params, noise_scale=0.0).rgb
+    z, press_mm = ball_surface_z_mm(real.centre_px, real.radius_px, params)
+    # placed by its press depth: on a domed gel the ball then intrudes that far into the gel
+    # where it touches (on the flat Mini gel this is the same surface)
+    return render_colour(z, params=params, noise_scale=0.0, press_depth_mm=press_mm).rgb
 
 
 def downsample_press(press: BallPress, factor: int) -> BallPress:
@@ -98,7 +100,7 @@ def downsample_press(press: BallPress, factor: int) -> BallPress:
 
 
 def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = None,
-             progress=None, downsample: int = 1) -> dict:
+             progress=None, downsample: int = 1, sensor_model: str = "mini") -> dict:
     """Score the simulator and the unshaded-background baseline on the real ball presses.
 
     ``downsample`` > 1 compares on a coarser grid (the real images area-averaged, the simulator
@@ -107,13 +109,14 @@ def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = N
 
     Returns a dict with per-press rows and the means (``sim`` and ``background`` entries).
     """
-    presses = load_ball_presses() if presses is None else presses
-    params = SimParams.calibration_grid(lookup_reference=lookup_reference)
+    presses = load_ball_presses(sensor_model) if presses is None else presses
+    params = SimParams.calibration_grid(lookup_reference=lookup_reference, sensor_model=sensor_model)
     if downsample > 1:
         presses = [downsample_press(p, downsample) for p in presses]
         params = SimParams(width_px=params.width_px // downsample, height_px=params.height_px // downsample,
-                           mm_per_px=params.mm_per_px * downsample, lookup_reference=lookup_reference)
-    background = render_surface(np.full(render_grid(params).padded_hw, _FAR_Z_MM, np.float32),
+                           mm_per_px=params.mm_per_px * downsample, lookup_reference=lookup_reference,
+                           sensor_model=sensor_model)
+    background = render_colour(np.full(render_grid(params).padded_hw, _FAR_Z_MM, np.float32),
                                 params=params, noise_scale=0.0).background_rgb
     rows = []
     for i, press in enumerate(presses):
@@ -130,7 +133,8 @@ def validate(lookup_reference: str = "flat", presses: list[BallPress] | None = N
                 "ssim": round(float(np.mean([x.ssim for x in s])), 4),
                 "ssim_contact": round(float(np.mean([x.ssim_contact for x in s])), 4)}
 
-    return {"n_presses": len(rows), "ball_diameter_mm": BALL_DIAMETER_MM, "shape_hw": list(params.shape_hw),
+    return {"n_presses": len(rows), "sensor_model": sensor_model, "ball_diameter_mm": BALL_DIAMETER_MM,
+            "shape_hw": list(params.shape_hw),
             "mm_per_px": params.mm_per_px, "lookup_reference": lookup_reference,
             "sim": mean("sim"), "background": mean("background"),
             "per_press": [{"press": r["press"], "radius_px": r["radius_px"],
@@ -155,7 +159,82 @@ def slope_scale_sensitivity(scales=(0.7, 1.0, 1.4, 2.0), presses: list[BallPress
         for press in presses:
             z, _ = ball_surface_z_mm(press.centre_px, press.radius_px, params)
             z = np.where(z < _FAR_Z_MM, z * np.float32(k), z)
-            scores.append(score(render_surface(z, params=params, noise_scale=0.0).rgb, press))
+            scores.append(score(render_colour(z, params=params, noise_scale=0.0).rgb, press))
         out[float(k)] = {"mae_contact_rgb": np.mean([s.mae_contact_rgb for s in scores], axis=0).round(3).tolist(),
                          "ssim_contact": round(float(np.mean([s.ssim_contact for s in scores])), 4)}
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Reconstruction: the same depth-from-colour on simulated and on real presses
+
+
+def press_depth_errors(cal, presses, ball_radius_mm: float) -> dict:
+    """Depth reconstructed from colour on labelled ball presses, against the ball the labels imply.
+
+    For each press the label (centre, contact radius ``a``) implies the press depth
+    ``d = R - sqrt(R^2 - a^2)`` and, inside the contact, the cap of the ball. Measured: the peak of
+    the reconstructed depth relative to the image's level (:func:`measure_ball_press`) against
+    ``d``, the mean absolute error of the depth inside the contact against the cap (both taken
+    relative to their values at the contact edge, since the reconstruction is relative), and the
+    radius of the sphere fitted to the reconstruction.
+    """
+    from tacpat.sensor.reconstruct import measure_ball_press
+
+    mm = cal.mm_per_px
+    h, w = presses.shape_hw
+    v, u = np.mgrid[:h, :w]
+    peak_err, cap_mae, spheres, depths = [], [], [], []
+    for i in range(len(presses)):
+        depth = cal.depth_mm(presses.rgb[i], presses.background_rgb)
+        c, a_px = presses.centre_px[i], float(presses.radius_px[i])
+        a_mm = a_px * mm
+        d_mm = ball_radius_mm - np.sqrt(ball_radius_mm ** 2 - a_mm ** 2)
+        rho2 = ((u - c[0]) ** 2 + (v - c[1]) ** 2) * mm * mm
+        inside = rho2 < a_mm ** 2
+        cap = np.sqrt(np.clip(ball_radius_mm ** 2 - rho2, 0, None)) - (ball_radius_mm - d_mm)
+        ring = np.abs(np.sqrt(rho2) - a_mm) < 1.5 * mm
+        rel = depth - float(np.median(depth[ring]))   # relative to the contact edge, as the cap
+        cap_mae.append(float(np.abs(rel[inside] - cap[inside]).mean()))
+        fit = measure_ball_press(depth, mm)
+        peak_err.append(fit.max_depth_mm - d_mm)
+        spheres.append(fit.sphere_radius_mm)
+        depths.append(d_mm)
+    return {"n": len(presses), "press_depth_mm_mean": round(float(np.mean(depths)), 3),
+            "peak_depth_error_mm_mean": round(float(np.mean(peak_err)), 4),
+            "peak_depth_error_mm_mean_abs": round(float(np.mean(np.abs(peak_err))), 4),
+            "cap_depth_mae_mm": round(float(np.mean(cap_mae)), 4),
+            "sphere_radius_mm_mean": round(float(np.mean(spheres)), 3),
+            "sphere_radius_mm_std": round(float(np.std(spheres)), 3)}
+
+
+def reconstruction_agreement(params: SimParams | None = None, n_sim_presses: int = 24,
+                             progress=None) -> dict:
+    """Depth errors of the simulated sensor's reconstruction on simulated vs real ball presses.
+
+    The calibration is the simulated sensor's own (``params.calibration_source``). The simulated
+    presses are new ones (another seed than the calibration's, so held out); the real presses are
+    taxim's dataPack of ``params.sensor_model`` resampled onto the same grid. An honest simulator
+    makes the two rows agree.
+    """
+    from tacpat.sensor.sim_calibration import (
+        SIM_BALL_DIAMETER_MM,
+        ball_diameter_mm,
+        real_ball_presses_on_grid,
+        sensor_calibration,
+        simulated_ball_presses,
+    )
+
+    params = params or SimParams()
+    cal = sensor_calibration(params)
+    sim = press_depth_errors(cal, simulated_ball_presses(params, n_sim_presses, seed=7),
+                             0.5 * SIM_BALL_DIAMETER_MM)
+    if progress is not None:
+        progress()
+    real = press_depth_errors(cal, real_ball_presses_on_grid(params),
+                              0.5 * ball_diameter_mm(params.sensor_model))
+    if progress is not None:
+        progress()
+    return {"sensor_model": params.sensor_model, "calibration_source": params.calibration_source,
+            "shape_hw": list(params.shape_hw), "mm_per_px": params.mm_per_px,
+            "simulated_presses": sim, "real_presses": real}
