@@ -1,8 +1,11 @@
 # tacpat line configuration. Every key is optional; unknown keys are errors.
 # Relative paths are resolved against this file's folder.
 
-library:                      # pattern library, paper §III-B
-  catalog: catalogs/patterns.parquet
+library:                      # pattern library, paper §III-B; docs/library.md
+  catalog: catalogs/patterns.parquet   # the default library (v1, the paper's). The keys below are its
+                              # build parameters, so `tacpat library build` reproduces it. The
+                              # readable library v2 is catalogs/patterns_v2.parquet (not yet the
+                              # default: its measured readability is below 99.9 %, docs/library.md)
   grid_rows: 4                # Delaunay grid of staggered rows, 4x4 as in the paper
   grid_cols: 4
   pattern_size_mm: 5.0
@@ -13,6 +16,12 @@ library:                      # pattern library, paper §III-B
   symmetric_check: true       # also require d(Pj, Pnew) > alpha (the paper checks d(Pnew, Pj) only)
   min_iou_loss: 0.0           # > 0: also refuse a candidate whose centroid-aligned mask IoU loss to
                               # a library pattern is <= this (0 = off, the paper's library)
+  min_feature_mm: 0.0         # readability: every edge-connected piece of a pattern must hold a disc
+                              # of this radius, mm (the simulated gel does not enter narrower
+                              # pieces); 0 = off, the paper's library. v2 uses 0.6
+  min_piece_triangles: 1      # readability: fewest triangles in a piece (1 = off)
+  first_id: 0                 # id of a new library's first pattern; libraries' ids never overlap
+                              # (v1: 0 .. 1094; v2, catalogs/patterns_v2.parquet: 1,000,000 ..)
   seed: 1095
   size: 1095
 

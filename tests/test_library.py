@@ -6,8 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from tacpat.errors import TacpatError
+from tacpat.config import LibraryConfig
 from tacpat.coordinates import pose_points_mm
+from tacpat.errors import TacpatError
 from tacpat.library import (
     DispersionIndex,
     build_library,
@@ -22,10 +23,14 @@ from tacpat.library.anneal import anneal_candidates, largest_component_sizes
 from tacpat.library.hu import HU_CLAMP, pattern_raw_moments
 from tacpat.pattern import rasterize_mask, triangle_areas_mm2
 
+# The paper's generation method, whatever line_config.yaml's default library is (LibraryConfig's
+# own defaults are the paper's parameters: no readability rule, no IoU rule, ids from 0).
+PAPER = LibraryConfig()
+
 
 @pytest.fixture(scope="module")
 def small_lib():
-    return build_library(80, seed=7, progress=False)
+    return build_library(80, seed=7, progress=False, config=PAPER)
 
 
 # ----------------------------------------------------------------------------- grid
@@ -172,20 +177,20 @@ def test_patterns_are_grid_triangles_in_the_centroid_frame(small_lib):
 
 
 def test_build_is_reproducible_from_its_seed(small_lib):
-    again = build_library(80, seed=7, progress=False)
+    again = build_library(80, seed=7, progress=False, config=PAPER)
     assert again.version == small_lib.version
-    assert build_library(80, seed=8, progress=False).version != small_lib.version
+    assert build_library(80, seed=8, progress=False, config=PAPER).version != small_lib.version
 
 
 def test_paper_one_directional_check_is_available():
-    lib = build_library(60, seed=3, symmetric_check=False, progress=False)
+    lib = build_library(60, seed=3, symmetric_check=False, progress=False, config=PAPER)
     H = lib.hu_log
     for i in range(1, len(H)):
         assert dispersion(H[i], H[:i]).min() > 0.1          # d divides by the new pattern
 
 
 def test_large_alpha_rejects_more_and_max_candidates_stops():
-    lib = build_library(1000, seed=1, alpha=1.5, max_candidates=300, progress=False)
+    lib = build_library(1000, seed=1, alpha=1.5, max_candidates=300, progress=False, config=PAPER)
     hist = lib.spec["history"][0]
     assert hist["candidates"] == 300 and hist["accepted"] == len(lib) < 300
     assert hist["rejected_dispersion"] == 300 - len(lib)
@@ -201,7 +206,7 @@ def test_large_alpha_rejects_more_and_max_candidates_stops():
     ({"grid_rows": 1}, "grid"), ({"size": 0}, "size"),
 ])
 def test_bad_generation_parameters_are_clear_errors(kwargs, match):
-    args = {"size": 5, "seed": 1, "progress": False, **kwargs}
+    args = {"size": 5, "seed": 1, "progress": False, "config": PAPER, **kwargs}
     with pytest.raises(TacpatError, match=match):
         build_library(**args)
 
@@ -251,8 +256,8 @@ def test_kd_tree_check_agrees_with_full_scan(small_lib):
 
 def test_min_iou_loss_refuses_near_duplicate_masks():
     from tacpat.library.iou import packed_masks
-    plain = build_library(150, seed=4, progress=False)
-    strict = build_library(150, seed=4, min_iou_loss=0.35, progress=False)
+    plain = build_library(150, seed=4, progress=False, config=PAPER)
+    strict = build_library(150, seed=4, min_iou_loss=0.35, progress=False, config=PAPER)
     assert strict.spec["history"][0]["rejected_iou"] > 0
     assert plain.spec["min_iou_loss"] == 0 and strict.spec["min_iou_loss"] == 0.35
 
@@ -271,4 +276,4 @@ def test_min_iou_loss_refuses_near_duplicate_masks():
 
 def test_min_iou_loss_out_of_range_is_a_clear_error():
     with pytest.raises(TacpatError, match="min_iou_loss"):
-        build_library(5, seed=1, min_iou_loss=1.0, progress=False)
+        build_library(5, seed=1, min_iou_loss=1.0, progress=False, config=PAPER)

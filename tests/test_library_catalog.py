@@ -13,7 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tacpat.config import load_line_config
+from tacpat.config import LibraryConfig, load_line_config
 from tacpat.errors import TacpatError
 from tacpat.library import build_library, dispersion_matrix, load_library, save_library
 from tacpat.library import catalog as catalog_mod
@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 @pytest.fixture(scope="module")
 def lib():
-    return build_library(40, seed=11, progress=False)
+    return build_library(40, seed=11, progress=False, config=LibraryConfig())  # the paper's rules
 
 
 @pytest.fixture()
@@ -159,7 +159,7 @@ def test_nearest_dispersion_tree_path_equals_brute_force(monkeypatch):
 
 
 def test_best_alignment_finds_a_shifted_copy():
-    tri = load_library().by_id(5).triangles_mm
+    tri = load_library().patterns[5].triangles_mm
     loss_centroid = _best_aligned_iou_loss(tri, tri + [0.19, -0.13], 0.0634, 5.0, 0, 1, 0.0)[0]
     loss, theta, dx, dy = _best_aligned_iou_loss(tri, tri + [0.19, -0.13], 0.0634, 5.0, 2, 1, 0.3)
     assert loss_centroid > 0.05

@@ -24,6 +24,7 @@ from tacpat.library.grid import staggered_grid
 TACPAT = [str(Path(sys.executable).parent / "tacpat")]
 ROOT = Path(__file__).resolve().parent.parent
 V1 = ROOT / "catalogs" / "patterns.parquet"
+V2 = ROOT / "catalogs" / "patterns_v2.parquet"
 
 
 def _features(grid, idx):
@@ -156,3 +157,27 @@ def test_readability_is_measured_through_the_simulator_and_the_identifier(tmp_pa
     with pytest.raises(TacpatError, match="do not exist"):
         measure_readability(lib, cfg, 1, sim={"gel_softness": 2}, pattern_ids=ids[:1],
                             progress=False)
+
+
+def test_v2_is_readable_by_design_separated_and_reproducible():
+    from tacpat.library.iou import IoUIndex, packed_masks
+
+    lib = load_library(V2)
+    assert lib.version == "v2-37e48f35" and lib.format_version == 2 and len(lib) >= 1095
+    assert lib.ids.min() == 1_000_000                                  # never v1's ids
+    rule, min_iou = lib.spec["readability"], lib.spec["min_iou_loss"]
+    assert rule["min_feature_mm"] == 0.6 and min_iou == 0.3
+    feats = library_features(lib, thin_area=False)
+    assert (feats.min_piece_inradius_mm >= rule["min_feature_mm"]).all()
+    # Every pair of masks (centroid-aligned, 0.1 mm/px) is further apart than min_iou_loss.
+    masks = packed_masks([p.triangles_mm for p in lib.patterns], lib.grid.size_mm)
+    index = IoUIndex(masks[:1])
+    for m in masks[1:]:
+        assert index.min_loss(m) > min_iou
+        index.add(m)
+    # v1 is untouched, and the two libraries share no id; each is found by its version.
+    v1 = load_library(V1)
+    assert not set(v1.ids.tolist()) & set(lib.ids.tolist())
+    assert load_library_version(v1.version, V1.parent).version == "v1-10c5a207"
+    assert load_library_version(lib.version, V1.parent).source == V2.resolve()
+    assert build_library(**build_params(lib), progress=False).version == lib.version

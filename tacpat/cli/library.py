@@ -231,6 +231,8 @@ def imprint_depth(
     config: str = _CONFIG,
 ) -> None:
     """How far the simulated gel enters each piece, by the piece's inradius (largest inner disc)."""
+    import numpy as np
+
     from tacpat.atomic import atomic_write_text
     from tacpat.library import load_library
     from tacpat.library.readability import piece_imprint_depths
@@ -240,7 +242,8 @@ def imprint_depth(
     lib = load_library(Path(catalog) if catalog is not None else cfg.resolve(lcfg.catalog))
     df = piece_imprint_depths(lib, cfg, lib.ids[::every], _sim_overrides(sim))
     atomic_write_text(out, df.to_csv(index=False))
-    df["inradius_mm"] = df["inradius_mm"].round(1)
+    # bins 0.05 mm wide, labelled by their lower edge (a lone triangle 0.39 mm, a pair ~0.56 mm)
+    df["inradius_mm"] = (np.floor(df["inradius_mm"] / 0.05 + 1e-6) * 0.05).round(2)
     table = df.groupby("inradius_mm").agg(pieces=("dip", "size"), dip_min=("dip", "min"),
                                           dip_median=("dip", "median"), dip_max=("dip", "max"))
     typer.echo(f"{lib.version}: gel rise over each piece, share of the face's indentation "
