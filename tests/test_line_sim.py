@@ -19,41 +19,40 @@ def library():
     return load_library()
 
 
-@pytest.mark.parametrize("pattern_id, pose", [(17, (0.0, 0.0, 0.0)), (503, (-2.2, 0.4, 2.5)),
-                                              (1094, (2.4, -0.5, -3.0))])
-def test_carved_cube_with_its_top_edge_in_view_is_identified(library, pattern_id, pose):
+def test_carved_cube_with_its_top_edge_in_view_is_identified_or_refused(library):
     # The paper's layout: the pattern 1 mm below the cube's top edge, so the sensor (15 mm tall
-    # view) sees the edge and, beyond it, no part at all.
+    # view) sees the edge and, beyond it, no part at all; depth reconstructed from colour.
     config = load_line_config()
-    pattern = library.by_id(pattern_id)
     cube = sample_parts.cube()
-    placement = find_placement(cube, pattern, CarveSettings.from_config(config.augment))
-    part = carve(cube, pattern, placement).mesh
-    # exact indentation (diagnosis mode): the segmenter still reads absolute depth (issue 8)
-    params = replace(SimParams.from_config(config.sensor), depth_mode="exact")
-    sensor = SimulatedGelSight(params, seed=pattern_id)
-    sensor.set_contact(Contact(pattern=pattern, x_mm=pose[0], y_mm=pose[1], theta_deg=pose[2],
-                               part_mesh=part,
-                               T_sensor_part=T_sensor_part_face_on_gel(placement.T_part_pattern, *pose),
-                               press_depth_mm=params.press_depth_mm))
-    frame = sensor.capture()
-    assert (frame.depth_mm[:3] < 0.02).all()  # beyond the edge (top rows) the part is absent
-    result = identify_frame(frame, library, config=config)
-    assert result.status == "identified", result.reason
-    assert result.pattern_id == pattern_id
-    assert abs(result.x_mm - pose[0]) < 0.1 and abs(result.y_mm - pose[1]) < 0.1
-    assert abs(result.theta_deg - pose[2]) < 0.5
+    params = SimParams.from_config(config.sensor)  # reconstructed depth, as a real sensor gives
+    identified = 0
+    for pattern_id, pose in ((17, (0.0, 0.0, 0.0)), (503, (-2.2, 0.4, 2.5)), (1094, (2.4, -0.5, -3.0))):
+        pattern = library.by_id(pattern_id)
+        placement = find_placement(cube, pattern, CarveSettings.from_config(config.augment))
+        part = carve(cube, pattern, placement).mesh
+        sensor = SimulatedGelSight(params, seed=pattern_id)
+        sensor.set_contact(Contact(pattern=pattern, x_mm=pose[0], y_mm=pose[1], theta_deg=pose[2],
+                                   part_mesh=part,
+                                   T_sensor_part=T_sensor_part_face_on_gel(placement.T_part_pattern, *pose),
+                                   press_depth_mm=params.press_depth_mm))
+        frame = sensor.capture()
+        # Beyond the edge (top rows) the free gel reads below the face: relative, not absolute.
+        assert np.median(frame.depth_mm[:3]) < np.median(frame.depth_mm) - 0.1
+        result = identify_frame(frame, library, config=config)
+        assert result.status == "rejected" or result.pattern_id == pattern_id, result.pattern_id
+        if result.identified:
+            identified += 1
+            assert not result.segmentation.window[:3].any()  # the part's absence is found, not read
+            assert abs(result.x_mm - pose[0]) < 0.1 and abs(result.y_mm - pose[1]) < 0.1
+            assert abs(result.theta_deg - pose[2]) < 0.5
+    assert identified >= 2
 
 
 def test_demo_runs_the_sample_job_and_sends_every_part_to_its_box(tmp_path):
     from tacpat.demo import run_demo
 
     lines = []
-    # exact indentation (diagnosis mode): the segmenter still reads absolute depth (issue 8)
-    config = load_line_config()
-    sim = config.sensor.sim.model_copy(update={"depth_mode": "exact"})
-    config = config.model_copy(update={"sensor": config.sensor.model_copy(update={"sim": sim})})
-    summary = run_demo(tmp_path, seed=1, echo=lines.append, config=config)
+    summary = run_demo(tmp_path, seed=1, echo=lines.append)  # reconstructed depth, the default
     assert summary["job"]["augmented"] == 5 and summary["job"]["failed"] == 0
     assert summary["wrong"] == 0
     assert summary["identified_correctly"] == len(summary["grasps"]) == 5

@@ -42,14 +42,9 @@ def small(tmp_path_factory):
     return lib, catalog, cfg, base
 
 
-# The classical segmenter starts from the exact indentation (absolute depth), which no real sensor
-# gives: these tests ask the simulator for it explicitly (diagnosis mode) until perception works on
-# the reconstructed depth (issue 8, branch perception).
-EXACT = SimParams(depth_mode="exact")
-
-
+# Frames as the line gets them: colour rendered with the real lookup, depth reconstructed from it by
+# the sensor's calibration (relative, signed). Perception never reads the frame's true_depth_mm.
 def _frame(pattern, x=0.4, y=-0.3, theta=1.5, seed=3, **kw):
-    kw.setdefault("params", EXACT)
     return render_pattern_press(pattern, x, y, theta, seed=seed, **kw)
 
 
@@ -60,7 +55,9 @@ def test_segmentation_finds_the_imprint_of_the_pattern():
     truth = rasterize_mask(pat.triangles_mm, f.mm_per_px, f.shape_hw, 0.4, -0.3, 1.5)
     iou = (seg.mask & truth).sum() / (seg.mask | truth).sum()
     assert seg.reason is None and not seg.incomplete
-    assert iou > 0.85
+    # On reconstructed depth the imprint is softer than the engraving (measured 0.75-0.9 over the
+    # library, docs/perception.md); a mask from the old absolute rule cannot be made at all.
+    assert iou > 0.7
 
 
 def test_no_contact_is_rejected_with_that_reason(small):
@@ -71,18 +68,25 @@ def test_no_contact_is_rejected_with_that_reason(small):
     assert r.status == "rejected" and r.reason == "no contact" and r.pattern_id is None
 
 
-@pytest.mark.parametrize("k", [0, 17, 41])
-def test_identifies_library_patterns_with_accurate_pose(small, k):
+def test_identifies_library_patterns_on_reconstructed_depth_with_accurate_pose(small):
+    # Reconstructed (relative, signed) depth: what the old absolute-depth segmenter could not read
+    # at all (0 of 20 in issue 8). Never wrong; most identified; the pose of those accurate.
     lib, _, cfg, _ = small
-    pat = lib.patterns[k]
-    r = identify_frame(_frame(pat, seed=k), lib, config=cfg)
-    assert r.status == "identified", r.reason
-    assert r.pattern_id == pat.pattern_id
-    assert np.hypot(r.x_mm - 0.4, r.y_mm + 0.3) < 0.1
-    assert abs(r.theta_deg - 1.5) < 0.5
-    assert r.y_ref_mm == pytest.approx(r.y_mm)
-    assert r.margin >= cfg.perception.min_margin and 0 <= r.iou_loss < 0.2
-    assert set(r.timings_ms) >= {"segment", "classify", "register", "total"}
+    results = []
+    for k in (0, 5, 11, 17, 29, 41):
+        pat = lib.patterns[k]
+        f = _frame(pat, seed=k)
+        assert f.depth_kind == "reconstructed" and (f.depth_mm < 0).any()
+        r = identify_frame(f, lib, config=cfg)
+        assert r.status == "rejected" or r.pattern_id == pat.pattern_id, f"{pat.pattern_id} read as {r.pattern_id}"
+        if r.identified:
+            assert np.hypot(r.x_mm - 0.4, r.y_mm + 0.3) < 0.1
+            assert abs(r.theta_deg - 1.5) < 1.0
+            assert r.y_ref_mm == pytest.approx(r.y_mm)
+            assert r.margin >= cfg.perception.min_margin and 0 <= r.iou_loss < 0.35
+            assert set(r.timings_ms) >= {"segment", "classify", "register", "total"}
+        results.append(r.identified)
+    assert sum(results) >= 4, results
 
 
 def test_pattern_not_in_the_library_is_never_identified(small):
@@ -138,7 +142,7 @@ def test_pattern_partly_outside_the_view_is_flagged_and_never_wrong(small):
 
 def test_works_at_640x480(small):
     lib, _, cfg, _ = small
-    params = SimParams(width_px=640, height_px=480, mm_per_px=0.0295, depth_mode="exact")
+    params = SimParams(width_px=640, height_px=480, mm_per_px=0.0295)
     pat = lib.patterns[11]
     r = identify_frame(render_pattern_press(pat, -0.5, 0.8, -2.0, params=params, seed=1), lib, config=cfg)
     assert r.identified and r.pattern_id == pat.pattern_id

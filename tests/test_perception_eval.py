@@ -30,19 +30,31 @@ def test_grasps_are_reproducible_and_cover_the_library():
     assert all(abs(g.x_mm) <= 3 and abs(g.theta_deg) <= 3 for g in a)
 
 
+def test_campaigns_change_the_simulator_as_named():
+    from tacpat.perception.evaluate import CAMPAIGNS, campaign_params
+    from tacpat.sensor.sim import SimParams
+
+    base = SimParams()
+    assert campaign_params("blur010", base).blur_sigma_mm == 0.10
+    assert campaign_params("fill03", base).recess_fill == 0.3
+    assert campaign_params("press02", base).press_depth_mm == 0.2
+    assert campaign_params("gelsight", base).sensor_model == "gelsight"
+    assert campaign_params("default", base) == base
+    assert CAMPAIGNS[:8] == ("paper30", "default", "outside10", "outside20", "outside30", "tilt", "noise2x",
+                             "edge")  # seeds follow the position: old campaigns keep their grasps
+
+
 def test_tiny_evaluation_writes_results_summary_and_plots(tmp_path):
     base = load_library()
     lib = PatternLibrary(base.table.iloc[:40].reset_index(drop=True), base.spec)
     catalog = save_library(lib, tmp_path / "lib.parquet")
     cfg_path = tmp_path / "line_config.yaml"
-    # exact indentation (diagnosis mode): the evaluation's segmenter still reads absolute depth
-    cfg_path.write_text(f"library:\n  catalog: {catalog}\nperception:\n  cache_dir: {tmp_path / 'cache'}\n"
-                        "sensor:\n  sim:\n    depth_mode: exact\n")
+    cfg_path.write_text(f"library:\n  catalog: {catalog}\nperception:\n  cache_dir: {tmp_path / 'cache'}\n")
     cfg = load_line_config(cfg_path)
     out = tmp_path / "eval"
-    summary = run_campaigns(catalog, cfg, out, ["default", "outside20"], grasps=4, hard_grasps=3, seed=0,
-                            workers=1, compare_registration=2, progress=False)
-    for name, n in (("default", 4), ("outside20", 3)):
+    summary = run_campaigns(catalog, cfg, out, ["default", "outside20", "blur010"], grasps=4, hard_grasps=3,
+                            seed=0, workers=1, compare_registration=2, progress=False)
+    for name, n in (("default", 4), ("outside20", 3), ("blur010", 3)):
         folder = out / name
         df = pd.read_csv(folder / "results.csv")
         assert len(df) == n
@@ -52,7 +64,11 @@ def test_tiny_evaluation_writes_results_summary_and_plots(tmp_path):
         assert s["identified_correct"] + s["rejected"] + s["identified_wrong"] == n
         assert s["identified_wrong"] == 0
     d = summary["campaigns"]["default"]
-    assert d["identified_correct"] >= 3
+    assert d["identified_correct"] >= 2
+    # The diagnosis beside: the same frames with the simulator's exact indentation as depth.
+    assert d["exact_depth"]["identified_wrong"] == 0
+    assert d["exact_depth"]["identified_correct"] + sum(d["exact_depth"]["rejected_by_reason"].values()) == 4
+    assert set(d["rejected_patterns"]) <= {int(p) for p in lib.ids}
     assert d["pose_error"]["xy_mm"]["max"] < 0.2
     assert set(d["registration_comparison"]) == {"filterreg", "icp_point", "icp_generalized", "contour"}
     assert np.isfinite(d["registration_comparison"]["contour"]["xy_mm"]["median"])

@@ -9,7 +9,10 @@ default library at 320 x 240:
 * baseline, in the same run: a plain loop over the candidates (the paper's procedure as written):
   each pattern's mask rasterised with OpenCV at the imprint's centroid, IoU with OpenCV, the best
   one registered with FilterReg (probreg) from the mask's bounding-box centre;
-* segmentation separately (it does not depend on the candidate count).
+* segmentation separately (it does not depend on the candidate count);
+* a whole frame at 320 x 240 as the line runs it: depth reconstructed from the colour image with the
+  sensor's calibration (:meth:`ColourCalibration.depth_mm`, what a real sensor's driver does), then
+  segmentation, identification among the 1,095 default patterns and registration.
 
 The speed-up is baseline median / ours median. At 100,000 candidates the baseline runs on fewer
 frames (it takes seconds per frame); the count is in the table.
@@ -68,6 +71,27 @@ def baseline_identify(frame, seg, patterns, point_cloud) -> tuple[int, float, tu
     return best.pattern_id, best_loss, (reg.x_mm, reg.y_mm, reg.theta_deg)
 
 
+def _whole_frame(frames, lib, cfg) -> dict:
+    """Reconstruction + segmentation + identification (1,095 candidates) + registration, per frame."""
+    from tacpat.perception.pipeline import get_index, identify_frame
+    from tacpat.sensor.sim import SimParams
+    from tacpat.sensor.sim_calibration import sensor_calibration
+
+    cal = sensor_calibration(SimParams.from_config(cfg.sensor))
+    index = get_index(lib, frames[0].mm_per_px, cfg.perception, cfg.resolve(cfg.perception.cache_dir),
+                      show_progress=False)
+    rec_t, tot_t = [], []
+    for f in frames:
+        t0 = time.perf_counter()
+        cal.depth_mm(f.rgb, f.background_rgb)
+        t1 = time.perf_counter()
+        identify_frame(f, lib, config=cfg, index=index)
+        t2 = time.perf_counter()
+        rec_t.append(t1 - t0)
+        tot_t.append(t2 - t0)
+    return {"reconstruction": _stat_ms(rec_t), "total": _stat_ms(tot_t)}
+
+
 def _stat_ms(values) -> dict:
     v = np.asarray(values, float) * 1000
     return {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95)), "n": int(v.size)}
@@ -90,6 +114,7 @@ def run(out_dir: Path) -> dict:
         seg_t.append(time.perf_counter() - t0)
     figures: dict = {"frames": N_FRAMES, "resolution": f"{frames[0].shape_hw[1]}x{frames[0].shape_hw[0]}",
                      "segmentation": _stat_ms(seg_t), "sizes": {}}
+    figures["whole_frame"] = _whole_frame(frames, base, cfg)
 
     def cloud(p):
         return _PointClouds.get(p, str(base.version), cfg.resolve(pc.cache_dir))
@@ -140,6 +165,10 @@ def run(out_dir: Path) -> dict:
         rows.append((size, o, b, entry["speedup_median"], ours_ok, len(frames), base_ok, nb, build_s))
     print(f"segmentation: median {figures['segmentation']['median_ms']:.1f} ms, "
           f"p95 {figures['segmentation']['p95_ms']:.1f} ms ({N_FRAMES} frames)")
+    wf = figures["whole_frame"]
+    print(f"whole frame (reconstruction + segmentation + identification among {len(base)} + registration): "
+          f"median {wf['total']['median_ms']:.1f} ms, p95 {wf['total']['p95_ms']:.1f} ms "
+          f"(reconstruction alone median {wf['reconstruction']['median_ms']:.1f} ms)")
     print(f"{'candidates':>10} | {'ours med':>8} {'p95':>7} {'correct':>7} | {'baseline med':>12} {'p95':>8} "
           f"{'correct':>7} | {'speed-up':>8} | index s")
     for size, o, b, sp, ok, n, bok, nb, bs in rows:

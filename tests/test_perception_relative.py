@@ -1,0 +1,69 @@
+"""Perception from what a real GelSight gives: relative, signed depth and colour (issue 8).
+
+Each test fails on the old segmenter, which thresholded absolute indentation (contact = depth >
+0.02 mm, pattern = depth < 0.995 x the press depth).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tacpat.library import load_library
+from tacpat.perception.segment import ClassicalSegmenter
+from tacpat.sensor.sim import SimParams, render_pattern_press, render_surface, render_grid
+
+
+@pytest.fixture(scope="module")
+def pattern():
+    return load_library().patterns[7]
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def test_frame_depth_is_relative_and_signed_and_the_pattern_is_found(pattern):
+    f = render_pattern_press(pattern, 0.4, -0.3, 1.5, seed=3)
+    assert f.depth_kind == "reconstructed"
+    assert (f.depth_mm < -0.05).any()  # the recess reads below the face around it
+    seg = ClassicalSegmenter().segment(f)
+    assert seg.reason is None and seg.mask.sum() > 100
+
+
+def test_mask_does_not_depend_on_the_depth_offset_or_a_slow_drift(pattern):
+    # A reconstruction has no absolute zero: adding a constant or a gentle ramp to the height map
+    # must not move the pattern (the face and the recess are found relative to each other).
+    f = render_pattern_press(pattern, 0.4, -0.3, 1.5, seed=3)
+    v, u = np.mgrid[0:f.shape_hw[0], 0:f.shape_hw[1]]
+    for offset_mm in (-0.3, 0.4):
+        drifted = replace(f, depth_mm=(f.depth_mm + offset_mm + 0.002 * u + 0.001 * v).astype(np.float32))
+        a, b = ClassicalSegmenter().segment(f), ClassicalSegmenter().segment(drifted)
+        assert b.reason is None
+        assert _iou(a.mask, b.mask) > 0.98
+
+
+def test_mask_boundary_holds_under_measurement_blur(pattern):
+    # Optics and coating blur what the camera sees (the simulator's blur_sigma_mm). The outline is a
+    # level relative to the local face and floor, which a symmetric blur leaves in place; a level
+    # near the face (the old 0.995 x face depth) grew the mask by the blur's width.
+    masks = {}
+    for sigma_mm in (0.0, 0.10):
+        f = render_pattern_press(pattern, 0.4, -0.3, 1.5, params=SimParams(blur_sigma_mm=sigma_mm), seed=3)
+        masks[sigma_mm] = ClassicalSegmenter().segment(f).mask
+    growth = masks[0.10].sum() / masks[0.0].sum()
+    assert 0.92 < growth < 1.08, growth
+    assert _iou(masks[0.0], masks[0.10]) > 0.88
+
+
+def test_a_flat_face_pressed_evenly_is_no_contact():
+    # Relative height and colour cannot see an evenly pressed flat face (no slope anywhere): the
+    # honest answer is "no contact", not a pattern.
+    params = SimParams()
+    grid = render_grid(params)
+    flat = np.zeros(grid.padded_hw, np.float32)
+    f = render_surface(flat, params=params, seed=0, press_depth_mm=0.5)
+    seg = ClassicalSegmenter().segment(f)
+    assert seg.reason == "no contact" and not seg.mask.any()
