@@ -13,7 +13,7 @@ import pytest
 
 from tacpat.library import load_library
 from tacpat.perception.segment import ClassicalSegmenter
-from tacpat.sensor.sim import SimParams, render_pattern_press, render_surface, render_grid
+from tacpat.sensor.sim import SimParams, render_grid, render_pattern_press, render_surface
 
 
 @pytest.fixture(scope="module")

@@ -119,21 +119,20 @@ def format_summary_table(summary: dict) -> str:
 
 @evaluate_app.command("perception-segmentation")
 def evaluate_segmentation(
-    frames: Annotated[int, typer.Option("--frames", help="frames per resolution")] = 10,
+    frames: Annotated[int, typer.Option("--frames", help="frames per blur")] = 10,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="print the table as JSON on stdout")] = False,
 ) -> None:
-    """Mask vs true raster IoU loss by perception.edge_fraction and library dilation (simulator frames)."""
+    """Mask vs true raster IoU loss by perception.boundary_fraction and measurement blur (simulator frames)."""
     from tacpat.perception.evaluate import segmentation_calibration
 
     table = segmentation_calibration(frames, seed)
     if as_json:
         typer.echo(json.dumps(table))
         return
-    for res, rows in table.items():
-        for frac, by_d in rows.items():
-            typer.echo(f"{res} edge_fraction {frac}: IoU loss at dilation " +
-                       ", ".join(f"{d} px {v:.3f}" for d, v in by_d.items()))
+    for frac, by_blur in table.items():
+        typer.echo(f"boundary_fraction {frac}: IoU loss at blur " +
+                   ", ".join(f"{b} mm {v:.3f}" for b, v in by_blur.items()))
 
 
 def register(app: typer.Typer) -> None:

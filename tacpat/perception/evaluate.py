@@ -470,40 +470,35 @@ def plot_worst(df: pd.DataFrame, library, config: LineConfig, resolution: str, p
 
 
 def segmentation_calibration(n_frames: int = 10, seed: int = 0,
-                             edge_fractions=(0.9, 0.95, 0.97, 0.99, 0.995, 0.999),
-                             dilations_px=(0, 1, 2)) -> dict:
-    """Mean IoU loss of the classical mask against the true raster, by edge level and dilation.
+                             boundary_fractions=(0.15, 0.25, 0.35, 0.5),
+                             blurs_mm=(0.0, 0.06, 0.10)) -> dict:
+    """Mean IoU loss of the classical mask against the true raster, by outline level and blur.
 
-    The measurement behind ``perception.edge_fraction`` and ``perception.dilate_mm`` (see
-    docs/perception.md): simulator frames of random library patterns, offsets +-2 mm, rotation
-    +-2 deg, at 320x240 and 640x480.
+    The measurement behind ``perception.boundary_fraction`` (see docs/perception.md): simulator
+    frames (reconstructed depth) of random library patterns, offsets +-2 mm, rotation +-2 deg, at
+    320x240, rendered with each measurement blur ``blur_sigma_mm``.
     """
-    import cv2
-
     from tacpat.library import load_library
     from tacpat.perception.segment import ClassicalSegmenter
     from tacpat.sensor.sim import SimParams, render_pattern_press
 
     pats = load_library().patterns
+    w, h, mpp = RESOLUTIONS["320x240"]
     out: dict = {}
-    for res, (w, h, mpp) in RESOLUTIONS.items():
-        params = SimParams(width_px=w, height_px=h, mm_per_px=mpp)
+    for blur in blurs_mm:
+        params = SimParams(width_px=w, height_px=h, mm_per_px=mpp, blur_sigma_mm=blur)
         rng = np.random.default_rng(seed)
         frames = []
         for i in range(n_frames):
             p = pats[int(rng.integers(len(pats)))]
             x, y, th = rng.uniform(-2, 2, 3)
             frames.append((render_pattern_press(p, x, y, th, params=params, seed=i), p, (x, y, th)))
-        for frac in edge_fractions:
-            seg = ClassicalSegmenter(edge_fraction=frac)
-            losses = {d: [] for d in dilations_px}
+        for frac in boundary_fractions:
+            seg = ClassicalSegmenter(boundary_fraction=frac)
+            losses = []
             for f, p, pose in frames:
                 mask = seg.segment(f).mask
-                for d in dilations_px:
-                    m = rasterize_mask(p.triangles_mm, f.mm_per_px, f.shape_hw, *pose)
-                    if d:
-                        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1, 2 * d + 1))
-                        m = cv2.dilate(m.view(np.uint8), k).view(bool)
-                    losses[d].append(1 - (m & mask).sum() / (m | mask).sum())
-            out.setdefault(res, {})[str(frac)] = {str(d): float(np.mean(v)) for d, v in losses.items()}
+                m = rasterize_mask(p.triangles_mm, f.mm_per_px, f.shape_hw, *pose)
+                losses.append(1 - (m & mask).sum() / max((m | mask).sum(), 1))
+            out.setdefault(str(frac), {})[str(blur)] = float(np.mean(losses))
     return out
