@@ -130,7 +130,7 @@ class ClassicalSegmenter:
     min_contact_mm2: float = 0.2
     recess_sigmas: float = 6.0
     recess_min_mm: float = 0.015
-    boundary_fraction: float = 0.25
+    boundary_fraction: float = 0.15
     floor_radius_mm: float = 0.5
     min_step_fraction: float = 0.05
     min_colour_share: float = 0.3
