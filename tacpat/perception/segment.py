@@ -7,22 +7,26 @@ the engraved recess, which the gel only partly enters, shows as a dip *below the
 Nothing here compares with an absolute press depth. The segmenter works locally:
 
 1. contact, from colour (GelSight's own "flat" contact mode): pixels whose colour differs from the
-   background by clearly more than the sensor noise, after removing a global lighting change (gain
-   and offset per channel, fitted robustly); none -> "no contact". Without a background, contact
-   is read from the depth's own relief.
+   background by clearly more than the frame's own colour noise, after removing a global lighting
+   change (gain and offset per channel, fitted robustly); none -> "no contact". Without a
+   background, contact is read from the depth's own relief.
 2. the face: the upper envelope of the height map, a plane fitted robustly to the pixels not below
-   it, corrected locally by a smooth (normalized Gaussian) average of the face pixels, so a curved
-   or tilted face, or a slow drift of the reconstruction, does not read as relief;
+   it, corrected by a smooth (normalized Gaussian) average of the face pixels, so a curved or
+   tilted face, or a slow drift of the reconstruction, does not read as relief;
 3. relief: ``rel = depth - face``; pixels below the face by more than ``recess_sigmas`` x its
-   noise (and ``recess_min_mm``) are low;
-4. the part's edge: a low region that touches the image border and is larger than any pattern can
-   be (``pattern_diameter_mm``) is where the part is absent (its edge in view, or the free gel
-   beyond the contact of a tilted face); it and a band around it are outside the sensing window;
-5. the pattern boundary: halfway between the local face (0) and the local floor of the recess
-   (the lowest relief within ``floor_radius_mm``): ``rel < boundary_fraction * floor``. A symmetric
-   blur of the imprint (optics, coating, the colour lookup, the Poisson solve) leaves the halfway
-   level of a step where it is, where a level near the face would grow the mask by the blur's width;
-6. cleaning: specks removed, pieces far from the main piece dropped.
+   fine-detail noise (and ``recess_min_mm``) are low;
+4. the pattern outline: with ``top`` and ``bottom`` the highest and lowest relief within
+   ``floor_radius_mm``, pattern pixels lie ``boundary_fraction`` of the way down from the local
+   face to the local floor. A symmetric blur of the imprint (optics, coating, the colour lookup,
+   the Poisson solve) leaves such a relative level nearly in place, where a level near the face
+   grows the mask by the blur's width. Only relief next to colour contact counts (the
+   reconstruction's halo has height but no slope); solid pieces of colour contact the relief
+   missed (small recesses the gel hardly enters) join, filled;
+5. the part's edge: a deep low region that touches the image border and is larger than any pattern
+   (``pattern_diameter_mm``) is where the part is absent (its edge in view, or the free gel beyond
+   the contact of a tilted face); it, the pieces touching it and a band around it are outside the
+   sensing window;
+6. cleaning: small holes filled, specks removed, pieces far from the main piece dropped.
 
 Any segmenter implements :class:`Segmenter` (``segment(frame) -> Segmentation``); a learned one
 (FastSAM, the paper's SAM family) plugs in behind the same interface, see :class:`FastSamSegmenter`.
@@ -61,8 +65,8 @@ class Segmentation:
     face_plane : (3,) float
         The face's plane: depth_mm = a * u + b * v + c at pixel (u, v) (before the local correction).
     boundary : (H, W) float32 or None
-        ``relief - boundary_fraction * floor``: negative inside the pattern; the pattern's outline
-        is its zero level (for sub-pixel contours).
+        ``relief - (top - boundary_fraction * (top - bottom))``: negative inside the pattern; the
+        pattern's outline is its zero level (for sub-pixel contours).
     recess_depth_mm : float
         Median depth of the local floor below the face inside the mask, mm (as reconstructed).
     contact : (H, W) bool or None
@@ -105,10 +109,11 @@ class ClassicalSegmenter:
         Relief below the face by more than max(recess_sigmas x the face's height noise,
         recess_min_mm) is low.
     boundary_fraction : float
-        The pattern's outline: relief = this share of the local floor (0.5: halfway).
+        The pattern's outline lies this share of the way from the local face down to the local floor
+        (measured best at 0.15 against the true raster, docs/perception.md).
     floor_radius_mm : float
-        The local floor is the lowest relief within this radius (larger than any blur considered,
-        smaller than the pattern's pieces are apart).
+        The local face and floor are the highest and lowest relief within this radius (larger than
+        any blur considered).
     min_step_fraction : float
         A pattern's step (local face minus floor) is at least this share of the frame's strongest
         steps (99th percentile), which leaves out the reconstruction's shallow halo.
