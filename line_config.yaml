@@ -1,8 +1,11 @@
 # tacpat line configuration. Every key is optional; unknown keys are errors.
 # Relative paths are resolved against this file's folder.
 
-library:                      # pattern library, paper §III-B
-  catalog: catalogs/patterns.parquet
+library:                      # pattern library, paper §III-B; docs/library.md
+  catalog: catalogs/patterns.parquet   # the default library (v1, the paper's). The keys below are its
+                              # build parameters, so `tacpat library build` reproduces it. The
+                              # readable library v2 is catalogs/patterns_v2.parquet (not yet the
+                              # default: its measured readability is below 99.9 %, docs/library.md)
   grid_rows: 4                # Delaunay grid of staggered rows, 4x4 as in the paper
   grid_cols: 4
   pattern_size_mm: 5.0
@@ -13,6 +16,12 @@ library:                      # pattern library, paper §III-B
   symmetric_check: true       # also require d(Pj, Pnew) > alpha (the paper checks d(Pnew, Pj) only)
   min_iou_loss: 0.0           # > 0: also refuse a candidate whose centroid-aligned mask IoU loss to
                               # a library pattern is <= this (0 = off, the paper's library)
+  min_feature_mm: 0.0         # readability: every edge-connected piece of a pattern must hold a disc
+                              # of this radius, mm (the simulated gel does not enter narrower
+                              # pieces); 0 = off, the paper's library. v2 uses 0.6
+  min_piece_triangles: 1      # readability: fewest triangles in a piece (1 = off)
+  first_id: 0                 # id of a new library's first pattern; libraries' ids never overlap
+                              # (v1: 0 .. 1094; v2, catalogs/patterns_v2.parquet: 1,000,000 ..)
   seed: 1095
   size: 1095
 
@@ -52,7 +61,7 @@ perception:                   # docs/perception.md
   contact_sigmas: 8.0         # contact: colour change to the background > this x the frame's colour noise
   recess_sigmas: 6.0          # low: relative height below the local face by > this x the face's height noise
   recess_min_mm: 0.015        # ... and by more than this (mm)
-  boundary_fraction: 0.25     # pattern outline: halfway from the local face to the local recess floor
+  boundary_fraction: 0.15     # pattern outline: this share of the way from the local face to the local floor
   floor_radius_mm: 0.5        # local floor: the lowest relief within this radius (mm)
   dilate_mm: 0.0              # elliptical dilation of library masks
   shortlist: 200              # descriptor-nearest patterns that get the aligned IoU (a loose imprint needs many)

@@ -34,6 +34,9 @@ class LibraryConfig(_Section):
     alpha: float = Field(0.1, gt=0)
     symmetric_check: bool = True     # also require d(P_j, P_new) > alpha (d is asymmetric)
     min_iou_loss: float = Field(0.0, ge=0, lt=1)  # > 0: also refuse near-duplicate masks
+    min_piece_triangles: int = Field(1, ge=1)     # readability rule; 1 = off (the paper's library)
+    min_feature_mm: float = Field(0.0, ge=0, lt=2.5)  # readability rule; 0 = off
+    first_id: int = Field(0, ge=0)                # id of a new library's first pattern
     seed: int = 1095
     size: int = Field(1095, ge=1)
 
@@ -97,7 +100,7 @@ class PerceptionConfig(_Section):
     contact_sigmas: float = Field(8.0, gt=0)      # contact: colour change > this x the frame's colour noise
     recess_sigmas: float = Field(6.0, gt=0)       # low: below the local face by > this x its height noise
     recess_min_mm: float = Field(0.015, ge=0)     # ... and by more than this
-    boundary_fraction: float = Field(0.25, gt=0, lt=1)  # outline: this share of the way to the local floor
+    boundary_fraction: float = Field(0.15, gt=0, lt=1)  # outline: this share of the way to the local floor
     floor_radius_mm: float = Field(0.5, gt=0)     # local floor: lowest relief within this radius
     dilate_mm: float = Field(0.0, ge=0)          # elliptical dilation of library masks
     shortlist: int = Field(200, ge=2)            # descriptor-nearest patterns given an aligned IoU
