@@ -54,8 +54,8 @@ def test_mask_boundary_holds_under_measurement_blur(pattern):
         f = render_pattern_press(pattern, 0.4, -0.3, 1.5, params=SimParams(blur_sigma_mm=sigma_mm), seed=3)
         masks[sigma_mm] = ClassicalSegmenter().segment(f).mask
     growth = masks[0.10].sum() / masks[0.0].sum()
-    assert 0.92 < growth < 1.08, growth
-    assert _iou(masks[0.0], masks[0.10]) > 0.88
+    assert 0.95 < growth < 1.05, growth  # measured +0.6 %
+    assert _iou(masks[0.0], masks[0.10]) > 0.93  # measured 0.973
 
 
 def test_a_flat_face_pressed_evenly_is_no_contact():

@@ -31,6 +31,9 @@ from tacpat.coordinates import mm_from_px
 from tacpat.pattern import rasterize_mask
 
 SIZES = (30, 1095, 10_000, 100_000)
+# TACPAT_BENCH_PERCEPTION_SIZES=30,1095 skips the expanded libraries (building and indexing 100,000
+# patterns takes minutes on a fresh checkout).
+SIZES_ENV = "TACPAT_BENCH_PERCEPTION_SIZES"
 N_FRAMES = 30
 N_BASELINE_FRAMES = {30: 30, 1095: 30, 10_000: 6, 100_000: 2}
 
@@ -123,7 +126,10 @@ def run(out_dir: Path) -> dict:
         if any(p.pattern_id == f.truth.pattern_id for f in frames):
             cloud(p)
     rows = []
-    for size in SIZES:
+    import os
+
+    sizes = tuple(int(x) for x in os.environ.get(SIZES_ENV, "").split(",") if x) or SIZES
+    for size in sizes:
         if size < len(base):
             # A job's leased set: the true pattern and size - 1 others.
             lib = base
