@@ -11,11 +11,11 @@
 5. Pose: the part is assumed to rest upright on the table, on the face its part frame stands on
    (the lowest z of its mesh), so only x, y, yaw are unknown and z comes from the table.
    Global initialisation: the footprint's centre and principal axis (both directions for an
-   elongated footprint, every ``yaw_step_deg`` for a square or round one); each initial pose
-   gets a coarse point-to-plane ICP (Tukey-robust) of the voxel-thinned cluster against points
-   sampled on the model's mesh with the mesh's normals; the best two are refined on the whole
-   cluster. Every ICP result is projected back onto the upright poses (yaw about the table
-   normal, base on the table) before the next round.
+   elongated footprint, every ``yaw_step_deg`` within the part's symmetry for a square one, one
+   for a round one); each initial pose gets a coarse upright ICP of the voxel-thinned cluster
+   against points sampled on the model's mesh with the mesh's normals; the best two are refined
+   on the whole cluster. The upright ICP solves for x, y, yaw only (point-to-plane plus
+   horizontal point-to-point residuals, Tukey weights), so the base stays on the table.
 """
 
 from __future__ import annotations
