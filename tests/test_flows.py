@@ -146,6 +146,11 @@ def packable(prefect, tmp_path, perception_cache):
     from flows.augment import augment_build_job
 
     cfg = _config(tmp_path, perception_cache)
+    # The flow is under test, not perception: the simulator's exact-depth diagnosis mode, because
+    # on reconstructed depth most edge-in-view imprints are not read yet (issue 8, docs/perception.md).
+    raw = yaml.safe_load(Path(cfg).read_text())
+    raw["sensor"]["sim"]["depth_mode"] = "exact"
+    Path(cfg).write_text(yaml.safe_dump(raw, sort_keys=False))
     manifest = tmp_path / "small.yaml"
     parts = yaml.safe_load(SAMPLE_JOB.read_text())["parts"]
     for p in parts:

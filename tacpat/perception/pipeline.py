@@ -59,7 +59,7 @@ class Identification:
     Attributes
     ----------
     status : "identified" or "rejected"
-    reason : why rejected (None when identified): "no contact", "no pattern in the contact",
+    reason : why rejected (None when identified): "no contact", "no pattern in the contact", "two imprints in view",
         "pattern incomplete", "ambiguous", "no match", "unusable frame"; details follow a colon
     pattern_id : the identified pattern (None when rejected; see ``best_id`` for the best guess)
     iou_loss : best aligned IoU loss L1

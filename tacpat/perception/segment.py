@@ -127,6 +127,10 @@ class ClassicalSegmenter:
     pattern_diameter_mm : float
         No pattern is larger: pieces farther than half of it from the largest piece are not part of
         it, and a low region touching the border that is larger is where the part is absent.
+    second_imprint_mm2 : float
+        A piece that far away and at least this large (about one grid triangle of a 5 mm pattern,
+        0.68 mm2) is a second imprint: a part carries one pattern, so the frame is rejected
+        ("two imprints in view") rather than read as one of them.
     absent_band_mm : float
         Band around the absent region that is not sensing window either (gel dragged down there).
     """
@@ -143,6 +147,7 @@ class ClassicalSegmenter:
     min_component_mm2: float = 0.05
     min_island_mm2: float = 0.15
     pattern_diameter_mm: float = 7.5
+    second_imprint_mm2: float = 0.5
     absent_band_mm: float = 0.3
     name: str = "classical"
 
@@ -206,7 +211,12 @@ class ClassicalSegmenter:
         # Inside a wide recess the gel floor is flat again (no colour change): such a hole of the
         # outline lies below its rim; an island of face inside the pattern does not.
         candidate = _fill_recess_holes(candidate, rel, window, mpp, self.min_island_mm2, thr)
-        mask = _clean(candidate, mpp, self.min_component_mm2, self.pattern_diameter_mm)
+        mask, far_mm2 = _clean(candidate, mpp, self.min_component_mm2, self.pattern_diameter_mm)
+        if far_mm2 >= self.second_imprint_mm2:
+            return Segmentation(np.zeros_like(mask), window,
+                                f"two imprints in view: a second one of {far_mm2:.2f} mm2 lies beyond "
+                                f"the pattern's {self.pattern_diameter_mm} mm", False, face_level,
+                                plane, boundary, contact=contact)
         if not mask.any():
             return Segmentation(mask, window, "no pattern in the contact", False, face_level, plane, boundary,
                                 contact=contact)
@@ -426,20 +436,24 @@ def _plane_image(plane: tuple, shape_hw: tuple[int, int], v0: int = 0, u0: int =
 
 
 def _clean(low: np.ndarray, mm_per_px: float, min_component_mm2: float,
-           pattern_diameter_mm: float) -> np.ndarray:
-    """Drop specks and pieces far from the main pattern piece."""
+           pattern_diameter_mm: float) -> tuple[np.ndarray, float]:
+    """Drop specks and pieces far from the main pattern piece.
+
+    Returns the mask and the area (mm2) of the largest piece dropped for lying too far away.
+    """
     n, labels, stats, cents = cv2.connectedComponentsWithStats(low.astype(np.uint8), connectivity=8)
     if n <= 1:
-        return np.zeros_like(low)
+        return np.zeros_like(low), 0.0
     areas_mm2 = stats[1:, cv2.CC_STAT_AREA] * mm_per_px ** 2
     big = np.nonzero(areas_mm2 >= min_component_mm2)[0] + 1
     if big.size == 0:
-        return np.zeros_like(low)
+        return np.zeros_like(low), 0.0
     main = big[np.argmax(stats[big, cv2.CC_STAT_AREA])]
     near = np.linalg.norm(cents[big] - cents[main], axis=1) * mm_per_px <= pattern_diameter_mm / 2
     keep = np.zeros(n, bool)
     keep[big[near]] = True
-    return keep[labels]
+    far_mm2 = float(areas_mm2[big[~near] - 1].max()) if (~near).any() else 0.0
+    return keep[labels], far_mm2
 
 
 @dataclass(frozen=True)
