@@ -24,6 +24,11 @@ def _library_config(config: str | None):
     return cfg, cfg.library
 
 
+def _catalog_path(catalog: Path | None, cfg) -> Path:
+    """The --catalog given, else the config's library.catalog (resolved against the config file)."""
+    return Path(catalog) if catalog is not None else cfg.resolve(cfg.library.catalog)
+
+
 def _summary(lib, path: Path, op: dict) -> dict:
     return {"catalog": str(path), "version": lib.version, "size": len(lib),
             "id_range": [int(lib.ids.min()), int(lib.ids.max())] if len(lib) else None,
@@ -127,7 +132,7 @@ def expand(
     """Add K patterns, each checked against the whole library; existing ids never change."""
     from tacpat.library import expand_catalog
     cfg, lcfg = _library_config(config)
-    src = Path(catalog) if catalog is not None else cfg.resolve(lcfg.catalog)
+    src = _catalog_path(catalog, cfg)
     path = Path(out) if out is not None else src
     new = expand_catalog(src, k, lcfg.seed if seed is None else seed, path,
                          max_candidates=max_candidates)
@@ -153,8 +158,8 @@ def report(
     """Size, delta(S), nearest-neighbour d, IoU separability; JSON + contact sheet + closest pairs."""
     from tacpat.library import load_library
     from tacpat.library.report import format_report, write_report
-    cfg, lcfg = _library_config(config)
-    src = Path(catalog) if catalog is not None else cfg.resolve(lcfg.catalog)
+    cfg, _ = _library_config(config)
+    src = _catalog_path(catalog, cfg)
     lib = load_library(src)
     rep = write_report(lib, out, mm_per_px=cfg.sensor.mm_per_px, sheet_max=sheet_max,
                        n_refine=n_refine)
@@ -198,8 +203,8 @@ def readability(
     """Simulate K grasps of every pattern through the line's sensor and perception path."""
     from tacpat.library import load_library
     from tacpat.library.readability import measure_readability, write_readability
-    cfg, lcfg = _library_config(config)
-    src = Path(catalog) if catalog is not None else cfg.resolve(lcfg.catalog)
+    cfg, _ = _library_config(config)
+    src = _catalog_path(catalog, cfg)
     lib = load_library(src)
     pattern_ids = None
     if ids:
@@ -238,8 +243,8 @@ def imprint_depth(
     from tacpat.library.readability import piece_imprint_depths
     if every < 1:
         raise TacpatError(f"--every {every}: need a whole number >= 1")
-    cfg, lcfg = _library_config(config)
-    lib = load_library(Path(catalog) if catalog is not None else cfg.resolve(lcfg.catalog))
+    cfg, _ = _library_config(config)
+    lib = load_library(_catalog_path(catalog, cfg))
     df = piece_imprint_depths(lib, cfg, lib.ids[::every], _sim_overrides(sim))
     atomic_write_text(out, df.to_csv(index=False))
     # bins 0.05 mm wide, labelled by their lower edge (a lone triangle 0.39 mm, a pair ~0.56 mm)
