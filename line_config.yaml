@@ -64,6 +64,8 @@ perception:                   # docs/perception.md
   boundary_fraction: 0.15     # pattern outline: this share of the way from the local face to the local floor
   floor_radius_mm: 0.5        # local floor: the lowest relief within this radius (mm)
   dilate_mm: 0.0              # elliptical dilation of library masks
+  edge_band_mm: 0.07          # imprint outline tolerance: within this of a pattern edge nothing counts
+  min_feature_mm: 0.6         # pattern features narrower than this may not imprint (gel hardly enters)
   shortlist: 200              # descriptor-nearest patterns that get the aligned IoU (a loose imprint needs many)
   max_theta_deg: 10.0         # in-plane rotations searched
   accept_fraction: 0.5        # identified only if loss < accept_fraction x the pattern's separation
@@ -73,7 +75,7 @@ perception:                   # docs/perception.md
   min_margin: 0.05            # ... and second-best loss - best loss >= min_margin
   relative_margin: 1.0        # ... and >= relative_margin x best loss (second best twice as far)
   identify_incomplete: true   # try patterns partly outside the view (window-aware IoU)
-  full_search_above_loss: 0.3       # best loss from the shortlist above this: compare with every candidate ...
+  full_search_above_loss: 0.08      # best loss from the shortlist above this: compare with every candidate ...
   full_search_max_candidates: 2000  # ... if there are at most this many (also for incomplete imprints)
   registration: contour       # contour (most accurate, measured) | filterreg (paper) | icp_point | icp_generalized
   voxel_mm: 0.1

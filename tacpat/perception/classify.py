@@ -33,7 +33,7 @@ from tacpat.coordinates import mm_from_px, rotation_2d
 from tacpat.errors import TacpatError
 from tacpat.pattern import Pattern, rasterize_mask
 
-CACHE_FORMAT = 4  # bump when the cached arrays change meaning
+CACHE_FORMAT = 5  # bump when the cached arrays change meaning
 N_PHASE_HARMONICS = 16  # angular harmonics kept with their phase, to estimate the rotation
 
 
@@ -53,6 +53,15 @@ class IndexParams:
         Angular samples per ring.
     n_components : int
         Principal components kept of the descriptor.
+    edge_band_mm : float
+        Tolerance of the imprint's outline: within this distance of a pattern's edge, neither a
+        missing nor an extra imprint pixel counts (0: the paper's plain IoU). The gel, the optics and
+        the reconstruction move the outline by about a pixel either way (docs/perception.md).
+    min_feature_mm : float
+        Pattern features narrower than this (thin slivers, sharp corners, a lone small triangle)
+        may not imprint: the gel hardly enters a narrow recess. Their absence from the imprint does
+        not count against the pattern; likewise narrow gaps of face between recesses may read as
+        recess. 0: every pattern pixel must imprint.
     """
 
     dilate_mm: float = 0.0
@@ -60,9 +69,99 @@ class IndexParams:
     n_rings: int = 22
     n_angles: int = 64
     n_components: int = 40
+    edge_band_mm: float = 0.0
+    min_feature_mm: float = 0.0
 
     def dilate_px(self, mm_per_px: float) -> int:
         return round(self.dilate_mm / mm_per_px)
+
+    def band_px(self, mm_per_px: float) -> int:
+        return round(self.edge_band_mm / mm_per_px)
+
+    def feature_radius_px(self, mm_per_px: float) -> int:
+        return round(0.5 * self.min_feature_mm / mm_per_px)
+
+
+@dataclass(frozen=True)
+class ImprintModel:
+    """What an imprint of a pattern must and may show, as polygons offset from the pattern's.
+
+    ``sure``: the pattern shrunk by the edge band and opened by half the minimum feature (what is
+    left is wide enough for the gel to enter, away from the outline). ``possible``: the pattern
+    closed by half the minimum feature and grown by the band. Between the two, neither presence
+    nor absence counts. The loss of an imprint I against pattern P is
+    ``1 - |I & sure| / (|sure| + |I - possible|)``: the share of the sure pattern that did not
+    imprint, with imprint where no pattern can be counted against it. With a zero band and feature
+    it is the paper's IoU loss. Offsets are exact (Clipper, through manifold3d), in mm, so the
+    model does not depend on the pixel grid; discs are rotation invariant, so the polygons are
+    computed once per pattern and placed like its triangles.
+    """
+
+    band_mm: float
+    feature_radius_mm: float
+
+    @classmethod
+    def of(cls, params: IndexParams) -> ImprintModel:
+        return cls(float(params.edge_band_mm), 0.5 * float(params.min_feature_mm))
+
+    @property
+    def plain(self) -> bool:
+        return self.band_mm <= 0 and self.feature_radius_mm <= 0
+
+    def polygons(self, triangles_mm: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """(sure, possible): lists of closed contours (K, 2) mm in the pattern frame (holes included)."""
+        from manifold3d import CrossSection, FillRule, JoinType
+
+        tris = [np.asarray(t, float) for t in triangles_mm]
+        shape = CrossSection(tris, FillRule.NonZero)
+        r, b = self.feature_radius_mm, self.band_mm
+
+        def offset(cs, delta):
+            return cs.offset(delta, JoinType.Round, 2.0, 48) if delta != 0 else cs
+
+        sure = offset(offset(shape, -(r + b)), r)
+        possible = offset(offset(shape, r + b), -r)
+        return ([np.asarray(c, float) for c in sure.to_polygons()],
+                [np.asarray(c, float) for c in possible.to_polygons()])
+
+
+def fill_polygons_px(buf: np.ndarray, polys_mm: list[np.ndarray], x_mm: float, y_mm: float, theta_deg: float,
+                     mm_per_px: float, centre_px: float) -> np.ndarray:
+    """``buf`` (square uint8) cleared, then 1 inside ``polys_mm`` placed at a pose (even-odd, so holes
+    stay empty), with the pose relative to the image centre ``centre_px`` (as the scorer's crop);
+    the raster of :func:`tacpat.pattern.rasterize_mask` (pixel centres, 1/256 px vertices)."""
+    buf.fill(0)
+    if len(polys_mm) == 0:
+        return buf
+    t = np.deg2rad(theta_deg)
+    c, s_ = np.cos(t), np.sin(t)
+    rot = np.array([[c, s_], [-s_, c]])
+
+    def place(pts_mm: np.ndarray) -> np.ndarray:
+        pts = pts_mm @ rot
+        pts += (x_mm, y_mm)
+        pts *= 1.0 / mm_per_px
+        pts += centre_px
+        return np.round(pts * 256.0).astype(np.int32)
+
+    # (N, 3, 2) triangles in one product; contours of different lengths one by one.
+    fixed = list(place(polys_mm)) if isinstance(polys_mm, np.ndarray) else [place(c) for c in polys_mm]
+    cv2.fillPoly(buf, fixed, 1, lineType=cv2.LINE_8, shift=8)
+    return buf
+
+
+def sure_mask(model: ImprintModel, triangles_mm: np.ndarray, mm_per_px: float, shape_hw: tuple[int, int],
+              x_mm: float, y_mm: float, theta_deg: float, sure_polys: list | None = None) -> np.ndarray:
+    """(H, W) bool: what a pattern at a pose (sensor-frame convention) surely imprints."""
+    from tacpat.coordinates import pose_points_mm, px_from_mm
+
+    polys = model.polygons(triangles_mm)[0] if sure_polys is None else sure_polys
+    img = np.zeros(shape_hw, np.uint8)
+    fixed = [np.round(px_from_mm(pose_points_mm(c, x_mm, y_mm, theta_deg), shape_hw, mm_per_px) * 256.0)
+             .astype(np.int32) for c in polys]
+    if fixed:
+        cv2.fillPoly(img, fixed, 1, lineType=cv2.LINE_8, shift=8)
+    return img.view(bool)
 
 
 def structuring_element(radius_px: int) -> np.ndarray | None:
@@ -103,7 +202,10 @@ def _raw_descriptor(profile: np.ndarray) -> np.ndarray:
 
 
 def mask_centroid_uv(mask: np.ndarray) -> np.ndarray:
-    m = cv2.moments(mask.view(np.uint8) if mask.dtype == bool else mask, binaryImage=True)
+    """(u, v) centroid of a mask (bool or 0/1) or of a weight image (float), px."""
+    if mask.dtype == bool:
+        mask = mask.view(np.uint8)
+    m = cv2.moments(mask, binaryImage=mask.dtype == np.uint8)
     if m["m00"] == 0:
         raise TacpatError("empty mask has no centroid")
     return np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
@@ -150,6 +252,8 @@ class LibraryIndex:
             self.nn_id = np.full(n, -1, np.int64)
         self._row = {int(p): i for i, p in enumerate(self.pattern_ids)}
         self.kernel = structuring_element(self.params.dilate_px(self.mm_per_px))
+        self.model = ImprintModel.of(self.params)
+        self._imprint_polys: dict[int, tuple[list, list]] = {}
 
     def __len__(self) -> int:
         return len(self.pattern_ids)
@@ -161,6 +265,23 @@ class LibraryIndex:
             raise TacpatError(f"candidate pattern id(s) {missing[:10]} are not in library "
                               f"{self.version}; pass ids from the library (tacpat library ...)")
         return np.array([self._row[int(i)] for i in ids], dtype=np.int64)
+
+    def imprint_polygons(self, row: int) -> tuple[list, list]:
+        """(sure, possible) contours of pattern ``row`` (:class:`ImprintModel`), computed once."""
+        polys = self._imprint_polys.get(int(row))
+        if polys is None:
+            polys = self.model.polygons(self.triangles_mm[int(row)])
+            self._imprint_polys[int(row)] = polys
+        return polys
+
+    def sure_mask(self, row: int, shape_hw: tuple[int, int], x_mm: float, y_mm: float,
+                  theta_deg: float) -> np.ndarray:
+        """(H, W) bool: what pattern ``row`` at a pose surely imprints (the mask itself if plain)."""
+        if self.model.plain:
+            return library_mask(self.triangles_mm[row], self.mm_per_px, shape_hw, x_mm, y_mm, theta_deg,
+                                self.kernel)
+        return sure_mask(self.model, self.triangles_mm[row], self.mm_per_px, shape_hw, x_mm, y_mm, theta_deg,
+                         self.imprint_polygons(row)[0])
 
     def describe(self, profile: np.ndarray) -> np.ndarray:
         return (_raw_descriptor(profile) - self.pca_mean) @ self.pca_basis
@@ -183,7 +304,10 @@ class LibraryIndex:
             size = int(np.ceil(2 * (self.radius_mm + 1.0) / self.mm_per_px)) + 8
             # A random sub-pixel pose: the separation must not depend on a lucky pixel grid.
             x, y = rng.uniform(-0.5, 0.5, 2) * self.mm_per_px
-            mask = library_mask(self.triangles_mm[j], self.mm_per_px, (size, size), x, y, 0.0, self.kernel)
+            # What pattern j surely imprints is what another pattern must not be confused with.
+            mask = self.sure_mask(j, (size, size), x, y, 0.0)
+            if not mask.any():
+                mask = library_mask(self.triangles_mm[j], self.mm_per_px, (size, size), x, y, 0.0, self.kernel)
             ranked = rank_candidates(self, mask, np.ones_like(mask), None, rank or RankParams(), exclude_row=j)
             self.nn_loss[j] = ranked[0].loss if ranked else 1.0
             self.nn_id[j] = self.pattern_ids[ranked[0].row] if ranked else -1
@@ -201,6 +325,7 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
         raise TacpatError(f"perception descriptor covers {params.n_rings * params.ring_mm} mm but patterns "
                           f"reach {radius_mm:.2f} mm; raise perception.n_rings")
     kernel = structuring_element(params.dilate_px(mm_per_px))
+    model = ImprintModel.of(params)
     size = int(np.ceil(2 * (radius_mm + params.dilate_mm + params.ring_mm) / mm_per_px)) + 6
     n = len(patterns)
     raw = np.empty((n, params.n_rings * (params.n_angles // 2 + 1)), np.float32)
@@ -209,10 +334,14 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
     cent = np.empty((n, 2), np.float32)
     for i, p in enumerate(patterns):
         m = library_mask(p.triangles_mm, mm_per_px, (size, size), 0.0, 0.0, 0.0, kernel)
-        c_uv = mask_centroid_uv(m)
         area[i] = m.sum()
+        # The expected imprint: the sure part always shows, the rest of the pattern about half the
+        # time (narrow pieces the gel may not enter); its centroid and profile are what a frame gives.
+        sure = m if model.plain else sure_mask(model, p.triangles_mm, mm_per_px, (size, size), 0.0, 0.0, 0.0)
+        expected = 0.5 * (m.astype(np.float32) + sure.astype(np.float32))
+        c_uv = mask_centroid_uv(expected)
         cent[i] = mm_from_px(c_uv, (size, size), mm_per_px)
-        prof = polar_profile(m, c_uv, mm_per_px, params)
+        prof = polar_profile(expected, c_uv, mm_per_px, params)
         raw[i] = _raw_descriptor(prof)
         harm[i] = np.fft.rfft(prof, axis=1)[:, 1:N_PHASE_HARMONICS + 1]
     mean = raw.mean(axis=0)
@@ -296,10 +425,12 @@ class _Scorer:
         self.crop, self.win = crop, win
         self._crop_u8, self._win_u8 = crop.view(np.uint8), win.view(np.uint8)
         self._buf = np.zeros((size, size), np.uint8)
+        self._buf2 = np.zeros((size, size), np.uint8)
         self._half_px = (size - 1) / 2.0
         self.all_window = bool(win.all())
         self.n_outside = int(mask.sum() - crop.sum())  # imprint pixels beyond the crop count as union
         self.n_mask = int(mask.sum())
+        self._n_crop = int(crop.sum())
         # Sensor-frame mm of the crop's centre: rasterize_mask centres its image there.
         self.centre_mm = mm_from_px(np.array([u0 + half, v0 + half], float), (h, w), self.mm_per_px)
         self.centroid_mm = mm_from_px(c_uv, (h, w), self.mm_per_px)
@@ -307,23 +438,29 @@ class _Scorer:
         self.evals = 0
 
     def loss(self, row: int, x_mm: float, y_mm: float, theta_deg: float) -> float:
-        """IoU loss of the imprint against pattern ``row`` at pose (x_mm, y_mm, theta_deg)."""
+        """Loss of the imprint against pattern ``row`` at pose (x_mm, y_mm, theta_deg).
+
+        The library's :class:`ImprintModel` (plain: the paper's IoU loss of the dilated mask).
+        """
         self.evals += 1
+        if not self.index.model.plain:
+            sure_polys, possible_polys = self.index.imprint_polygons(row)
+            pose = (x_mm - self.centre_mm[0], y_mm - self.centre_mm[1], theta_deg, self.mm_per_px, self._half_px)
+            sure = fill_polygons_px(self._buf, sure_polys, *pose)
+            possible = fill_polygons_px(self._buf2, possible_polys, *pose)
+            if not self.all_window:
+                sure = cv2.bitwise_and(sure, self._win_u8)  # what the sensor could not see does not count
+            hit = cv2.countNonZero(cv2.bitwise_and(sure, self._crop_u8))
+            stray = self._n_crop - cv2.countNonZero(cv2.bitwise_and(possible, self._crop_u8)) + self.n_outside
+            denom = cv2.countNonZero(sure) + stray
+            return 1.0 - hit / denom if denom else 1.0
         if self.index.kernel is not None:
             p = library_mask(self.index.triangles_mm[row], self.mm_per_px, self.shape, x_mm - self.centre_mm[0],
                              y_mm - self.centre_mm[1], theta_deg, self.index.kernel).view(np.uint8)
         else:
-            # The hot loop: the same raster as tacpat.pattern.rasterize_mask (pixel centres,
-            # 1/256 px vertices), drawn into a reused buffer, counted by OpenCV.
-            t = np.deg2rad(theta_deg)
-            c, s_ = np.cos(t), np.sin(t)
-            pts = self.index.triangles_mm[row] @ np.array([[c, s_], [-s_, c]])
-            pts += (x_mm - self.centre_mm[0], y_mm - self.centre_mm[1])
-            pts *= 1.0 / self.mm_per_px
-            pts += self._half_px
-            p = self._buf
-            p.fill(0)
-            cv2.fillPoly(p, list(np.round(pts * 256.0).astype(np.int32)), 1, lineType=cv2.LINE_8, shift=8)
+            # The hot loop: the same raster as tacpat.pattern.rasterize_mask, into a reused buffer.
+            p = fill_polygons_px(self._buf, self.index.triangles_mm[row], x_mm - self.centre_mm[0],
+                                 y_mm - self.centre_mm[1], theta_deg, self.mm_per_px, self._half_px)
         if not self.all_window:
             p = cv2.bitwise_and(p, self._win_u8)  # pattern pixels the sensor could not see do not count
         inter = cv2.countNonZero(cv2.bitwise_and(p, self._crop_u8))
