@@ -254,6 +254,7 @@ class LibraryIndex:
         self.kernel = structuring_element(self.params.dilate_px(self.mm_per_px))
         self.model = ImprintModel.of(self.params)
         self._imprint_polys: dict[int, tuple[list, list]] = {}
+        self._packed: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
 
     def __len__(self) -> int:
         return len(self.pattern_ids)
@@ -273,6 +274,18 @@ class LibraryIndex:
             polys = self.model.polygons(self.triangles_mm[int(row)])
             self._imprint_polys[int(row)] = polys
         return polys
+
+    def packed_imprint_polygons(self, row: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """Pattern ``row``'s sure and possible contours as one (M, 2) array, the split points and the
+        number of sure contours: placed at a pose by one matrix product (the scorer's hot loop)."""
+        packed = self._packed.get(int(row))
+        if packed is None:
+            sure, possible = self.imprint_polygons(row)
+            contours = list(sure) + list(possible)
+            pts = np.concatenate(contours) if contours else np.zeros((0, 2))
+            packed = (pts, np.cumsum([len(c) for c in contours])[:-1], len(sure))
+            self._packed[int(row)] = packed
+        return packed
 
     def sure_mask(self, row: int, shape_hw: tuple[int, int], x_mm: float, y_mm: float,
                   theta_deg: float) -> np.ndarray:
@@ -444,10 +457,22 @@ class _Scorer:
         """
         self.evals += 1
         if not self.index.model.plain:
-            sure_polys, possible_polys = self.index.imprint_polygons(row)
-            pose = (x_mm - self.centre_mm[0], y_mm - self.centre_mm[1], theta_deg, self.mm_per_px, self._half_px)
-            sure = fill_polygons_px(self._buf, sure_polys, *pose)
-            possible = fill_polygons_px(self._buf2, possible_polys, *pose)
+            pts_mm, splits, n_sure = self.index.packed_imprint_polygons(row)
+            t = np.deg2rad(theta_deg)
+            c, s_ = np.cos(t), np.sin(t)
+            scale = 256.0 / self.mm_per_px
+            # rotate, move, to 1/256 px in one affine product (the raster of rasterize_mask)
+            a = np.array([[c * scale, s_ * scale], [-s_ * scale, c * scale]])
+            b = ((x_mm - self.centre_mm[0]) * scale + 256.0 * self._half_px,
+                 (y_mm - self.centre_mm[1]) * scale + 256.0 * self._half_px)
+            fixed = np.split((pts_mm @ a + b).round().astype(np.int32), splits)
+            sure, possible = self._buf, self._buf2
+            sure.fill(0)
+            possible.fill(0)
+            if n_sure:
+                cv2.fillPoly(sure, fixed[:n_sure], 1, lineType=cv2.LINE_8, shift=8)
+            if len(fixed) > n_sure:
+                cv2.fillPoly(possible, fixed[n_sure:], 1, lineType=cv2.LINE_8, shift=8)
             if not self.all_window:
                 sure = cv2.bitwise_and(sure, self._win_u8)  # what the sensor could not see does not count
             hit = cv2.countNonZero(cv2.bitwise_and(sure, self._crop_u8))
