@@ -73,7 +73,7 @@ perception:                   # docs/perception.md
   max_loss_incomplete: 0.08   # ... or < this when the imprint touches the edge of the view
   min_visible_fraction: 0.6   # ... and then at least this share of the pattern in view
   min_margin: 0.05            # ... and second-best loss - best loss >= min_margin
-  relative_margin: 1.0        # ... and >= relative_margin x best loss (second best twice as far)
+  relative_margin: 0.75       # ... and >= relative_margin x best loss (second best 1.75x as far)
   identify_incomplete: true   # try patterns partly outside the view (window-aware IoU)
   full_search_above_loss: 0.08      # best loss from the shortlist above this: compare with every candidate ...
   full_search_max_candidates: 2000  # ... if there are at most this many (also for incomplete imprints)

@@ -112,9 +112,9 @@ class PerceptionConfig(_Section):
     max_loss_incomplete: float = Field(0.08, gt=0, lt=1)  # stricter when part is out of view
     min_visible_fraction: float = Field(0.6, ge=0, le=1)  # ... and at least this much of it seen
     min_margin: float = Field(0.05, ge=0, lt=1)
-    relative_margin: float = Field(1.0, ge=0)    # ... and >= relative_margin x best loss
+    relative_margin: float = Field(0.75, ge=0)   # ... and >= relative_margin x best loss
     identify_incomplete: bool = True             # try patterns partly outside the view
-    full_search_above_loss: float = Field(0.3, ge=0, le=1)  # shortlist result this poor -> try all
+    full_search_above_loss: float = Field(0.08, ge=0, le=1)  # shortlist result this poor -> try all
     full_search_max_candidates: int = Field(2000, ge=1)   # ... when there are at most this many
     registration: Literal["contour", "filterreg", "icp_point", "icp_generalized"] = "contour"
     voxel_mm: float = Field(0.1, gt=0)
