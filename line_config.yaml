@@ -73,13 +73,14 @@ perception:                   # docs/perception.md
   max_loss_incomplete: 0.08   # ... or < this when the imprint touches the edge of the view
   min_visible_fraction: 0.6   # ... and then at least this share of the pattern in view
   min_margin: 0.05            # ... and second-best loss - best loss >= min_margin
+  max_registration_loss_rise: 0.03  # rejected if the registered pose scores this much worse than the aligned one
   relative_margin: 0.75       # ... and >= relative_margin x best loss (second best 1.75x as far)
   identify_incomplete: true   # try patterns partly outside the view (window-aware IoU)
   full_search_above_loss: 0.08      # best loss from the shortlist above this: compare with every candidate ...
   full_search_max_candidates: 2000  # ... if there are at most this many (also for incomplete imprints)
   registration: contour       # contour (most accurate, measured) | filterreg (paper) | icp_point | icp_generalized
   voxel_mm: 0.1
-  cache_dir: catalogs/cache   # precomputed library index, per library version and mm_per_px
+  cache_dir: out/cache/perception  # precomputed library index, per library version and mm_per_px
 
 augment:                      # build-job augmentation, docs/augment.md
   offset_from_top_mm: 1.0     # gap from the face's top edge to the pattern (paper: 1 mm)

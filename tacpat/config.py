@@ -111,6 +111,7 @@ class PerceptionConfig(_Section):
     max_loss: float = Field(0.35, gt=0, lt=1)
     max_loss_incomplete: float = Field(0.08, gt=0, lt=1)  # stricter when part is out of view
     min_visible_fraction: float = Field(0.6, ge=0, le=1)  # ... and at least this much of it seen
+    max_registration_loss_rise: float = Field(0.03, ge=0, le=1)  # registered pose may lose this much
     min_margin: float = Field(0.05, ge=0, lt=1)
     relative_margin: float = Field(0.75, ge=0)   # ... and >= relative_margin x best loss
     identify_incomplete: bool = True             # try patterns partly outside the view
@@ -118,7 +119,7 @@ class PerceptionConfig(_Section):
     full_search_max_candidates: int = Field(2000, ge=1)   # ... when there are at most this many
     registration: Literal["contour", "filterreg", "icp_point", "icp_generalized"] = "contour"
     voxel_mm: float = Field(0.1, gt=0)
-    cache_dir: Path = Path("catalogs/cache")
+    cache_dir: Path = Path("out/cache/perception")
 
 
 class AugmentConfig(_Section):

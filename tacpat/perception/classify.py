@@ -565,6 +565,12 @@ class _Scorer:
         return Candidate(cand.row, best, x, y, t, refined=True)
 
 
+def pose_loss(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, row: int, x_mm: float, y_mm: float,
+              theta_deg: float, incomplete: bool = False) -> float:
+    """The loss identification uses, of the imprint ``mask`` against pattern ``row`` at one pose."""
+    return _Scorer(index, mask, window, incomplete).loss(int(row), x_mm, y_mm, theta_deg)
+
+
 @lru_cache(maxsize=8)
 def _rotation_basis(max_theta_deg: float, n_harmonics: int) -> tuple[np.ndarray, np.ndarray]:
     grid_deg = np.arange(-max_theta_deg, max_theta_deg + 1e-9, 0.25)

@@ -35,6 +35,7 @@ from tacpat.perception.classify import (
     cache_key,
     library_mask,
     load_index,
+    pose_loss,
     rank_candidates,
     save_index,
 )
@@ -60,7 +61,8 @@ class Identification:
     ----------
     status : "identified" or "rejected"
     reason : why rejected (None when identified): "no contact", "no pattern in the contact", "two imprints in view",
-        "pattern incomplete", "ambiguous", "no match", "unusable frame"; details follow a colon
+        "pattern incomplete", "ambiguous", "no match", "registration disagrees", "unusable frame"; details
+        follow a colon
     pattern_id : the identified pattern (None when rejected; see ``best_id`` for the best guess)
     iou_loss : best aligned IoU loss L1
     margin : L2 - L1, second-best loss minus best loss
@@ -293,6 +295,13 @@ def identify_segmented(frame: TactileFrame, seg: Segmentation, library, candidat
     reg = _register(frame, seg, library.by_id(best_id), library.version, (best.x_mm, best.y_mm, best.theta_deg),
                     register_method or cfg.registration, cfg.voxel_mm, config.resolve(cfg.cache_dir))
     timings["register"] = 1000 * (time.perf_counter() - t0)
+    # The registration refines the aligned pose; if the imprint fits the registered pose clearly
+    # worse, it locked onto something else (the part's edge next to the pattern, measured on the
+    # carved cube: 2 deg off) and its pose cannot be trusted.
+    reg_loss = pose_loss(index, seg.mask, seg.window, best.row, reg.x_mm, reg.y_mm, reg.theta_deg, seg.incomplete)
+    if reg_loss > l1 + cfg.max_registration_loss_rise:
+        return _rejected(f"registration disagrees: the imprint fits the registered pose of pattern {best_id} "
+                         f"with loss {reg_loss:.3f}, the aligned one with {l1:.3f}", timings, t_start, **common)
     timings["total"] = 1000 * (time.perf_counter() - t_start)
     return Identification("identified", None, best_id, l1, l2 - l1, reg.x_mm, reg.y_mm, reg.theta_deg,
                           reg.fitness, reg.rmse_mm, y_ref_mm=reg.y_mm, best_id=best_id, second_id=second_id,

@@ -189,7 +189,7 @@ class ClassicalSegmenter:
             candidate = _confirmed(candidate & near, contact, self.min_colour_share)
             # A small recess the gel hardly enters bends it enough to show in colour, but its relief
             # is lost in the reconstruction: such a closed piece of contact joins the mask, filled.
-            candidate |= _colour_only_pieces(contact, candidate, mpp, self.min_component_mm2)
+            candidate |= _colour_only_pieces(contact, candidate, mpp, self.min_component_mm2, rel, bottom, thr)
         # Where the part is absent the gel lies as far below the face as a recess floor or farther;
         # the reconstruction's shallow halo around a recess does not.
         step = float(np.median(contrast[relief])) if relief.any() else thr
@@ -210,7 +210,7 @@ class ClassicalSegmenter:
         candidate &= window
         # Inside a wide recess the gel floor is flat again (no colour change): such a hole of the
         # outline lies below its rim; an island of face inside the pattern does not.
-        candidate = _fill_recess_holes(candidate, rel, window, mpp, self.min_island_mm2, thr)
+        candidate = _fill_recess_holes(candidate, rel, bottom, window, mpp, self.min_island_mm2)
         mask, far_mm2 = _clean(candidate, mpp, self.min_component_mm2, self.pattern_diameter_mm)
         if far_mm2 >= self.second_imprint_mm2:
             return Segmentation(np.zeros_like(mask), window,
@@ -239,12 +239,16 @@ def _confirmed(candidate: np.ndarray, contact: np.ndarray, min_share: float) -> 
 
 
 def _colour_only_pieces(contact: np.ndarray, candidate: np.ndarray, mm_per_px: float,
-                        min_area_mm2: float) -> np.ndarray:
+                        min_area_mm2: float, rel: np.ndarray, bottom: np.ndarray,
+                        low_mm: float) -> np.ndarray:
     """Solid pieces of colour contact (holes filled, less a pixel) that the relief missed.
 
     The pixel taken off compensates the contact's spread (the colour change passes the noise
     threshold a little outside the recess edge); an opening drops the slivers along pieces the
     relief found; pieces touching the view's border are left to the relief (the part's edge).
+    A piece must lie below the face (by ``low_mm``) and nearer the local floor than the face: an
+    island of face inside the pattern is also a hole of the colour contact (flat, no slope), and
+    filling it read a pattern with an island as its twin without one.
     """
     c8 = contact.view(np.uint8)
     contours, _ = cv2.findContours(c8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
@@ -261,6 +265,10 @@ def _colour_only_pieces(contact: np.ndarray, candidate: np.ndarray, mm_per_px: f
     border = (x0 == 0) | (y0 == 0) | (x1 == w) | (y1 == h)
     keep = ~border & (stats[:, cv2.CC_STAT_AREA] * mm_per_px ** 2 >= min_area_mm2)
     keep[0] = False
+    for k in np.nonzero(keep)[0]:
+        piece = labels == k
+        level = float(np.median(rel[piece]))
+        keep[k] = level < -low_mm and level < 0.5 * float(np.median(bottom[piece]))
     return keep[labels]
 
 
@@ -273,9 +281,16 @@ def _touching(region: np.ndarray, seed: np.ndarray) -> np.ndarray:
     return np.isin(labels, hit)
 
 
-def _fill_recess_holes(mask: np.ndarray, rel: np.ndarray, window: np.ndarray, mm_per_px: float,
-                       min_island_mm2: float, island_step_mm: float) -> np.ndarray:
-    """``mask`` with its holes filled where the hole is tiny or lies lower than the mask around it."""
+def _fill_recess_holes(mask: np.ndarray, rel: np.ndarray, bottom: np.ndarray, window: np.ndarray,
+                       mm_per_px: float, min_island_mm2: float) -> np.ndarray:
+    """``mask`` with its holes filled where the hole is tiny or lies nearer the recess floor than the face.
+
+    A hole in the middle of a wide recess is its flat floor (no slope, so no colour change and no
+    local contrast): it lies about as deep as the floor next to it. An island of face inside the
+    pattern lies near the face (relief ~0), however shallow the recess rim around it; comparing it
+    with the rim instead (the gel rises to the face there) filled islands of face and read a
+    pattern with an island as its twin without one.
+    """
     n, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).view(np.uint8), connectivity=4)
     if n <= 2:
         return mask
@@ -292,7 +307,7 @@ def _fill_recess_holes(mask: np.ndarray, rel: np.ndarray, window: np.ndarray, mm
             out |= hole  # smaller than any island of face a pattern can hold
             continue
         ring = cv2.dilate(hole.view(np.uint8), ring_k).view(bool) & mask
-        if ring.any() and np.median(rel[hole]) < np.median(rel[ring]) - island_step_mm:
+        if ring.any() and np.median(rel[hole]) < 0.5 * np.median(bottom[ring]):
             out |= hole
     return out
 
