@@ -1,6 +1,8 @@
 """Build-job augmentation killed with SIGKILL at random moments (`tacpat augment JOB --out DIR`).
 
-Jobs of six cubes, carved by two worker processes; the whole process group is killed. After every
+Jobs of six cubes, carved by two worker processes; the whole process group is killed. A quarter of
+the kills hit the command started cold, the rest the same CLI entry point started warm
+(faults.WarmStarter), where the carve and the writes are. After every
 kill, what is visible in the output folder must be whole: every ``*.stl`` is a complete,
 watertight binary STL; the job catalog reads, and each augmented row names an STL whose SHA-256
 matches; ``job.3mf`` (if any) is a valid 3MF; the job holds leases only for its own parts, and an
@@ -20,7 +22,7 @@ from collections import Counter
 from pathlib import Path
 
 import trimesh
-from faults import TACPAT, Campaign, run, run_and_kill, timed_run
+from faults import TACPAT, Campaign, WarmStarter, cli_main, run, run_and_kill, timed_run
 
 from tacpat import sample_parts
 from tacpat.augment import LeaseStore, read_catalog
@@ -89,33 +91,50 @@ def _check_complete(out: Path, job: str, parts: list[str], store: LeaseStore) ->
     assert json.loads((out / "report.json").read_text())["augmented"] == len(parts)
 
 
+def _work_s(out: Path) -> float:
+    """The augmentation's own time (hash, lease, carve, outputs) in the run's report."""
+    return json.loads((out / "report.json").read_text())["wall_s"]
+
+
 def test_augmentation_survives_sigkill(tmp_path, kills, campaign_seed):
     _setup(tmp_path)
     store = LeaseStore(tmp_path / "leases.sqlite")
     job, parts, manifest = _job(tmp_path, 0)
     out = tmp_path / "out" / job
-    cmd = [TACPAT, "augment", str(manifest), "--out", str(out), "--config", "cfg.yaml", "--json"]
-    r, ref_s = timed_run(cmd, tmp_path)                      # the reference run (not killed)
+    args = ["augment", str(manifest), "--out", str(out), "--config", "cfg.yaml"]
+    r, ref_s = timed_run([TACPAT, *args], tmp_path)          # the reference run (not killed)
     assert r.returncode == 0, r.stderr
-    work_s = json.loads(r.stdout)["wall_s"]
+    work_s = _work_s(out)
     _check_complete(out, job, parts, store)
     store.release(job, reason="packed")
-    camp = Campaign("augment", campaign_seed, ref_s, tail_s=1.5 * work_s + 0.5)
-    n_job, i, partial = 1, 0, 0
+    warm = WarmStarter()
+    job, parts, manifest = _job(tmp_path, 1)                 # the warm reference run
+    out = tmp_path / "out" / job
+    ref = warm.run_and_kill(cli_main, (["augment", str(manifest), "--out", str(out), "--config",
+                                        "cfg.yaml"],), tmp_path, 600)
+    assert not ref.killed and ref.returncode == 0, ref
+    _check_complete(out, job, parts, store)
+    store.release(job, reason="packed")
+    camp = Campaign("augment", campaign_seed, ref_s, tail_s=1.5 * work_s + 0.5,
+                    warm_reference_s=ref.duration_s, warm_tail_s=1.5 * _work_s(out) + 0.5)
+    n_job, i, partial = 2, 0, 0
     while camp.kills < kills:
         job, parts, manifest = _job(tmp_path, n_job)
         out = tmp_path / "out" / job
-        cmd = [TACPAT, "augment", str(manifest), "--out", str(out), "--config", "cfg.yaml"]
-        for _ in range(KILLS_PER_JOB):
-            o = run_and_kill(cmd, tmp_path, camp.kill_moment(i))
-            camp.observe(o)
+        args = ["augment", str(manifest), "--out", str(out), "--config", "cfg.yaml"]
+        for k in range(KILLS_PER_JOB):
+            if camp.mode(i) == "cold":
+                o = run_and_kill([TACPAT, *args], tmp_path, camp.kill_moment(i))
+            else:
+                o = warm.run_and_kill(cli_main, (args,), tmp_path, camp.kill_moment(i))
+            camp.observe(o, whole_job=k == 0)
             i += 1
             assert o.killed or o.returncode == 0, f"unkilled run failed (rc {o.returncode})"
             done = _check_visible(out, job, parts, store)
             camp.save(complete=False)
             partial += 0 < done < len(parts)
-        r = run(cmd, tmp_path)                               # the rerun completes the job
-        assert r.returncode == 0, r.stdout + r.stderr
+        r = warm.run_and_kill(cli_main, (args,), tmp_path, 600)  # the rerun completes the job
+        assert not r.killed and r.returncode == 0, r
         _check_complete(out, job, parts, store)
         store.release(job, reason="packed")
         n_job += 1
@@ -124,5 +143,6 @@ def test_augmentation_survives_sigkill(tmp_path, kills, campaign_seed):
                    "kills_leaving_a_partial_job": partial, "hidden_temp_files_left": leftovers,
                    "half_written_visible": 0, "double_leases": 0, "leaked_leases": 0}
     camp.save()
-    print(f"augment: seed {campaign_seed}, {camp.kills} kills over {n_job - 1} jobs "
-          f"({partial} left a partly done job), reference {ref_s:.1f} s (work {work_s:.2f} s)")
+    print(f"augment: seed {campaign_seed}, {camp.kills} kills over {n_job - 2} jobs "
+          f"({partial} left a partly done job), reference cold {ref_s:.1f} s, warm "
+          f"{ref.duration_s:.1f} s (work {work_s:.2f} s)")

@@ -1,8 +1,10 @@
 """Sort-and-pack killed with SIGKILL at random moments (the real flow, in its own process).
 
 Small jobs (cube, stairs, cylinder) augmented by the augmentation flow, then packed by the
-sort-and-pack flow in a subprocess against the session's Prefect API; the process is SIGKILLed at a
-seeded random moment within the measured duration of an undisturbed run. The cell's part poses come
+sort-and-pack flow in its own process against the session's Prefect API; the process is SIGKILLed
+at a seeded random moment within the measured duration of an undisturbed run. A quarter of the
+kills hit the flow started cold (``python -c``: interpreter, imports, Prefect client), the rest the
+same flow function started warm (faults.WarmStarter), where the parts are packed and logged. The cell's part poses come
 from the world plus error (``cell.detector.source: truth``), which keeps a run short; what is
 killed is the flow, its outcome log, its MCAP writer and its lease releases.
 
@@ -19,19 +21,18 @@ import json
 import os
 import sys
 import textwrap
-import time
 from collections import Counter
 from pathlib import Path
 
 import pytest
 import yaml
-from faults import Campaign, run_and_kill
+from faults import Campaign, WarmStarter, run_and_kill, sort_and_pack_main
 
 from tacpat.config import load_line_config
 from tacpat.demo import SAMPLE_JOB, demo_config
 
 ROOT = Path(__file__).resolve().parents[2]
-KILLS_PER_JOB = 2
+KILLS_PER_JOB = 3
 
 
 def _config(tmp: Path, perception_cache) -> str:
@@ -106,7 +107,7 @@ def _check_complete(cfg, job: str, summary_rows_expected: int = 3) -> None:
 
 
 @pytest.mark.skipif("TACPAT_RELIABILITY_PACK_KILLS" not in os.environ,
-                    reason="one run of the flow takes 1-2 min here: `make reliability` only "
+                    reason="a cold run of the flow takes 30-60 s here: `make reliability` only "
                            "(make test has tests/test_flows.py's kill-and-resume)")
 def test_sort_and_pack_survives_sigkill(prefect, tmp_path, perception_cache, campaign_seed):
     pack_kills = int(os.environ["TACPAT_RELIABILITY_PACK_KILLS"])
@@ -114,34 +115,52 @@ def test_sort_and_pack_survives_sigkill(prefect, tmp_path, perception_cache, cam
 
     cfg_path = _config(tmp_path, perception_cache)
     cfg = load_line_config(cfg_path)
-    env_api = PREFECT_API_URL.value()
-    job = "PACK-000"
-    _augment(tmp_path, cfg_path, job)
-    t0 = time.monotonic()
-    ref = run_and_kill(_pack_cmd(cfg_path, job, 1), ROOT, 3600, env={"PREFECT_API_URL": env_api, "PYTHONPATH": str(ROOT)})
-    ref_s = time.monotonic() - t0
+    api = PREFECT_API_URL.value()
+    env = {"PREFECT_API_URL": api, "PYTHONPATH": str(ROOT)}
+    warm = WarmStarter()
+    # Warm-up (not measured): builds the perception index of the library into the shared cache
+    # (once per library version, as on a line) and warms the disk caches.
+    _augment(tmp_path, cfg_path, "PACK-000")
+    o = warm.run_and_kill(sort_and_pack_main, ("PACK-000", 1, cfg_path, api), ROOT, 3600)
+    assert not o.killed and o.returncode == 0, o
+    _check_complete(cfg, "PACK-000")
+    _augment(tmp_path, cfg_path, "PACK-001")                 # the cold reference run
+    ref = run_and_kill(_pack_cmd(cfg_path, "PACK-001", 1), ROOT, 3600, env=env)
     assert not ref.killed and ref.returncode == 0, ref
-    _check_complete(cfg, job)
-    camp = Campaign("sort_and_pack", campaign_seed, ref_s)
-    n_job, i, partial = 1, 0, 0
+    _check_complete(cfg, "PACK-001")
+    _augment(tmp_path, cfg_path, "PACK-002")                 # the warm reference run
+    summary = tmp_path / "summary.json"
+    wref = warm.run_and_kill(sort_and_pack_main, ("PACK-002", 1, cfg_path, api, str(summary)),
+                             ROOT, 3600)
+    assert not wref.killed and wref.returncode == 0, wref
+    _check_complete(cfg, "PACK-002")
+    loop_s = json.loads(summary.read_text())["pack_loop_s"]
+    # Work phase of a warm run: the pack loop (pick, identify, insert, log, record, release per
+    # part) and closing the run after it.
+    camp = Campaign("sort_and_pack", campaign_seed, ref.duration_s,
+                    warm_reference_s=wref.duration_s, warm_tail_s=1.2 * loop_s + 1.0)
+    n_job, i, partial = 3, 0, 0
     while camp.kills < pack_kills:
         job = f"PACK-{n_job:03d}"
         _augment(tmp_path, cfg_path, job)
-        for _ in range(KILLS_PER_JOB):
-            o = run_and_kill(_pack_cmd(cfg_path, job, 100 + i), ROOT, camp.kill_moment(i),
-                             env={"PREFECT_API_URL": env_api, "PYTHONPATH": str(ROOT)})
-            camp.observe(o)
+        for k in range(KILLS_PER_JOB):
+            if camp.mode(i) == "cold":
+                o = run_and_kill(_pack_cmd(cfg_path, job, 100 + i), ROOT, camp.kill_moment(i), env=env)
+            else:
+                o = warm.run_and_kill(sort_and_pack_main, (job, 100 + i, cfg_path, api), ROOT,
+                                      camp.kill_moment(i))
+            camp.observe(o, whole_job=k == 0)
             i += 1
             assert o.killed or o.returncode == 0, o
             partial += 0 < _check_after_kill(cfg, job)["rows"] < 3
             camp.save(complete=False)
-        r = run_and_kill(_pack_cmd(cfg_path, job, 999), ROOT, 3600, env={"PREFECT_API_URL": env_api, "PYTHONPATH": str(ROOT)})
+        r = warm.run_and_kill(sort_and_pack_main, (job, 999, cfg_path, api), ROOT, 3600)  # resumed
         assert not r.killed and r.returncode == 0, r
         _check_complete(cfg, job)
         n_job += 1
-    camp.checks = {"jobs": n_job - 1, "kills_leaving_a_partly_packed_job": partial,
+    camp.checks = {"jobs": n_job - 3, "kills_leaving_a_partly_packed_job": partial,
                    "parts_inserted_twice": 0, "rows_lost": 0, "unreadable_recordings": 0}
     camp.save()
-    print(f"sort-and-pack: seed {campaign_seed}, {camp.kills} kills over {n_job - 1} jobs "
-          f"({partial} mid-job), reference {ref_s:.1f} s")
-
+    print(f"sort-and-pack: seed {campaign_seed}, {camp.kills} kills over {n_job - 3} jobs "
+          f"({partial} mid-job), reference cold {ref.duration_s:.1f} s, warm {wref.duration_s:.1f} s "
+          f"(pack loop {loop_s:.1f} s)")
