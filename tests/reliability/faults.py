@@ -223,6 +223,10 @@ class WarmStarter:
 
 def _warm_child(cwd: str, target: Callable, args: tuple) -> None:
     os.setsid()
+    # A forkserver child inherits "forkserver" as its default start method; the command started
+    # cold has Linux's "fork", so its carving pool forks its workers from itself (into its process
+    # group) rather than starting another fork server.
+    mp.set_start_method("fork", force=True)
     os.chdir(cwd)
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
