@@ -59,6 +59,7 @@ import pyarrow.parquet as pq
 import trimesh
 
 from tacpat.atomic import atomic_write_bytes
+from tacpat.augment.carve_worker import CRASH_REASON, carve_with_deadline, timeout_reason
 from tacpat.augment.leases import LeaseStore
 from tacpat.augment.manifest import JobManifest, PartInstance
 from tacpat.augment.part import (
@@ -154,8 +155,9 @@ def augment_job(manifest: JobManifest, out_dir: str | Path, patterns: Sequence[P
         Input size limits and ``part_timeout_s`` (``limits:`` in line_config.yaml). With a time
         limit and the default runner every part runs in a worker process, which the kernel stops
         when the part runs past it (SIGALRM): that part fails with the reason, the job goes on.
-        (A ``run_parts`` runner applies its own time limit, if any.) None: the default size
-        limits and no time limit.
+        A ``run_parts`` runner that calls :func:`carve_part` (the flows' threads and Dask) gets
+        the same limit from a worker process per carving thread. None: the default size limits
+        and no time limit.
     """
     t0 = time.perf_counter()
     settings = settings or CarveSettings()
@@ -313,8 +315,16 @@ def _augment_one(task) -> tuple[str, dict]:
     }
 
 
-# Public name for the unit of work: a spec (tuple) in, (part, result row fields) out, never raises.
-carve_part = _augment_one
+def carve_part(task) -> tuple[str, dict]:
+    """The unit of work of the flows' runners (threads, Dask): a spec in, (part, row fields) out.
+
+    Never raises. With a time limit (``limits.part_timeout_s``) the part is carved in a worker
+    process that is stopped past the limit (tacpat.augment.carve_worker): a thread cannot be.
+    """
+    timeout_s = task[-1].part_timeout_s
+    if timeout_s is None:
+        return _augment_one(task)
+    return carve_with_deadline(task, timeout_s)
 
 _CACHES: dict[tuple[str, str], GeometryCache] = {}
 
@@ -384,12 +394,8 @@ def _run_isolated(task) -> tuple[str, dict]:
             return pool.submit(_augment_timed, task).result()
     except BrokenProcessPool:
         if timeout_s is not None and time.monotonic() - t0 >= timeout_s:
-            return task[0], {"status": "failed", "reason": (
-                f"carving this part took longer than its time limit of {timeout_s:g} s "
-                f"(limits.part_timeout_s) and was stopped; simplify the mesh or raise the limit")}
-        return task[0], {"status": "failed", "reason": (
-            "the carving process crashed on this part (native error in the mesh libraries); "
-            "repair or re-export the STL")}
+            return task[0], {"status": "failed", "reason": timeout_reason(timeout_s)}
+        return task[0], {"status": "failed", "reason": CRASH_REASON}
 
 
 def _file_size(path: str) -> int:

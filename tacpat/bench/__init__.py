@@ -4,4 +4,4 @@ Each area has a module here with ``run(out_dir: Path) -> dict`` that prints its 
 its figures; :mod:`tacpat.bench.__main__` runs them all and writes ``out/bench/<area>.json``.
 """
 
-AREAS = ["library", "sensor_real", "augment", "sensor_sim", "perception", "flows"]  # module names under tacpat.bench, in run order, e.g. "library"
+AREAS = ["library", "sensor_real", "augment", "part_time_limit", "sensor_sim", "perception", "flows"]  # module names under tacpat.bench, in run order, e.g. "library"

@@ -156,3 +156,37 @@ def test_part_past_its_time_limit_fails_alone(layout, monkeypatch):
     assert "time limit" in rows["hang"]["reason"] and "limits.part_timeout_s" in rows["hang"]["reason"]
     assert rows["a"]["status"] == rows["b"]["status"] == "augmented"
     assert {a.part for a in store.active("SEC-1")} == {"a", "b"}, "the stopped part gave its lease back"
+
+
+def test_part_past_its_time_limit_fails_alone_on_the_flows_thread_runner(prefect, layout, monkeypatch):
+    """The augmentation flow on Prefect's thread runner: the part that hangs (in its carving worker
+    process) fails with the time-limit reason; the parts after it in its batch and in the other
+    batches are carved; its lease goes back."""
+    import yaml
+
+    from flows.augment import augment_build_job
+    from tacpat.augment import carve_worker
+    from tacpat.demo import demo_config
+
+    tmp, job, _ = layout
+    others = [f"c{k}" for k in range(9)]
+    manifest = _write_manifest(job, {"hang": "parts/cube.stl", **{p: "parts/cube.stl" for p in others}})
+    cfg = demo_config(tmp / "line")
+    raw = yaml.safe_load(cfg.read_text())
+    raw["limits"]["part_timeout_s"] = 10.0
+    raw["flows"].update(task_runner="threads", threads=1)  # 4 batches: 'hang' runs first in its batch
+    cfg.write_text(yaml.safe_dump(raw, sort_keys=False))
+    # The worker processes import the carve function by name: this module's, which hangs on 'hang'.
+    monkeypatch.setattr(carve_worker, "CARVE_FUNCTION", f"{__name__}:_slow_on_hang")
+    summary = augment_build_job(str(manifest), config=str(cfg), write_3mf=False)
+    assert [f["part"] for f in summary["failures"]] == ["hang"]
+    reason = summary["failures"][0]["reason"]
+    assert "time limit of 10 s" in reason and "limits.part_timeout_s" in reason
+    assert summary["augmented"] == len(others)
+    rows = {r["part"]: r for r in read_catalog(Path(summary["out_dir"]) / "job_catalog.parquet")}
+    assert all(rows[p]["status"] == "augmented" for p in others)
+    from tacpat.augment.leases import lease_store_from_config
+    from tacpat.config import load_line_config
+
+    held = {a.part for a in lease_store_from_config(load_line_config(cfg)).active("SEC-1")}
+    assert held == set(others), "the stopped part gave its lease back"
