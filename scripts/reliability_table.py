@@ -18,7 +18,9 @@ def main(folder: str) -> None:
         if r:
             c = r["checks"]
             note = "" if r.get("complete", True) else " (campaign stopped here, every kill checked)"
-            lines.append(f"| SIGKILL, {label} | {r['kills']} kills (seed {r['seed']}){note} | "
+            split = (f", {r['cold_kills']} cold + {r['warm_kills']} warm" if r.get("warm_kills")
+                     else "")
+            lines.append(f"| SIGKILL, {label} | {r['kills']} kills{split} (seed {r['seed']}){note} | "
                          f"{r['kills']} survived: 0 data lost"
                          + "".join(f", {k} {v}" for k, v in c.items()) + " | `make reliability` |")
     for key, label in (("leases_sqlite", "SQLite"), ("leases_postgresql", "PostgreSQL 15")):
