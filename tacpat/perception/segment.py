@@ -43,6 +43,7 @@ import numpy as np
 
 from tacpat.errors import TacpatError
 from tacpat.frame import TactileFrame
+from tacpat.sensor.calibration import colour_difference
 
 
 @dataclass(frozen=True)
@@ -314,25 +315,13 @@ def colour_change(rgb: np.ndarray, background_rgb: np.ndarray,
     """(H, W) float32 magnitude of the colour change to the background, and its noise scale.
 
     A change of the lighting since the background was taken (LED drift, a stale background) is a
-    gain and an offset per channel against the background's own colour; it is fitted robustly on
-    the whole frame (most of the gel is unchanged under a flat face) and removed first. The noise
-    scale is the median change magnitude after that, so the rule holds for any sensor's colours.
+    gain and an offset per channel against the background's own colour; the sensor's colour
+    difference removes it first, fitted robustly on the gel the part does not bend
+    (:func:`tacpat.sensor.calibration.lighting_gain_offset`, the same correction the depth was
+    reconstructed with). The noise scale is the median change magnitude after that, so the rule
+    holds for any sensor's colours.
     """
-    diff = rgb.astype(np.float32) - background_rgb.astype(np.float32)
-    if blur_sigma_px > 0:
-        diff = cv2.GaussianBlur(diff, (0, 0), blur_sigma_px)
-    bg = background_rgb.astype(np.float32)
-    sub = (slice(None, None, 4), slice(None, None, 4))
-    for c in range(3):
-        x, y = bg[sub][..., c].ravel(), diff[sub][..., c].ravel()
-        keep = np.ones(x.size, bool)
-        gain, offset = 0.0, float(np.median(y))
-        for _ in range(3):
-            a = np.column_stack([x[keep], np.ones(int(keep.sum()))])
-            (gain, offset), *_ = np.linalg.lstsq(a, y[keep], rcond=None)
-            res = y - (gain * x + offset)
-            keep = np.abs(res) < 3.0 * 1.4826 * np.median(np.abs(res)) + 1e-3
-        diff[..., c] -= gain * bg[..., c] + offset
+    diff = colour_difference(rgb, background_rgb, blur_sigma_px)
     mag = np.sqrt((diff * diff).sum(axis=2))
     # A change below half a grey level is no change, however clean the image (quantisation).
     return mag, max(float(np.median(mag)), 0.5)

@@ -229,20 +229,98 @@ def _load_press_folder(folder: Path, background: str | Path | None) -> BallPress
 # --------------------------------------------------------------------------------------------
 
 
+#: Every n-th pixel per axis feeds the lighting fit (4,800 samples at 320 x 240: plenty for 2 numbers).
+_LIGHTING_STRIDE_PX = 4
+#: Pixels at these levels are clipped by the camera; they say nothing about the gain.
+_CLIPPED_LEVELS = (0, 255)
+
+
+def lighting_gain_offset(
+    rgb: np.ndarray, background_rgb: np.ndarray, rounds: int = 4
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel ``(gain, offset)``, each (3,) float32, with ``rgb ~ gain * background + offset``.
+
+    Why: the background frame is taken once (at start, or when the sensor was calibrated); when the
+    LEDs warm up or age, or the camera's exposure moves, every later frame is brighter or darker
+    than it. Seen against the stale background, that change is a colour change at every pixel, and
+    the gradient lookup turns it into a slope everywhere, which the Poisson solve integrates into
+    millimetres of phantom depth. A change of the lighting scales each channel's light (gain) and
+    may shift the camera's black level (offset); a contact changes the colour of the pixels it
+    bends, in no relation to the background's own colour. So the fit is made on the whole frame and
+    made robust (least squares, then only pixels within 3 robust sigmas of the fit, a few rounds):
+    the gel the part does not bend (around a small contact, or under a flat face pressed evenly,
+    which shows the background) is most of the frame, and it alone decides the fit. Nothing here is
+    sensor specific: the background's own spread of levels over the image (vignetting, the LED
+    colours) separates gain from offset.
+    """
+    s = _LIGHTING_STRIDE_PX
+    x_all = background_rgb[::s, ::s].reshape(-1, 3).astype(np.float32)
+    y_all = rgb[::s, ::s].reshape(-1, 3).astype(np.float32)
+    gain = np.ones(3, np.float32)
+    offset = np.zeros(3, np.float32)
+    for c in range(3):
+        x, y = x_all[:, c], y_all[:, c]
+        keep = (y > _CLIPPED_LEVELS[0]) & (y < _CLIPPED_LEVELS[1]) & (x < _CLIPPED_LEVELS[1])
+        if keep.sum() < 16:
+            continue  # a black or saturated frame: unusable_reason says so
+        # start from a pure offset (the median change), so that the contact's pixels, a minority,
+        # are out of the first fit already
+        res = y - x - np.median(y[keep] - x[keep])
+        g, o = 1.0, float(np.median(y[keep] - x[keep]))
+        for _ in range(rounds):
+            spread = 1.4826 * float(np.median(np.abs(res[keep]))) + 0.5
+            inliers = keep & (np.abs(res) < 3.0 * spread)
+            if inliers.sum() < 16:
+                break
+            xi, yi = x[inliers], y[inliers]
+            var = float(np.var(xi))
+            if var < 1.0:  # a flat background channel: gain and offset cannot be told apart
+                g, o = 1.0, float(np.mean(yi - xi))
+            else:
+                g = float(np.mean((xi - xi.mean()) * (yi - yi.mean())) / var)
+                o = float(yi.mean() - g * xi.mean())
+            res = y - (g * x + o)
+        gain[c], offset[c] = g, o
+    return gain, offset
+
+
+def lighting_corrected(rgb: np.ndarray, background_rgb: np.ndarray) -> np.ndarray:
+    """The frame (H, W, 3) float32 as it would look under the background's lighting.
+
+    ``(rgb - offset) / gain`` per channel with :func:`lighting_gain_offset`; a frame taken under
+    the background's own lighting comes back unchanged within the fit's noise (a few hundredths of
+    a level).
+    """
+    gain, offset = lighting_gain_offset(rgb, background_rgb)
+    out = rgb.astype(np.float32)
+    out -= offset
+    out *= np.float32(1.0) / gain
+    return out
+
+
 def colour_difference(
-    rgb: np.ndarray, background_rgb: np.ndarray, blur_sigma_px: float = 1.0
+    rgb: np.ndarray,
+    background_rgb: np.ndarray,
+    blur_sigma_px: float = 1.0,
+    correct_lighting: bool = True,
 ) -> np.ndarray:
     """Signed colour change (H, W, 3) float32 of a frame against its background, lightly blurred.
 
-    The blur (Gaussian, ``blur_sigma_px``) removes pixel noise before the lookup; it is small
-    against any contact feature.
+    With ``correct_lighting`` (default) the frame is first brought to the background's lighting
+    (:func:`lighting_corrected`): a uniform brightness or black-level change since the background
+    was taken is not a colour change. The blur (Gaussian, ``blur_sigma_px``) removes pixel noise
+    before the lookup; it is small against any contact feature.
     """
     if rgb.shape != background_rgb.shape or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise TacpatError(
             f"frame {rgb.shape} and background {background_rgb.shape} must both be "
             f"(H, W, 3) of the same size"
         )
-    diff = cv2.subtract(rgb, background_rgb, dtype=cv2.CV_32F)  # signed, float32
+    if correct_lighting:
+        diff = lighting_corrected(rgb, background_rgb)
+        diff -= background_rgb.astype(np.float32)
+    else:
+        diff = cv2.subtract(rgb, background_rgb, dtype=cv2.CV_32F)  # signed, float32
     if blur_sigma_px > 0:
         diff = cv2.GaussianBlur(diff, (0, 0), blur_sigma_px)
     return diff
