@@ -67,3 +67,15 @@ def test_a_flat_face_pressed_evenly_is_no_contact():
     f = render_surface(flat, params=params, seed=0, press_depth_mm=0.5)
     seg = ClassicalSegmenter().segment(f)
     assert seg.reason == "no contact" and not seg.mask.any()
+
+
+@pytest.mark.parametrize("drift", [0.10, 0.20])
+def test_lighting_drift_against_a_stale_background_costs_the_mask_nothing(pattern, drift):
+    # LEDs ~10 / ~20 grey levels brighter than the background frame: the same grasp must give the
+    # same mask (before the lighting correction: "no pattern in the contact", 0 of 12 segmented).
+    a = render_pattern_press(pattern, 0.4, -0.3, 1.5, seed=3)
+    b = render_pattern_press(pattern, 0.4, -0.3, 1.5, params=SimParams(lighting_drift=drift), seed=3)
+    sa, sb = ClassicalSegmenter().segment(a), ClassicalSegmenter().segment(b)
+    assert sb.reason is None and sa.reason is None
+    assert _iou(sa.mask, sb.mask) > 0.97
+    assert abs(int(sb.contact.sum()) - int(sa.contact.sum())) < 0.05 * sa.contact.sum()

@@ -14,6 +14,7 @@ from tacpat.sensor.calibration import (
     BallPresses,
     calibrate,
     evaluate_on_presses,
+    lighting_gain_offset,
     load_ball_presses,
     load_calibration,
     locate_ball_contact,
@@ -228,3 +229,49 @@ def test_cli_calibrate_bad_inputs(tmp_path, presses):
     res = _calibrate_cli(tmp_path / "big", out)
     assert res.returncode == 2 and "pass --mm-per-px" in res.stderr
     assert not out.exists()
+
+
+# --- lighting drift against a stale background (issue 8) ------------------------------------
+
+
+def _relit(rgb, gain, offset):
+    return np.clip(np.rint(rgb.astype(float) * gain + offset), 0, 255).astype(np.uint8)
+
+
+def test_lighting_fit_recovers_a_gain_and_offset_on_a_real_press(presses):
+    # A real press (taxim's Mini, contact ~1.5 mm across) whose LEDs drifted per channel since the
+    # background was taken, and a black-level shift: the fit sees the untouched gel only.
+    rgb, bg = presses.rgb[20], presses.background_rgb
+    gain_true, offset_true = np.array([1.12, 1.07, 0.93]), np.array([-3.0, 2.0, 4.0])
+    gain, offset = lighting_gain_offset(_relit(rgb, gain_true, offset_true), bg)
+    assert np.allclose(gain, gain_true, atol=0.01) and np.allclose(offset, offset_true, atol=1.0)
+    # no drift: the fit leaves the frame alone (within a few hundredths of a level at the background)
+    gain0, offset0 = lighting_gain_offset(rgb, bg)
+    assert np.allclose(gain0, 1.0, atol=0.01) and np.abs(gain0 * bg.mean() + offset0 - bg.mean()).max() < 0.3
+
+
+def test_drifted_real_press_reconstructs_like_the_undrifted_one(presses, cal_first_half):
+    cal = cal_first_half.calibration
+    rgb, bg = presses.rgb[20], presses.background_rgb
+    drifted = _relit(rgb, np.array([1.10, 1.10, 1.10]), 0.0)  # LEDs 10 % brighter
+    ref = cal.depth_mm(rgb, bg)
+    depth = cal.depth_mm(drifted, bg)
+    assert np.abs(depth - ref).mean() < 0.005 and np.percentile(np.abs(depth - ref), 99.9) < 0.05
+    fit, fit_ref = measure_ball_press(depth, MM_PER_PX), measure_ball_press(ref, MM_PER_PX)
+    assert np.hypot(*(fit.centre_px - fit_ref.centre_px)) < 1.0
+    assert fit.max_depth_mm == pytest.approx(fit_ref.max_depth_mm, abs=0.02)
+    # what the same frame gives without the correction: a phantom relief of millimetres
+    from tacpat.sensor.calibration import colour_difference
+
+    raw = colour_difference(drifted, bg, cal.blur_sigma_px, correct_lighting=False)
+    assert np.median(np.linalg.norm(raw, axis=2)) > 8  # every pixel "changed colour"
+
+
+def test_drifted_background_alone_is_still_no_contact(presses, cal_first_half):
+    from tacpat.sensor.gelsight_mini import unusable_reason
+
+    rng = np.random.default_rng(1)
+    bg = presses.background_rgb
+    noisy = np.clip(bg * 1.15 + 3.0 + rng.normal(0, 2.0, bg.shape), 0, 255).astype(np.uint8)
+    assert unusable_reason(noisy, bg).startswith("no contact")
+    assert cal_first_half.calibration.depth_mm(noisy, bg).max() < 0.05

@@ -334,3 +334,19 @@ def test_captured_frame_is_read_by_identify(tree, presses, calibration, tmp_path
     assert res.exit_code == 0, res.output + str(res.exception)
     out = json.loads(res.stdout)
     assert out["status"] != "identified"  # a ball press is no library pattern
+
+
+def test_driver_corrects_lighting_drift_against_its_startup_background(tree, presses, calibration):
+    # The background is averaged at start; the LEDs then warm up by 10 %. The driver's depth is the
+    # same call as the simulator's (ColourCalibration.depth_mm), so it gets the lighting correction.
+    warm = np.clip(np.rint(presses.rgb[20].astype(float) * 1.10), 0, 255).astype(np.uint8)
+    stream = RecordedCapture(noisy_backgrounds(presses, 7) + [presses.rgb[20][..., ::-1], warm[..., ::-1]])
+    with open_sensor(tree, stream, calibration) as sensor:
+        cold_frame, warm_frame = sensor.capture(), sensor.capture()
+    assert warm_frame.usable and np.array_equal(warm_frame.rgb, warm)
+    diff = np.abs(warm_frame.depth_mm - cold_frame.depth_mm)
+    # measured 0.006 mm mean (the averaged background's own noise enters the fit); uncorrected,
+    # the same frames differ by millimetres
+    assert diff.mean() < 0.012 and np.percentile(diff, 99.9) < 0.06
+    fit = measure_ball_press(warm_frame.depth_mm, MM_PER_PX)
+    assert np.hypot(*(fit.centre_px - presses.centre_px[20])) < 12

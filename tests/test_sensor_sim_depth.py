@@ -1,5 +1,7 @@
 """The simulated sensor's depth is what a real GelSight gives: reconstructed from its colour."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from test_sensor_sim import PRESS_MM, L
@@ -129,8 +131,41 @@ def test_lighting_drift_acts_against_a_stale_background():
     assert calibration_key(SimParams(lighting_drift=0.08)) == calibration_key(PARAMS)
     ratio = f.rgb[:40, :40].astype(float).mean() / f.background_rgb[:40, :40].astype(float).mean()
     assert ratio == pytest.approx(1.08, abs=0.01)
-    # the drift reaches the reconstruction: it differs from the one without drift
-    assert np.abs(f.depth_mm - g.depth_mm).mean() > 0.005
+
+
+@pytest.mark.parametrize("drift", [0.10, 0.20])
+def test_lighting_drift_costs_the_reconstruction_nothing(drift):
+    # ~10 / ~20 grey levels brighter than the stale background at every pixel: seen as a colour
+    # change, that is a slope everywhere and integrates into mm of phantom depth (measured: +-2.6 mm
+    # at 0.10). The sensor's colour difference removes the lighting change first.
+    from tacpat.sensor.calibration import colour_difference
+    from tacpat.sensor.reconstruct import depth_mm_from_gradients
+
+    f = render_pattern_press(L, 0.7, -0.4, 12.0, params=SimParams(lighting_drift=drift), seed=4)
+    g = render_pattern_press(L, 0.7, -0.4, 12.0, params=PARAMS, seed=4)
+    raw = np.linalg.norm(colour_difference(f.rgb, f.background_rgb, 1.0, correct_lighting=False), axis=2)
+    assert np.median(raw) > 70 * drift           # the drift is a colour change everywhere ...
+    assert f.usable
+    diff = np.abs(f.depth_mm - g.depth_mm)
+    assert diff.mean() < 0.003 and diff.max() < 0.05   # ... which the reconstruction no longer sees
+    recess, _ = _masks()
+    assert f.depth_mm[recess].mean() < -0.1
+    # without the correction, the same calibration reads mm of phantom relief
+    cal = sensor_calibration(PARAMS)
+    gx, gy = cal.gradients(f.rgb, f.background_rgb)
+    assert np.abs(depth_mm_from_gradients(gx, gy, cal.mm_per_px) - f.depth_mm).max() < 1e-4
+    uncorrected = colour_difference(f.rgb, f.background_rgb, cal.blur_sigma_px, correct_lighting=False)
+    assert np.abs(uncorrected - colour_difference(f.rgb, f.background_rgb, cal.blur_sigma_px)).mean() > 5
+
+
+def test_drift_on_the_other_gelsight_costs_nothing_either():
+    p = SimParams(sensor_model="gelsight")
+    f = render_pattern_press(L, 0.5, 0.5, 40.0, params=replace(p, lighting_drift=0.15), seed=5)
+    g = render_pattern_press(L, 0.5, 0.5, 40.0, params=p, seed=5)
+    diff = np.abs(f.depth_mm - g.depth_mm)
+    # measured 0.006 mean, 0.035 at the 99th percentile; the largest differences (~0.6 mm) sit
+    # at the few pixels the brighter frame clips at 255 (0.4 % of them), which nothing can correct
+    assert diff.mean() < 0.01 and np.percentile(diff, 99) < 0.06
 
 
 # --- the other GelSight --------------------------------------------------------------------

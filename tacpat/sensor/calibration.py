@@ -236,7 +236,7 @@ _CLIPPED_LEVELS = (0, 255)
 
 
 def lighting_gain_offset(
-    rgb: np.ndarray, background_rgb: np.ndarray, rounds: int = 4
+    rgb: np.ndarray, background_rgb: np.ndarray, rounds: int = 6
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-channel ``(gain, offset)``, each (3,) float32, with ``rgb ~ gain * background + offset``.
 
@@ -245,43 +245,59 @@ def lighting_gain_offset(
     than it. Seen against the stale background, that change is a colour change at every pixel, and
     the gradient lookup turns it into a slope everywhere, which the Poisson solve integrates into
     millimetres of phantom depth. A change of the lighting scales each channel's light (gain) and
-    may shift the camera's black level (offset); a contact changes the colour of the pixels it
-    bends, in no relation to the background's own colour. So the fit is made on the whole frame and
-    made robust (least squares, then only pixels within 3 robust sigmas of the fit, a few rounds):
-    the gel the part does not bend (around a small contact, or under a flat face pressed evenly,
-    which shows the background) is most of the frame, and it alone decides the fit. Nothing here is
+    may shift the camera's black level (offset), the same way at every pixel; a contact changes
+    the colour of the pixels it bends, in no relation to the background's own colour. So the fit
+    is made on the whole frame (every 4th pixel) and made robust: least squares per channel, then
+    only the pixels that all three channels' fits explain within 3 robust sigmas (first of the
+    residuals, then, once the lighting change is out, of the frame's own pixel noise), a few
+    rounds. The gel the part does not bend (around a small contact, or under a flat face pressed
+    evenly, which shows the background) decides the fit; a broad, gentle colour change (a domed
+    gel pressed over half the view) changes at least one channel and stays out. Nothing here is
     sensor specific: the background's own spread of levels over the image (vignetting, the LED
     colours) separates gain from offset.
     """
     s = _LIGHTING_STRIDE_PX
-    x_all = background_rgb[::s, ::s].reshape(-1, 3).astype(np.float32)
-    y_all = rgb[::s, ::s].reshape(-1, 3).astype(np.float32)
-    gain = np.ones(3, np.float32)
-    offset = np.zeros(3, np.float32)
-    for c in range(3):
-        x, y = x_all[:, c], y_all[:, c]
-        keep = (y > _CLIPPED_LEVELS[0]) & (y < _CLIPPED_LEVELS[1]) & (x < _CLIPPED_LEVELS[1])
-        if keep.sum() < 16:
-            continue  # a black or saturated frame: unusable_reason says so
-        # start from a pure offset (the median change), so that the contact's pixels, a minority,
-        # are out of the first fit already
-        res = y - x - np.median(y[keep] - x[keep])
-        g, o = 1.0, float(np.median(y[keep] - x[keep]))
-        for _ in range(rounds):
-            spread = 1.4826 * float(np.median(np.abs(res[keep]))) + 0.5
-            inliers = keep & (np.abs(res) < 3.0 * spread)
-            if inliers.sum() < 16:
-                break
-            xi, yi = x[inliers], y[inliers]
-            var = float(np.var(xi))
-            if var < 1.0:  # a flat background channel: gain and offset cannot be told apart
-                g, o = 1.0, float(np.mean(yi - xi))
-            else:
-                g = float(np.mean((xi - xi.mean()) * (yi - yi.mean())) / var)
-                o = float(yi.mean() - g * xi.mean())
-            res = y - (g * x + o)
-        gain[c], offset[c] = g, o
-    return gain, offset
+    # channels as contiguous rows (3, N): the per-channel reductions below run along them
+    x = np.ascontiguousarray(background_rgb[::s, ::s].reshape(-1, 3).T, dtype=np.float32)
+    y = np.ascontiguousarray(rgb[::s, ::s].reshape(-1, 3).T, dtype=np.float32)
+    gain = np.ones((3, 1), np.float32)
+    offset = np.zeros((3, 1), np.float32)
+    # per-channel pixel noise of the frame: neighbouring pixels differ by sqrt(2) x the noise
+    step = np.abs(y[:, 1:] - y[:, :-1])
+    noise = 1.4826 * _row_median(step) / np.sqrt(2.0) + 0.5
+    valid = ((y > _CLIPPED_LEVELS[0]) & (y < _CLIPPED_LEVELS[1]) & (x < _CLIPPED_LEVELS[1])).all(axis=0)
+    if valid.sum() < 16:
+        return gain.ravel(), offset.ravel()  # a black or saturated frame: unusable_reason says so
+    x, y = x[:, valid], y[:, valid]
+    # start from a pure offset (the median change), so that the contact's pixels, a minority,
+    # are out of the first fit already
+    offset = _row_median(y - x)
+    for k in range(rounds):
+        res = y - (gain * x + offset)
+        if k < rounds // 2:
+            cut = 3.0 * (1.4826 * _row_median(np.abs(res)) + 0.5)
+        else:  # the lighting change is out: keep what the pixel noise explains (mode seeking)
+            cut = 1.5 * noise
+        inliers = (np.abs(res) < cut).all(axis=0)
+        n = int(np.count_nonzero(inliers))
+        if n < 16:
+            break
+        wgt = inliers.astype(np.float32)  # (weights, not indexing: 5 x faster here)
+        mx = (x @ wgt)[:, None] / n
+        my = (y @ wgt)[:, None] / n
+        dx = x - mx
+        var = ((dx * dx) @ wgt)[:, None] / n
+        cov = ((dx * (y - my)) @ wgt)[:, None] / n
+        # a flat background channel cannot tell gain from offset: an offset only
+        gain = np.where(var < 1.0, 1.0, cov / np.maximum(var, 1.0)).astype(np.float32)
+        offset = (my - gain * mx).astype(np.float32)
+    return gain.ravel(), offset.ravel()
+
+
+def _row_median(a: np.ndarray) -> np.ndarray:
+    """(R, 1) median of each row of a (R, N) array (upper median; np.median is 20 x slower here)."""
+    k = a.shape[1] // 2
+    return np.partition(a, k, axis=1)[:, k:k + 1]
 
 
 def lighting_corrected(rgb: np.ndarray, background_rgb: np.ndarray) -> np.ndarray:
