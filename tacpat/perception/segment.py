@@ -8,11 +8,13 @@ Nothing here compares with an absolute press depth. The segmenter works locally:
 
 1. contact, from colour (GelSight's own "flat" contact mode): pixels whose colour differs from the
    background by clearly more than the frame's own colour noise, after removing a global lighting
-   change (gain and offset per channel, fitted robustly); none -> "no contact". Without a
-   background, contact is read from the depth's own relief.
+   change (gain and offset per channel, fitted robustly: the same correction the sensor's depth was
+   reconstructed with) and the change's broad trend (a domed gel bends the whole contact gently);
+   none -> "no contact". Without a background, contact is read from the depth's own relief.
 2. the face: the upper envelope of the height map, a plane fitted robustly to the pixels not below
-   it, corrected by a smooth (normalized Gaussian) average of the face pixels, so a curved or
-   tilted face, or a slow drift of the reconstruction, does not read as relief;
+   it, corrected by the envelope of a large ball rolled over it from above, so a curved (domed) or
+   tilted face, or a slow drift of the reconstruction, does not read as relief, while the gel
+   beyond a cliff (the part's edge) stays below it;
 3. relief: ``rel = depth - face``; pixels below the face by more than ``recess_sigmas`` x its
    fine-detail noise (and ``recess_min_mm``) are low;
 4. the pattern outline: with ``top`` and ``bottom`` the highest and lowest relief within
@@ -104,6 +106,9 @@ class ClassicalSegmenter:
     contact_sigmas : float
         A pixel is in contact when its colour change exceeds this many times the frame's own
         colour noise (median change magnitude), so no sensor's colours are built in.
+    contact_trend_mm : float
+        The colour change's trend over this scale (a Gaussian) is taken out before the threshold:
+        a domed gel's broad, gentle change is not the pattern (:func:`colour_change`).
     min_contact_mm2 : float
         Less changed area than this is "no contact".
     recess_sigmas, recess_min_mm : float
@@ -118,8 +123,12 @@ class ClassicalSegmenter:
     min_step_fraction : float
         A pattern's step (local face minus floor) is at least this share of the frame's strongest
         steps (99th percentile), which leaves out the reconstruction's shallow halo.
-    face_sigma_mm : float
-        Scale of the local correction of the face (larger than a recess is wide).
+    face_ball_radius_mm, face_reach_mm : float
+        The face's local correction is the envelope of a ball of this radius rolled over the
+        height map from above, within this reach: it follows any face curved less than the ball
+        (a domed gel's cap, a gently curved part) and bridges a recess (sagging by width^2 / 8R,
+        0.02 mm over 4 mm), but lets the height fall from a cliff (the part's edge in view, or
+        the end of a domed gel's contact) only along the ball, so the gel beyond lies below it.
     min_component_mm2 : float
         Connected pieces of the mask smaller than this are noise.
     min_island_mm2 : float
@@ -134,9 +143,13 @@ class ClassicalSegmenter:
         ("two imprints in view") rather than read as one of them.
     absent_band_mm : float
         Band around the absent region that is not sensing window either (gel dragged down there).
+    absent_step_fraction : float
+        The absent region lies below the face by at least this share of the frame's strongest
+        steps (99th percentile of the local contrast).
     """
 
     contact_sigmas: float = 8.0
+    contact_trend_mm: float = 2.5
     min_contact_mm2: float = 0.2
     recess_sigmas: float = 6.0
     recess_min_mm: float = 0.015
@@ -144,12 +157,14 @@ class ClassicalSegmenter:
     floor_radius_mm: float = 0.5
     min_step_fraction: float = 0.05
     min_colour_share: float = 0.3
-    face_sigma_mm: float = 2.5
+    face_ball_radius_mm: float = 100.0
+    face_reach_mm: float = 10.0
     min_component_mm2: float = 0.05
     min_island_mm2: float = 0.15
     pattern_diameter_mm: float = 7.5
     second_imprint_mm2: float = 0.5
     absent_band_mm: float = 0.3
+    absent_step_fraction: float = 0.5
     name: str = "classical"
 
     def segment(self, frame: TactileFrame) -> Segmentation:
@@ -159,9 +174,11 @@ class ClassicalSegmenter:
         empty = np.zeros((h, w), bool)
         colour = None
         if frame.background_rgb is not None:
-            mag, colour_noise = colour_change(frame.rgb, frame.background_rgb)
+            mag, colour_noise = colour_change(frame.rgb, frame.background_rgb,
+                                              trend_sigma_px=self.contact_trend_mm / mpp)
             colour = (mag, colour_noise)
-        face, plane, noise_mm = face_surface(depth, mpp, self.face_sigma_mm, self.recess_min_mm)
+        face, plane, noise_mm = face_surface(depth, mpp, self.face_ball_radius_mm, self.recess_min_mm,
+                                             self.face_reach_mm)
         rel = depth - face
         thr = max(self.recess_sigmas * noise_mm, self.recess_min_mm)
         low = rel < -thr
@@ -192,9 +209,11 @@ class ClassicalSegmenter:
             # is lost in the reconstruction: such a closed piece of contact joins the mask, filled.
             candidate |= _colour_only_pieces(contact, candidate, mpp, self.min_component_mm2)
         # Where the part is absent the gel lies as far below the face as a recess floor or farther;
-        # the reconstruction's shallow halo around a recess does not.
+        # the reconstruction's shallow halo around a recess does not, nor the gentle sag of a
+        # curved face (a domed gel) that the face model leaves: deep is at least half the
+        # strongest step (a pattern's recess floor, or the part's edge).
         step = float(np.median(contrast[relief])) if relief.any() else thr
-        deep = rel < -max(thr, self.boundary_fraction * step)
+        deep = rel < -max(thr, self.boundary_fraction * step, self.absent_step_fraction * strong)
         absent = _absent(deep, mpp, self.pattern_diameter_mm)
         window = np.ones((h, w), bool)
         if absent.any():
@@ -310,32 +329,42 @@ def colour_contact(rgb: np.ndarray, background_rgb: np.ndarray, sigmas: float = 
     return cv2.morphologyEx(changed, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8)).view(bool)
 
 
-def colour_change(rgb: np.ndarray, background_rgb: np.ndarray,
-                  blur_sigma_px: float = 1.0) -> tuple[np.ndarray, float]:
+def colour_change(rgb: np.ndarray, background_rgb: np.ndarray, blur_sigma_px: float = 1.0,
+                  trend_sigma_px: float = 0.0) -> tuple[np.ndarray, float]:
     """(H, W) float32 magnitude of the colour change to the background, and its noise scale.
 
     A change of the lighting since the background was taken (LED drift, a stale background) is a
     gain and an offset per channel against the background's own colour; the sensor's colour
     difference removes it first, fitted robustly on the gel the part does not bend
     (:func:`tacpat.sensor.calibration.lighting_gain_offset`, the same correction the depth was
-    reconstructed with). The noise scale is the median change magnitude after that, so the rule
-    holds for any sensor's colours.
+    reconstructed with). With ``trend_sigma_px`` the change's broad trend (a Gaussian of that
+    sigma) is taken out too: a face pressed on a domed gel bends the whole contact gently, which
+    is contact but says nothing of the pattern, and would otherwise raise the noise scale above
+    the pattern's own change. The noise scale is the median change magnitude after that, so the
+    rule holds for any sensor's colours.
     """
     diff = colour_difference(rgb, background_rgb, blur_sigma_px)
+    if trend_sigma_px > 0:
+        diff -= cv2.GaussianBlur(diff, (0, 0), trend_sigma_px)
     mag = np.sqrt((diff * diff).sum(axis=2))
     # A change below half a grey level is no change, however clean the image (quantisation).
     return mag, max(float(np.median(mag)), 0.5)
 
 
-def face_surface(depth: np.ndarray, mm_per_px: float, sigma_mm: float = 2.5,
-                 min_mm: float = 0.015) -> tuple[np.ndarray, tuple, float]:
+def face_surface(depth: np.ndarray, mm_per_px: float, ball_radius_mm: float = 100.0,
+                 min_mm: float = 0.015, reach_mm: float = 10.0) -> tuple[np.ndarray, tuple, float]:
     """The face under the gel: (H, W) float32 height, the plane (a, b, c), and the height noise, mm.
 
     The face is the upper envelope of the height map (recesses and the free gel beyond the part are
     below it): a plane fitted to the pixels not clearly below the current estimate, a few times
-    over, then corrected by a normalized Gaussian average (``sigma_mm``) of the residual over those
-    same pixels, which follows a gently curved face or a slow drift of the reconstruction and
-    bridges a recess with the face around it. Computed on a ~0.25 mm grid (the face is smooth).
+    over, then corrected by the envelope of a ball of ``ball_radius_mm`` rolled over the residual
+    from above (a grey closing with a paraboloid, :func:`_ball_closing`). The ball touches every
+    point of a face curved less than itself (a tilted or domed face, a slow drift of the
+    reconstruction), bridges a recess, and leaves a cliff only along its own curve, so the gel
+    beyond the part's edge stays below the face for several millimetres. A Gaussian average of the
+    face pixels (the previous correction) could not follow a domed gel: on a slope, the average at
+    the edge of the pixels it keeps lies above them, so each round dropped more of the face.
+    Computed on a ~0.25 mm grid (the face is smooth).
     """
     h, w = depth.shape
     step = max(1, round(0.25 / mm_per_px))
@@ -358,21 +387,45 @@ def face_surface(depth: np.ndarray, mm_per_px: float, sigma_mm: float = 2.5,
             break
         a = np.column_stack([uu[keep], vv[keep], np.ones(int(keep.sum()), np.float32)])
         coef, *_ = np.linalg.lstsq(a, small[keep], rcond=None)
-    res = small - (coef[0] * uu + coef[1] * vv + coef[2])
-    s = max(sigma_mm / (step * mm_per_px), 0.5)
-    corr = np.zeros_like(res)
-    # Start from every pixel: the smooth average follows a domed gel or a drift, the recess (a dip
-    # narrower than the scale) falls below it and is left out in the next rounds.
-    keep = np.ones(res.shape, bool)
-    for _ in range(4):
-        wgt = keep.astype(np.float32)
-        num = cv2.GaussianBlur(res * wgt, (0, 0), s)
-        den = cv2.GaussianBlur(wgt, (0, 0), s)
-        corr = np.where(den > 1e-3, num / np.maximum(den, 1e-3), 0.0).astype(np.float32)
-        keep = (res - corr) > -tol
+    res = (small - (coef[0] * uu + coef[1] * vv + coef[2])).astype(np.float32)
+    cell_mm = step * mm_per_px
+    corr = _ball_closing(res, cell_mm, ball_radius_mm, reach_mm)
+    # the envelope is flat-topped over a bridged recess; a light smoothing rounds its corners
+    corr = cv2.GaussianBlur(corr, (0, 0), max(0.5 / cell_mm, 0.5))
     plane = tuple(float(c) for c in coef)
     face = _plane_image(plane, (h, w)) + cv2.resize(corr, (w, h), interpolation=cv2.INTER_LINEAR)
     return face.astype(np.float32), plane, noise
+
+
+def _ball_closing(height: np.ndarray, cell_mm: float, radius_mm: float, reach_mm: float) -> np.ndarray:
+    """Grey closing of ``height`` (mm) by a paraboloid of ``radius_mm``: a ball rolled over it from above.
+
+    The paraboloid ``(dx^2 + dy^2) / 2R`` is separable, so dilation and erosion are two 1-D passes
+    each, over offsets up to ``reach_mm``; the image border neither adds nor removes height.
+    """
+    k_max = max(1, round(reach_mm / cell_mm))
+
+    def morph(a: np.ndarray, dilate: bool) -> np.ndarray:
+        for axis in (0, 1):
+            n = a.shape[axis]
+            k_axis = min(k_max, n - 1)
+            pad = [(0, 0), (0, 0)]
+            pad[axis] = (k_axis, k_axis)
+            padded = np.pad(a, pad, constant_values=-np.inf if dilate else np.inf)
+            out = a.copy()
+            for k in range(1, k_axis + 1):
+                drop = np.float32((k * cell_mm) ** 2 / (2.0 * radius_mm))
+                for sign in (-k, k):
+                    idx = [slice(None), slice(None)]
+                    idx[axis] = slice(k_axis + sign, k_axis + sign + n)
+                    if dilate:
+                        np.maximum(out, padded[tuple(idx)] - drop, out=out)
+                    else:
+                        np.minimum(out, padded[tuple(idx)] + drop, out=out)
+            a = out
+        return a
+
+    return morph(morph(height.astype(np.float32), True), False)
 
 
 def _absent(low: np.ndarray, mm_per_px: float, pattern_diameter_mm: float) -> np.ndarray:
