@@ -79,3 +79,35 @@ def test_lighting_drift_against_a_stale_background_costs_the_mask_nothing(patter
     assert sb.reason is None and sa.reason is None
     assert _iou(sa.mask, sb.mask) > 0.97
     assert abs(int(sb.contact.sum()) - int(sa.contact.sum())) < 0.05 * sa.contact.sum()
+
+
+def test_face_follows_a_domed_gel_and_keeps_the_recess_relative_to_it():
+    # A flat face pressed on a domed gel (taxim's other GelSight, a ~57 mm sphere) reads as a cap;
+    # the recess is a dip relative to the cap around it. The old Gaussian average of the face pixels
+    # eroded any sloped face (measured: mean |relief| 0.056 mm on the cap, recess -0.206 of -0.25).
+    from tacpat.perception.segment import face_surface
+
+    h, w, mpp = 240, 320, 0.0634
+    v, u = np.mgrid[:h, :w]
+    r_mm = np.hypot(u - 160, v - 120) * mpp
+    recess = (np.abs(u - 135) < 12) & (np.abs(v - 105) < 16)
+    depth = (0.5 - r_mm ** 2 / (2 * 57.0) - 0.25 * recess).astype(np.float32)
+    face, _, _ = face_surface(depth, mpp)
+    rel = depth - face
+    cap = (r_mm < 5.0) & (np.hypot(u - 135, v - 105) > 30)
+    assert np.abs(rel[cap]).mean() < 0.02          # measured 0.009
+    assert np.median(rel[recess]) == pytest.approx(-0.25, abs=0.03)   # measured -0.241
+
+
+@pytest.mark.parametrize("pose", [(0.4, -0.3, 1.5), (1.5, 1.0, -2.0)])
+def test_second_gelsight_frame_segments_against_the_truth(pattern, pose):
+    # taxim's other GelSight: domed gel, its own colours and noise. Before: "no pattern in the
+    # contact" (the face model took the dome's flanks for absent part and swallowed the pattern).
+    from tacpat.pattern import rasterize_mask
+
+    f = render_pattern_press(pattern, *pose, params=SimParams(sensor_model="gelsight"), seed=3)
+    seg = ClassicalSegmenter().segment(f)
+    truth = rasterize_mask(pattern.triangles_mm, f.mm_per_px, f.shape_hw, *pose)
+    assert seg.reason is None
+    assert _iou(seg.mask, truth) > 0.4    # measured 0.51 and 0.47 (the Mini: ~0.87)
+    assert seg.window[truth].mean() > 0.95  # the pattern lies in the sensing window
