@@ -75,12 +75,6 @@ class IndexParams:
     def dilate_px(self, mm_per_px: float) -> int:
         return round(self.dilate_mm / mm_per_px)
 
-    def band_px(self, mm_per_px: float) -> int:
-        return round(self.edge_band_mm / mm_per_px)
-
-    def feature_radius_px(self, mm_per_px: float) -> int:
-        return round(0.5 * self.min_feature_mm / mm_per_px)
-
 
 @dataclass(frozen=True)
 class ImprintModel:
@@ -123,31 +117,6 @@ class ImprintModel:
         possible = offset(offset(shape, r + b), -r)
         return ([np.asarray(c, float) for c in sure.to_polygons()],
                 [np.asarray(c, float) for c in possible.to_polygons()])
-
-
-def fill_polygons_px(buf: np.ndarray, polys_mm: list[np.ndarray], x_mm: float, y_mm: float, theta_deg: float,
-                     mm_per_px: float, centre_px: float) -> np.ndarray:
-    """``buf`` (square uint8) cleared, then 1 inside ``polys_mm`` placed at a pose (even-odd, so holes
-    stay empty), with the pose relative to the image centre ``centre_px`` (as the scorer's crop);
-    the raster of :func:`tacpat.pattern.rasterize_mask` (pixel centres, 1/256 px vertices)."""
-    buf.fill(0)
-    if len(polys_mm) == 0:
-        return buf
-    t = np.deg2rad(theta_deg)
-    c, s_ = np.cos(t), np.sin(t)
-    rot = np.array([[c, s_], [-s_, c]])
-
-    def place(pts_mm: np.ndarray) -> np.ndarray:
-        pts = pts_mm @ rot
-        pts += (x_mm, y_mm)
-        pts *= 1.0 / mm_per_px
-        pts += centre_px
-        return np.round(pts * 256.0).astype(np.int32)
-
-    # (N, 3, 2) triangles in one product; contours of different lengths one by one.
-    fixed = list(place(polys_mm)) if isinstance(polys_mm, np.ndarray) else [place(c) for c in polys_mm]
-    cv2.fillPoly(buf, fixed, 1, lineType=cv2.LINE_8, shift=8)
-    return buf
 
 
 def sure_mask(model: ImprintModel, triangles_mm: np.ndarray, mm_per_px: float, shape_hw: tuple[int, int],
@@ -345,12 +314,17 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
     harm = np.empty((n, params.n_rings, N_PHASE_HARMONICS), np.complex64)
     area = np.empty(n, np.float32)
     cent = np.empty((n, 2), np.float32)
+    polys: dict[int, tuple[list, list]] = {}  # the imprint model's polygons, handed to the index
     for i, p in enumerate(patterns):
         m = library_mask(p.triangles_mm, mm_per_px, (size, size), 0.0, 0.0, 0.0, kernel)
         area[i] = m.sum()
         # The expected imprint: the sure part always shows, the rest of the pattern about half the
         # time (narrow pieces the gel may not enter); its centroid and profile are what a frame gives.
-        sure = m if model.plain else sure_mask(model, p.triangles_mm, mm_per_px, (size, size), 0.0, 0.0, 0.0)
+        if model.plain:
+            sure = m
+        else:
+            polys[i] = model.polygons(p.triangles_mm)
+            sure = sure_mask(model, p.triangles_mm, mm_per_px, (size, size), 0.0, 0.0, 0.0, polys[i][0])
         expected = 0.5 * (m.astype(np.float32) + sure.astype(np.float32))
         c_uv = mask_centroid_uv(expected)
         cent[i] = mm_from_px(c_uv, (size, size), mm_per_px)
@@ -362,10 +336,12 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
     # Principal axes of the library's descriptors: the projection keeps the distances that matter.
     _, _, vt = np.linalg.svd(raw - mean, full_matrices=False)
     basis = vt[:k].T.astype(np.float32)
-    return LibraryIndex(np.array([p.pattern_id for p in patterns], np.int64),
-                        [np.asarray(p.triangles_mm, float) for p in patterns], area, cent, radius_mm,
-                        ((raw - mean) @ basis).astype(np.float32), mean, basis, harm, float(mm_per_px),
-                        params, version)
+    index = LibraryIndex(np.array([p.pattern_id for p in patterns], np.int64),
+                         [np.asarray(p.triangles_mm, float) for p in patterns], area, cent, radius_mm,
+                         ((raw - mean) @ basis).astype(np.float32), mean, basis, harm, float(mm_per_px),
+                         params, version)
+    index._imprint_polys.update(polys)
+    return index
 
 
 # --------------------------------------------------------------------------------------- cache
@@ -483,9 +459,17 @@ class _Scorer:
             p = library_mask(self.index.triangles_mm[row], self.mm_per_px, self.shape, x_mm - self.centre_mm[0],
                              y_mm - self.centre_mm[1], theta_deg, self.index.kernel).view(np.uint8)
         else:
-            # The hot loop: the same raster as tacpat.pattern.rasterize_mask, into a reused buffer.
-            p = fill_polygons_px(self._buf, self.index.triangles_mm[row], x_mm - self.centre_mm[0],
-                                 y_mm - self.centre_mm[1], theta_deg, self.mm_per_px, self._half_px)
+            # The hot loop: the same raster as tacpat.pattern.rasterize_mask (pixel centres,
+            # 1/256 px vertices), drawn into a reused buffer, counted by OpenCV.
+            t = np.deg2rad(theta_deg)
+            c, s_ = np.cos(t), np.sin(t)
+            pts = self.index.triangles_mm[row] @ np.array([[c, s_], [-s_, c]])
+            pts += (x_mm - self.centre_mm[0], y_mm - self.centre_mm[1])
+            pts *= 1.0 / self.mm_per_px
+            pts += self._half_px
+            p = self._buf
+            p.fill(0)
+            cv2.fillPoly(p, list(np.round(pts * 256.0).astype(np.int32)), 1, lineType=cv2.LINE_8, shift=8)
         if not self.all_window:
             p = cv2.bitwise_and(p, self._win_u8)  # pattern pixels the sensor could not see do not count
         inter = cv2.countNonZero(cv2.bitwise_and(p, self._crop_u8))
