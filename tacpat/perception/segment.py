@@ -107,8 +107,9 @@ class ClassicalSegmenter:
         A pixel is in contact when its colour change exceeds this many times the frame's own
         colour noise (median change magnitude), so no sensor's colours are built in.
     contact_trend_mm : float
-        The colour change's trend over this scale (a Gaussian) is taken out before the threshold:
-        a domed gel's broad, gentle change is not the pattern (:func:`colour_change`).
+        The colour change's trend over this scale (a running median, which keeps the step along
+        the part's edge a step) is taken out before the threshold: a domed gel's broad, gentle
+        change is not the pattern (:func:`colour_change`).
     min_contact_mm2 : float
         Less changed area than this is "no contact".
     recess_sigmas, recess_min_mm : float
@@ -175,7 +176,7 @@ class ClassicalSegmenter:
         colour = None
         if frame.background_rgb is not None:
             mag, colour_noise = colour_change(frame.rgb, frame.background_rgb,
-                                              trend_sigma_px=self.contact_trend_mm / mpp)
+                                              trend_px=self.contact_trend_mm / mpp)
             colour = (mag, colour_noise)
         face, plane, noise_mm = face_surface(depth, mpp, self.face_ball_radius_mm, self.recess_min_mm,
                                              self.face_reach_mm)
@@ -345,25 +346,48 @@ def colour_contact(rgb: np.ndarray, background_rgb: np.ndarray, sigmas: float = 
 
 
 def colour_change(rgb: np.ndarray, background_rgb: np.ndarray, blur_sigma_px: float = 1.0,
-                  trend_sigma_px: float = 0.0) -> tuple[np.ndarray, float]:
+                  trend_px: float = 0.0) -> tuple[np.ndarray, float]:
     """(H, W) float32 magnitude of the colour change to the background, and its noise scale.
 
     A change of the lighting since the background was taken (LED drift, a stale background) is a
     gain and an offset per channel against the background's own colour; the sensor's colour
     difference removes it first, fitted robustly on the gel the part does not bend
     (:func:`tacpat.sensor.calibration.lighting_gain_offset`, the same correction the depth was
-    reconstructed with). With ``trend_sigma_px`` the change's broad trend (a Gaussian of that
-    sigma) is taken out too: a face pressed on a domed gel bends the whole contact gently, which
+    reconstructed with). With ``trend_px`` the change's broad trend (over that many
+    pixels) is taken out too: a face pressed on a domed gel bends the whole contact gently, which
     is contact but says nothing of the pattern, and would otherwise raise the noise scale above
-    the pattern's own change. The noise scale is the median change magnitude after that, so the
+    the pattern's own change. The trend is a running median (:func:`_robust_trend`), not a
+    Gaussian: the part's edge in view is a sharp step of colour that must stay out of the residual.
+    The noise scale is the median change magnitude after that, so the
     rule holds for any sensor's colours.
     """
     diff = colour_difference(rgb, background_rgb, blur_sigma_px)
-    if trend_sigma_px > 0:
-        diff -= cv2.GaussianBlur(diff, (0, 0), trend_sigma_px)
+    if trend_px > 0:
+        diff -= _robust_trend(diff, trend_px)
     mag = np.sqrt((diff * diff).sum(axis=2))
     # A change below half a grey level is no change, however clean the image (quantisation).
     return mag, max(float(np.median(mag)), 0.5)
+
+
+def _robust_trend(a: np.ndarray, scale_px: float) -> np.ndarray:
+    """(H, W, C) float32: the broad trend of ``a``, a running median over +-``scale_px``.
+
+    A median keeps a step a step: the sharp colour change along the part's edge in view stays in
+    the trend, where a Gaussian spread it over a band its own width wide, and the residual there
+    (as large as the step) raised the frame's colour noise scale six-fold in the cell's grasps,
+    which cut the pattern's own contact to a third. A pattern covers less than half of the window,
+    so the median passes over it too. Computed on a grid of about scale / 8 (the trend is smooth),
+    to the nearest grey level.
+    """
+    h, w = a.shape[:2]
+    step = max(1, int(scale_px // 8))
+    small = cv2.resize(a, (max(w // step, 1), max(h // step, 1)), interpolation=cv2.INTER_AREA)
+    k = 2 * max(1, round(scale_px / step)) + 1
+    # OpenCV's large-aperture median (constant time per pixel) takes 8-bit images: the change in
+    # grey levels, offset to 128, rounded to a level (below the noise floor of half a level).
+    levels = np.clip(np.rint(small + 128.0), 0, 255).astype(np.uint8)
+    trend = cv2.medianBlur(levels, k).astype(np.float32) - np.float32(128.0)
+    return cv2.resize(trend, (w, h), interpolation=cv2.INTER_LINEAR).reshape(a.shape)
 
 
 def face_surface(depth: np.ndarray, mm_per_px: float, ball_radius_mm: float = 100.0,
