@@ -57,7 +57,7 @@ def sort_and_pack(job: str, job_dir: str | None = None, seed: int = 0, fresh: bo
                 added = cell.load_job(folder)
                 log.info("job %s on %s: %d parts, %d already packed by earlier runs, %d laid on the "
                          "table now", job, cfg.cell.id, len(ctx.rows), run.progress.already_packed, added)
-                perception = PerceptionContext.create(library, cfg)
+                perception = PerceptionContext.create(library, cfg, echo=log.info)
                 tap_cell_camera(cell, lambda image: run.recording.record_depth(
                     image, cfg.flows.record_point_clouds))
                 progress = pack_tasks.LiveProgress(cfg.cell.id, job, run.progress.total)

@@ -161,6 +161,23 @@ def test_index_cache_round_trip_and_keying(small, tmp_path):
     assert cached.has_separability and len(list(cfg.resolve(cfg.perception.cache_dir).glob("perception-*.npz")))
 
 
+def test_a_first_index_build_says_so_and_how_far_it_is(small, tmp_path):
+    # A flow's first run builds the index for minutes: its log must say what it is doing.
+    from tacpat.perception import pipeline
+
+    lib, _, cfg, _ = small
+    pipeline._INDEX_MEMORY.clear()           # an index built by an earlier test is not a first build
+    said = []
+    get_index(lib, 0.0634, cfg.perception, tmp_path, echo=said.append)
+    assert said[0].startswith(f"building the perception index of library {lib.version}")
+    assert any(m.startswith(f"separability {len(lib.patterns)}/{len(lib.patterns)}") for m in said)
+    assert said[-1].startswith("perception index ready")
+    pipeline._INDEX_MEMORY.clear()
+    again = []
+    get_index(lib, 0.0634, cfg.perception, tmp_path, echo=again.append)   # from the disk cache
+    assert again == []
+
+
 def test_library_separability_is_the_closest_other_pattern(small):
     lib, _, cfg, _ = small
     idx = get_index(lib, 0.0634, cfg.perception, cfg.resolve(cfg.perception.cache_dir))

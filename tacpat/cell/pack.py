@@ -103,11 +103,12 @@ class PerceptionContext:
     config: object
 
     @classmethod
-    def create(cls, library, config) -> PerceptionContext:
+    def create(cls, library, config, echo=None) -> PerceptionContext:
+        """``echo(str)``: where to report building the index on a first run (see ``get_index``)."""
         from tacpat.perception.pipeline import get_index
 
         index = get_index(library, config.sensor.mm_per_px, config.perception,
-                          cache_dir=config.resolve(config.perception.cache_dir), show_progress=False)
+                          cache_dir=config.resolve(config.perception.cache_dir), show_progress=False, echo=echo)
         return cls(library, index, config)
 
 

@@ -54,7 +54,7 @@ def run(job_dir: Annotated[Path, typer.Argument(help="augmented job folder (with
     cfg = load_line_config(config)
     lib = require_library(None, cfg)
     job = JobContext.from_job_dir(job_dir, lib)
-    perception = PerceptionContext.create(lib, cfg)
+    perception = PerceptionContext.create(lib, cfg, echo=lambda msg: typer.echo(msg, err=True))
     tried: dict[str, int] = {}
     with open_cell(cfg, seed=seed, world_dir=world) as cell:
         cell.load_job(job_dir)

@@ -132,12 +132,14 @@ def rank_params(cfg: PerceptionConfig) -> RankParams:
 
 
 def get_index(library, mm_per_px: float, cfg: PerceptionConfig, cache_dir: Path | None = None,
-              separability: bool = True, show_progress: bool = True) -> LibraryIndex:
+              separability: bool = True, show_progress: bool = True, echo=None) -> LibraryIndex:
     """The library's index at ``mm_per_px``: from memory, the disk cache, or built (then cached).
 
     ``library`` is a :class:`tacpat.library.PatternLibrary` (``patterns``, ``version``). The cache
     file is ``<cache_dir>/perception-<key>.npz`` with the key hashing the library version, the pixel
     pitch and the index parameters, so a new library version or pitch never reuses stale data.
+    ``echo(str)``: where to say that a build starts and how far it is (a flow's logger: a first
+    run builds for minutes, which no progress bar shows in a log).
     """
     params = index_params(cfg)
     key = cache_key(str(library.version), mm_per_px, params)
@@ -145,16 +147,33 @@ def get_index(library, mm_per_px: float, cfg: PerceptionConfig, cache_dir: Path 
     path = Path(cache_dir) / f"perception-{key}.npz" if cache_dir is not None else None
     if idx is None and path is not None and path.is_file():
         idx = load_index(path, str(library.version), mm_per_px, params)
+    say = echo or (lambda _msg: None)
+    t0 = time.perf_counter()
     if idx is None:
+        say(f"building the perception index of library {library.version} at {mm_per_px} mm/px "
+            f"({len(library.patterns)} patterns; once, then cached in {path or 'memory'})")
         idx = build_index(list(library.patterns), str(library.version), mm_per_px, params)
         if path is not None and not separability:
             save_index(idx, path)
     if separability and not idx.has_separability:
         todo = np.nonzero(~np.isfinite(idx.nn_loss))[0]
+        say(f"measuring the separability of {len(todo)} patterns (each against its nearest rivals)")
+        done = [0]
+        tenth = max(1, len(todo) // 10)
+
+        def logged(advance):
+            def step(n=1):
+                advance(n)
+                done[0] += n
+                if done[0] % tenth == 0 or done[0] == len(todo):
+                    say(f"separability {done[0]}/{len(todo)} ({time.perf_counter() - t0:.0f} s)")
+            return step
+
         with progress_bar(f"library separability at {mm_per_px} mm/px", len(todo), show_progress) as adv:
-            idx.separability(progress=adv, rows=todo, rank=rank_params(cfg))
+            idx.separability(progress=logged(adv), rows=todo, rank=rank_params(cfg))
         if path is not None:
             save_index(idx, path)
+        say(f"perception index ready in {time.perf_counter() - t0:.0f} s")
     _INDEX_MEMORY[key] = idx
     return idx
 
