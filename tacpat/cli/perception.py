@@ -109,11 +109,13 @@ def format_summary_table(summary: dict) -> str:
         ex = s.get("exact_depth", {})
         epe = ex.get("pose_error", {})
         rej = ", ".join(f"{k} {v}" for k, v in s["rejected_by_reason"].items()) or "-"
+        exact = (f"{ex['share_correct']:>11.1%}{ex['identified_wrong']:>6}"
+                 f"{epe.get('xy_mm', {}).get('p95', nan):>8.3f}{epe.get('theta_deg', {}).get('p95', nan):>7.2f}"
+                 if ex else f"{'-':>11}{'-':>6}{'-':>8}{'-':>7}")   # --no-exact: not measured
         lines.append(
             f"{name:<14}{s['grasps']:>7}{s['share_correct']:>8.1%}{s['identified_wrong']:>6}"
             f"{xy.get('p95', nan):>8.3f}{xy.get('max', nan):>8.3f}{th.get('p95', nan):>7.2f}{th.get('max', nan):>7.2f} | "
-            f"{ex.get('share_correct', nan):>11.1%}{ex.get('identified_wrong', -1):>6}"
-            f"{epe.get('xy_mm', {}).get('p95', nan):>8.3f}{epe.get('theta_deg', {}).get('p95', nan):>7.2f}  {rej}")
+            f"{exact}  {rej}")
     return "\n".join(lines)
 
 
