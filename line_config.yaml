@@ -66,6 +66,7 @@ perception:                   # docs/perception.md
   dilate_mm: 0.0              # elliptical dilation of library masks
   edge_band_mm: 0.07          # imprint outline tolerance: within this of a pattern edge nothing counts
   min_feature_mm: 0.6         # pattern features narrower than this may not imprint (gel hardly enters)
+  min_sure_piece_mm2: 0.6     # a lone piece of what surely imprints smaller than this may not imprint
   shortlist: 200              # descriptor-nearest patterns that get the aligned IoU (a loose imprint needs many)
   max_theta_deg: 10.0         # in-plane rotations searched
   accept_fraction: 0.5        # identified only if loss < accept_fraction x the pattern's separation

@@ -105,6 +105,7 @@ class PerceptionConfig(_Section):
     dilate_mm: float = Field(0.0, ge=0)          # elliptical dilation of library masks
     edge_band_mm: float = Field(0.07, ge=0)      # imprint outline tolerance either way (0: plain IoU)
     min_feature_mm: float = Field(0.6, ge=0)     # narrower pattern features may not imprint
+    min_sure_piece_mm2: float = Field(0.6, ge=0)  # a smaller lone piece of the sure imprint is only possible
     shortlist: int = Field(200, ge=2)            # descriptor-nearest patterns given an aligned IoU
     max_theta_deg: float = Field(10.0, gt=0, le=180)
     accept_fraction: float = Field(0.5, gt=0, le=0.5)  # loss < accept_fraction x nn separation

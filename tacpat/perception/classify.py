@@ -62,6 +62,12 @@ class IndexParams:
         may not imprint: the gel hardly enters a narrow recess. Their absence from the imprint does
         not count against the pattern; likewise narrow gaps of face between recesses may read as
         recess. 0: every pattern pixel must imprint.
+    min_sure_piece_mm2 : float
+        A separate piece of what surely imprints smaller than this (a lone grid triangle, shrunk
+        and opened) is only possible: the gel enters it in some grasps and not at all in others
+        (measured: of 51 such pieces of 0.3-0.6 mm2 in 80 default grasps, 47 % not imprinted at
+        all; every piece of 0.6 mm2 or more fully). Counted as sure, a pattern whose lone triangle
+        did not imprint lost to its twin without one (pattern 450 read as 1057). 0: off.
     """
 
     dilate_mm: float = 0.0
@@ -71,6 +77,7 @@ class IndexParams:
     n_components: int = 40
     edge_band_mm: float = 0.0
     min_feature_mm: float = 0.0
+    min_sure_piece_mm2: float = 0.0
 
     def dilate_px(self, mm_per_px: float) -> int:
         return round(self.dilate_mm / mm_per_px)
@@ -93,10 +100,12 @@ class ImprintModel:
 
     band_mm: float
     feature_radius_mm: float
+    min_sure_piece_mm2: float = 0.0
 
     @classmethod
     def of(cls, params: IndexParams) -> ImprintModel:
-        return cls(float(params.edge_band_mm), 0.5 * float(params.min_feature_mm))
+        return cls(float(params.edge_band_mm), 0.5 * float(params.min_feature_mm),
+                   float(params.min_sure_piece_mm2))
 
     @property
     def plain(self) -> bool:
@@ -114,6 +123,9 @@ class ImprintModel:
             return cs.offset(delta, JoinType.Round, 2.0, 48) if delta != 0 else cs
 
         sure = offset(offset(shape, -(r + b)), r)
+        if self.min_sure_piece_mm2 > 0:
+            # a lone small piece may or may not imprint: only possible (IndexParams.min_sure_piece_mm2)
+            sure = CrossSection.compose([p for p in sure.decompose() if p.area() >= self.min_sure_piece_mm2])
         possible = offset(offset(shape, r + b), -r)
         return ([np.asarray(c, float) for c in sure.to_polygons()],
                 [np.asarray(c, float) for c in possible.to_polygons()])

@@ -124,7 +124,8 @@ _INDEX_MEMORY: dict[str, LibraryIndex] = {}
 
 
 def index_params(cfg: PerceptionConfig) -> IndexParams:
-    return IndexParams(dilate_mm=cfg.dilate_mm, edge_band_mm=cfg.edge_band_mm, min_feature_mm=cfg.min_feature_mm)
+    return IndexParams(dilate_mm=cfg.dilate_mm, edge_band_mm=cfg.edge_band_mm, min_feature_mm=cfg.min_feature_mm,
+                       min_sure_piece_mm2=cfg.min_sure_piece_mm2)
 
 
 def rank_params(cfg: PerceptionConfig) -> RankParams:
