@@ -21,7 +21,7 @@ from tacpat.library import PatternLibrary, load_library, save_library
 from tacpat.pattern import Pattern, rasterize_mask
 from tacpat.perception.classify import IndexParams, _Scorer, build_index, load_index, save_index
 from tacpat.perception.pipeline import get_index, identify_frame
-from tacpat.perception.register import pattern_outline_mm, register, register_contour
+from tacpat.perception.register import register
 from tacpat.perception.segment import ClassicalSegmenter, FastSamSegmenter
 from tacpat.sensor.sim import SimParams, render_pattern_press
 
@@ -194,16 +194,6 @@ def test_imprint_model_tolerates_a_lost_narrow_piece_but_not_a_foreign_one(small
     blob[20:40, 20:40] = True                               # imprint where no pattern is
     scorer = _Scorer(idx, blob, np.ones_like(blob))
     assert scorer.loss(row, 0.0, 0.0, 0.0) > 0.05
-
-
-def test_contour_registration_recovers_a_known_pose():
-    pat = load_library().patterns[12]
-    outline = pattern_outline_mm(pat.triangles_mm)
-    target = pose_points_mm(outline, 0.7, -0.4, 2.0)
-    normals = None
-    reg = register_contour(outline, target, (0.6, -0.3, 1.0), normals=normals)
-    assert np.hypot(reg.x_mm - 0.7, reg.y_mm + 0.4) < 1e-3 and abs(reg.theta_deg - 2.0) < 0.01
-    assert reg.fitness > 0.99
 
 
 def test_filterreg_recovers_a_small_offset_of_the_library_point_cloud():

@@ -39,7 +39,7 @@ from tacpat.perception.classify import (
     rank_candidates,
     save_index,
 )
-from tacpat.perception.register import Registration, pattern_outline_mm, register, register_contour
+from tacpat.perception.register import Registration, pattern_outline, register, register_contour
 from tacpat.perception.segment import (
     ClassicalSegmenter,
     Segmentation,
@@ -343,9 +343,8 @@ def _register(frame: TactileFrame, seg: Segmentation, pattern, version, init_pos
 
     vis = None if not seg.incomplete else visible
     if method == "contour":
-        outline = pattern_outline_mm(pattern.triangles_mm)
-        contour, normals = imprint_contour_mm(frame, seg)
-        return register_contour(outline, contour, init_pose, visible=vis, normals=normals)
+        contour, _ = imprint_contour_mm(frame, seg)
+        return register_contour(pattern_outline(pattern.triangles_mm), contour, init_pose, visible=vis)
     source = _PointClouds.get(pattern, str(version), cache_dir)
     target = frame.point_cloud_mm(seg.mask)
     return register(source, target, init_pose, method=method, voxel_mm=voxel_mm, visible=vis)

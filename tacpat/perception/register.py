@@ -16,9 +16,10 @@ ICP is not offered: in the projected clouds every normal is +z, which constrains
 Fitness and RMSE are computed the same way for every method (see :func:`fit_quality`).
 
 ``contour`` (ours, not in the paper) registers outlines instead of filled regions: the pattern's
-outline (triangle edges not shared by two triangles, sampled every 0.04 mm) against the imprint's
-sub-pixel outline (marching squares on the depth map at the segmentation level), by 2D ICP with
-closed-form (Kabsch) steps. Interior points carry no information about the pose; the outline does.
+outline (triangle edges not shared by two triangles, sampled every 0.04 mm, with outward normals)
+against the imprint's sub-pixel outline (marching squares on the segmentation's boundary field),
+by point-to-line 2D ICP that also fits how far the imprint's outline lies outside the pattern's
+(:func:`register_contour`). Interior points carry no information about the pose; the outline does.
 """
 
 from __future__ import annotations
@@ -45,6 +46,8 @@ class Registration:
     fitness : share of (visible) source points with a target point within ``inlier_mm``
     rmse_mm : RMS distance of those inliers
     method : which method produced it
+    outline_offset_mm : ``contour`` only: how far the imprint's outline lies outside the pattern's
+        (fitted with the pose), mm
     """
 
     T_sensor_pattern: np.ndarray
@@ -54,6 +57,7 @@ class Registration:
     fitness: float
     rmse_mm: float
     method: str
+    outline_offset_mm: float = 0.0
 
 
 def thin_planar(points_mm: np.ndarray, voxel_mm: float) -> np.ndarray:
@@ -157,80 +161,139 @@ def _icp(src: np.ndarray, tgt: np.ndarray, voxel_mm: float, method: str, max_ite
     return np.asarray(res.transformation)
 
 
-def pattern_outline_mm(triangles_mm: np.ndarray, step_mm: float = 0.04) -> np.ndarray:
-    """(M, 2) points along the outline of a union of edge-to-edge triangles, pattern frame, mm.
+@dataclass(frozen=True)
+class PatternOutline:
+    """The outline of a pattern, sampled, in the pattern frame.
+
+    Attributes
+    ----------
+    points_mm : (M, 2) float, points along the outline, mm
+    normals : (M, 2) float, unit normals pointing out of the pattern
+    corner_distance_mm : (M,) float, distance of each point from the nearest corner of the
+        outline (a vertex where it turns, or where pieces touch), mm
+    """
+
+    points_mm: np.ndarray
+    normals: np.ndarray
+    corner_distance_mm: np.ndarray
+
+
+def pattern_outline(triangles_mm: np.ndarray, step_mm: float = 0.04) -> PatternOutline:
+    """The outline of a union of edge-to-edge triangles: points every ``step_mm``, normals, corners.
 
     An edge shared by two triangles is interior; the others form the outline (the library's
-    triangles come from one triangulation, so shared edges coincide exactly).
+    triangles come from one triangulation, so shared edges coincide exactly). Each outline edge
+    belongs to one triangle, whose third vertex tells the inside.
     """
     tris = np.asarray(triangles_mm, float)
     edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    third = np.concatenate([tris[:, 2], tris[:, 0], tris[:, 1]])
     a, b = np.round(edges[:, 0], 6), np.round(edges[:, 1], 6)
     swap = (a[:, 0] > b[:, 0]) | ((a[:, 0] == b[:, 0]) & (a[:, 1] > b[:, 1]))
     key = np.where(swap[:, None], np.hstack([b, a]), np.hstack([a, b]))  # endpoint order fixed
     _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    outer = edges[counts[inv.ravel()] == 1]
-    pts = []
-    for a, b in outer:
-        n = max(2, int(np.ceil(np.linalg.norm(b - a) / step_mm)) + 1)
-        t = np.linspace(0.0, 1.0, n)[:-1, None]
+    outer = counts[inv.ravel()] == 1
+    pts, normals = [], []
+    directions: dict[tuple, list] = {}
+    for (a, b), c in zip(edges[outer], third[outer]):
+        length = float(np.linalg.norm(b - a))
+        d = (b - a) / length
+        n = np.array([d[1], -d[0]])
+        if np.dot(n, c - a) > 0:  # the triangle lies on the other side
+            n = -n
+        k = max(2, int(np.ceil(length / step_mm)) + 1)
+        t = np.linspace(0.0, 1.0, k)[:-1, None]
         pts.append(a + t * (b - a))
-    return np.concatenate(pts)
+        normals.append(np.repeat(n[None], k - 1, axis=0))
+        directions.setdefault(tuple(np.round(a, 6)), []).append(d)
+        directions.setdefault(tuple(np.round(b, 6)), []).append(-d)
+    # A vertex where the outline goes straight on (two collinear outline edges) is no corner.
+    corners = [v for v, ds in directions.items() if not (len(ds) == 2 and float(np.dot(ds[0], ds[1])) < -0.9999)]
+    points = np.concatenate(pts)
+    corner_d = (cKDTree(np.array(corners)).query(points)[0] if corners else np.full(len(points), np.inf))
+    return PatternOutline(points, np.concatenate(normals), corner_d)
 
 
-def register_contour(outline_pattern_mm: np.ndarray, contour_sensor_mm: np.ndarray,
-                     init_pose: tuple[float, float, float], visible=None, normals: np.ndarray | None = None,
-                     max_iterations: int = 30, max_distance_mm: float = 0.3,
-                     final_distance_mm: float = 0.1) -> Registration:
+def pattern_outline_mm(triangles_mm: np.ndarray, step_mm: float = 0.04) -> np.ndarray:
+    """(M, 2) points along the outline of a union of edge-to-edge triangles (:func:`pattern_outline`)."""
+    return pattern_outline(triangles_mm, step_mm).points_mm
+
+
+def register_contour(outline: PatternOutline, contour_sensor_mm: np.ndarray, init_pose: tuple[float, float, float],
+                     visible=None, max_iterations: int = 40, max_distance_mm: float = 0.3,
+                     final_distance_mm: float = 0.1, corner_trim_mm: float = 0.15,
+                     fit_offset: bool = True) -> Registration:
     """2D ICP of the pattern outline onto the imprint's sub-pixel outline (see the module docstring).
 
-    With ``normals`` (unit normals of the imprint outline) each step minimises point-to-line
-    distances (Gauss-Newton in x, y, theta), which does not pull points along the outline towards
-    the nearest contour vertex; without, point-to-point with closed-form (Kabsch) steps.
+    Each step minimises the distances, along the pattern outline's normals, from the posed outline
+    grown by ``offset_mm`` to the nearest imprint outline points (Gauss-Newton in x, y, theta and
+    the offset). Why the offset: the imprint's outline is a level of the relief between face and
+    floor, and how far that level lies outside the pattern's wall depends on the wall's slope in
+    the reconstruction (press depth, recess fill, blur, tilt): measured 0.03 mm on default frames,
+    0.05 at a 1 mm press, 0.1 with a recess fill of 0.3 or 0.9. Fitting the outline itself to such
+    a grown contour is biased wherever the contour is not seen all around (and correspondences are
+    cut at ``final_distance_mm``, so with a 0.1 mm offset half of them went, unevenly: 0.13 mm /
+    up to 4 deg off). The offset is the same all around, so it does not trade against the pose.
+    Outline points within ``corner_trim_mm`` of a corner are left out: the gel rounds corners
+    (measured: the imprint lies 0.02-0.03 mm inside the corner's two edges there, twice as
+    scattered).
+
+    Parameters
+    ----------
+    outline : the pattern's outline (:func:`pattern_outline`), pattern frame
+    contour_sensor_mm : (K, 2) imprint outline points, sensor frame, mm
+    init_pose : (x_mm, y_mm, theta_deg) initial pose
+    visible : optional callable (N, 2) sensor mm -> (N,) bool; outline points the sensor cannot see
+        are left out
+    fit_offset : fit the outline's offset (False: the imprint outline is taken as the pattern's)
     """
-    src = np.asarray(outline_pattern_mm, float)
+    if not isinstance(outline, PatternOutline):
+        raise TacpatError("register_contour needs the pattern's outline with normals; build it with "
+                          "tacpat.perception.register.pattern_outline(triangles_mm)")
     tgt = np.asarray(contour_sensor_mm, float)
-    if len(src) < 3 or len(tgt) < 3:
-        raise TacpatError("contour registration needs at least 3 outline points")
+    use = outline.corner_distance_mm > corner_trim_mm
+    if use.sum() < 6:  # a pattern all corners: keep every point rather than none
+        use = np.ones(len(outline.points_mm), bool)
+    src, src_n = outline.points_mm[use], outline.normals[use]
+    if len(src) < 6 or len(tgt) < 3:
+        raise TacpatError("contour registration needs at least 6 outline and 3 imprint outline points")
     tree = cKDTree(tgt)
-    x, y, theta = init_pose
+    x, y, theta = (float(v) for v in init_pose)
+    offset = 0.0
 
     def posed_at(x, y, theta):
-        c, s_ = np.cos(np.radians(theta)), np.sin(np.radians(theta))
-        return src @ np.array([[c, -s_], [s_, c]]).T + (x, y)
+        rot = np.array([[np.cos(np.radians(theta)), -np.sin(np.radians(theta))],
+                        [np.sin(np.radians(theta)), np.cos(np.radians(theta))]])
+        return src @ rot.T + (x, y), src_n @ rot.T
 
     for it in range(max_iterations):
-        posed = posed_at(x, y, theta)
+        posed, n = posed_at(x, y, theta)
         keep = np.ones(len(src), bool) if visible is None else visible(posed)
         # After the first steps only close correspondences: an outline piece the gel barely shows
         # (a small, shallow imprint) sits inside its true place and would pull the pose.
         reach = max_distance_mm if it < 5 else final_distance_mm
-        d, j = tree.query(posed, distance_upper_bound=reach)
+        d, j = tree.query(posed + offset * n, distance_upper_bound=reach)
         ok = keep & np.isfinite(d)
-        if ok.sum() < 3:
+        if ok.sum() < 6:
             break
-        p, q = posed[ok], tgt[j[ok]]
-        centre = np.array([x, y])
-        if normals is not None:
-            n = normals[j[ok]]
-            rel = p - centre
-            # residual n.(p - q); d/dtheta of p = J rel with J = [[0, -1], [1, 0]] (per radian)
-            a = np.column_stack([n[:, 0], n[:, 1], n[:, 1] * rel[:, 0] - n[:, 0] * rel[:, 1]])
-            b = -np.einsum("ij,ij->i", n, p - q)
-            sol = np.linalg.solve(a.T @ a + 1e-12 * np.eye(3), a.T @ b)  # normal equations, 3 x 3
-            dx, dy, dth = float(sol[0]), float(sol[1]), float(sol[2])
-        else:
-            pc, qc = p.mean(axis=0), q.mean(axis=0)
-            hm = (p - pc).T @ (q - qc)
-            dth = float(np.arctan2(hm[0, 1] - hm[1, 0], hm[0, 0] + hm[1, 1]))  # Kabsch in 2D
-            c, s_ = np.cos(dth), np.sin(dth)
-            t_new = qc - np.array([[c, -s_], [s_, c]]) @ (pc - centre)
-            dx, dy = float(t_new[0] - x), float(t_new[1] - y)
+        p, q, nk = posed[ok], tgt[j[ok]], n[ok]
+        rel = p - (x, y)
+        # residual n.(p + offset n - q); d/dtheta of p = J rel with J = [[0, -1], [1, 0]] (per radian)
+        cols = [nk[:, 0], nk[:, 1], nk[:, 1] * rel[:, 0] - nk[:, 0] * rel[:, 1]]
+        if fit_offset:
+            cols.append(np.ones(len(p)))
+        a = np.column_stack(cols)
+        b = -(np.einsum("ij,ij->i", nk, p - q) + offset)
+        sol = np.linalg.solve(a.T @ a + 1e-12 * np.eye(a.shape[1]), a.T @ b)  # normal equations
+        dx, dy, dth = float(sol[0]), float(sol[1]), float(sol[2])
+        if fit_offset:
+            offset += float(sol[3])
         x, y, theta = x + dx, y + dy, theta + float(np.degrees(dth))
         if it >= 5 and abs(dth) < 1e-5 and np.hypot(dx, dy) < 1e-4:  # 0.0006 deg, 0.1 um: converged
             break
-    posed = posed_at(x, y, theta)
+    posed, n = posed_at(x, y, theta)
+    grown = posed + offset * n
     if visible is not None:
-        posed = posed[visible(posed)]
-    fitness, rmse = fit_quality(posed, tgt, 0.1)
-    return Registration(T_from_pose_2d(x, y, theta), x, y, theta, fitness, rmse, "contour")
+        grown = grown[visible(posed)]
+    fitness, rmse = fit_quality(grown, tgt, 0.1)
+    return Registration(T_from_pose_2d(x, y, theta), x, y, theta, fitness, rmse, "contour", offset)

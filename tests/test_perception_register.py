@@ -1,0 +1,96 @@
+"""Contour registration: the pattern's pose from the imprint's outline (issue 8, hard cases).
+
+The imprint's outline lies outside the pattern's wall by an amount that depends on the wall's slope
+in the reconstruction (press depth, recess fill, blur, tilt); the registration fits that offset with
+the pose, so the pose is not biased by it. Frames come from the simulator (reconstructed depth);
+the truth is used only to check.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tacpat.coordinates import pose_points_mm, rotation_2d
+from tacpat.errors import TacpatError
+from tacpat.library import load_library
+from tacpat.perception.register import pattern_outline, pattern_outline_mm, register_contour
+from tacpat.perception.segment import ClassicalSegmenter, imprint_contour_mm
+from tacpat.sensor.sim import SimParams, render_pattern_press
+
+
+@pytest.fixture(scope="module")
+def pattern():
+    return load_library().patterns[12]
+
+
+def _grown(outline, offset_mm, x, y, theta):
+    """The outline at a pose, moved out along its normals by ``offset_mm`` (a uniformly grown imprint)."""
+    return pose_points_mm(outline.points_mm, x, y, theta) + offset_mm * outline.normals @ rotation_2d(theta).T
+
+
+def test_outline_normals_point_out_of_the_pattern(pattern):
+    from matplotlib.path import Path as MplPath
+
+    outline = pattern_outline(pattern.triangles_mm)
+    assert np.allclose(np.linalg.norm(outline.normals, axis=1), 1.0)
+    tris = [MplPath(t) for t in pattern.triangles_mm]
+    away = outline.corner_distance_mm > 0.05  # at a corner a step along one edge's normal meets the other
+    assert away.mean() > 0.8
+    pts, nrm = outline.points_mm[away], outline.normals[away]
+    outside_hit = np.zeros(len(pts), bool)
+    inside_hit = np.zeros(len(pts), bool)
+    for t in tris:
+        outside_hit |= t.contains_points(pts + 0.02 * nrm)
+        inside_hit |= t.contains_points(pts - 0.02 * nrm)
+    assert not outside_hit.any() and inside_hit.all()
+    assert np.array_equal(pattern_outline_mm(pattern.triangles_mm), outline.points_mm)
+    assert outline.corner_distance_mm.min() == pytest.approx(0.0, abs=1e-5)  # corners are sampled
+
+
+def test_contour_registration_recovers_a_known_pose(pattern):
+    outline = pattern_outline(pattern.triangles_mm)
+    target = _grown(outline, 0.0, 0.7, -0.4, 2.0)
+    reg = register_contour(outline, target, (0.6, -0.3, 1.0))
+    assert np.hypot(reg.x_mm - 0.7, reg.y_mm + 0.4) < 1e-3 and abs(reg.theta_deg - 2.0) < 0.01
+    assert abs(reg.outline_offset_mm) < 1e-3 and reg.fitness > 0.99
+
+
+def test_a_grown_imprint_seen_on_one_side_only_is_registered_without_bias(pattern):
+    # A recess fill of 0.3 or 0.9 grows the imprint's outline ~0.1 mm beyond the wall; where part of
+    # the outline does not show, fitting the pattern's outline to it directly was pulled towards the
+    # part that shows (measured 0.13 mm, up to 4 deg on such frames).
+    outline = pattern_outline(pattern.triangles_mm)
+    x, y, theta = 0.7, -0.4, 2.0
+    target = _grown(outline, 0.1, x, y, theta)
+    target = target[target[:, 0] < x + 1.0]  # the right-hand part of the outline did not imprint
+    init = (x - 0.05, y + 0.05, theta - 2.0)  # the aligned pose is coarse in theta
+    reg = register_contour(outline, target, init)
+    assert np.hypot(reg.x_mm - x, reg.y_mm - y) < 0.002 and abs(reg.theta_deg - theta) < 0.02
+    assert reg.outline_offset_mm == pytest.approx(0.1, abs=0.002)
+    # Taken as the pattern's own outline, the same contour moves the pose by tens of micrometres.
+    biased = register_contour(outline, target, init, fit_offset=False)
+    assert np.hypot(biased.x_mm - x, biased.y_mm - y) > 0.02
+
+
+@pytest.mark.parametrize("sim", [{"recess_fill": 0.3}, {"recess_fill": 0.9}, {"press_depth_mm": 1.0}, {}],
+                         ids=["fill0.3", "fill0.9", "press1.0", "default"])
+def test_simulated_frame_registers_within_0_05_mm_and_0_3_deg_of_the_truth(sim):
+    lib = load_library()
+    x, y, theta = 0.8, -0.6, 1.2
+    for k in (3, 20):
+        pat = lib.patterns[k]
+        frame = render_pattern_press(pat, x, y, theta, params=SimParams(**sim), seed=k)
+        seg = ClassicalSegmenter().segment(frame)
+        assert seg.reason is None
+        contour, _ = imprint_contour_mm(frame, seg)
+        # From a start as coarse as the classifier's aligned pose (p95 ~2 deg).
+        reg = register_contour(pattern_outline(pat.triangles_mm), contour, (x + 0.04, y - 0.03, theta + 2.0))
+        assert np.hypot(reg.x_mm - x, reg.y_mm - y) < 0.05, (k, reg)
+        assert abs(reg.theta_deg - theta) < 0.3, (k, reg)
+        assert 0.0 < reg.outline_offset_mm < 0.2
+
+
+def test_contour_registration_needs_the_outline_with_normals(pattern):
+    with pytest.raises(TacpatError, match="pattern_outline"):
+        register_contour(pattern_outline_mm(pattern.triangles_mm), np.zeros((10, 2)), (0.0, 0.0, 0.0))
