@@ -248,3 +248,16 @@ def test_cli_identify_bad_inputs_exit_2_with_a_clear_message(small, tmp_path):
     assert res.returncode == 2 and "--candidates" in res.stderr
     res = _cli("identify", str(good), "--library", str(tmp_path / "none.parquet"), "--config", str(cfg.source))
     assert res.returncode == 2 and "no pattern library" in res.stderr
+
+
+def test_recess_fill_frames_are_identified_with_the_registered_pose_on_the_truth(small):
+    # A prescribed recess fill grows the imprint's outline ~0.1 mm beyond the wall: the registered
+    # pose was 0.13-0.19 mm / up to 4.5 deg off and such frames were refused ("registration
+    # disagrees"); the registration now fits that offset with the pose.
+    lib, _, cfg, _ = small
+    x, y, theta = 0.4, -0.3, 1.5
+    for k, fill in ((5, 0.3), (11, 0.9)):
+        pat = lib.patterns[k]
+        r = identify_frame(_frame(pat, seed=k, params=SimParams(recess_fill=fill)), lib, config=cfg)
+        assert r.identified and r.pattern_id == pat.pattern_id, (fill, r.reason)
+        assert np.hypot(r.x_mm - x, r.y_mm - y) < 0.05 and abs(r.theta_deg - theta) < 0.3, (fill, r)
