@@ -21,7 +21,7 @@ from tacpat.library import PatternLibrary, load_library, save_library
 from tacpat.pattern import Pattern, rasterize_mask
 from tacpat.perception.classify import IndexParams, _Scorer, build_index, load_index, save_index
 from tacpat.perception.pipeline import get_index, identify_frame
-from tacpat.perception.register import pattern_outline_mm, register, register_contour
+from tacpat.perception.register import register
 from tacpat.perception.segment import ClassicalSegmenter, FastSamSegmenter
 from tacpat.sensor.sim import SimParams, render_pattern_press
 
@@ -213,16 +213,6 @@ def test_imprint_model_tolerates_a_lost_narrow_piece_but_not_a_foreign_one(small
     assert scorer.loss(row, 0.0, 0.0, 0.0) > 0.05
 
 
-def test_contour_registration_recovers_a_known_pose():
-    pat = load_library().patterns[12]
-    outline = pattern_outline_mm(pat.triangles_mm)
-    target = pose_points_mm(outline, 0.7, -0.4, 2.0)
-    normals = None
-    reg = register_contour(outline, target, (0.6, -0.3, 1.0), normals=normals)
-    assert np.hypot(reg.x_mm - 0.7, reg.y_mm + 0.4) < 1e-3 and abs(reg.theta_deg - 2.0) < 0.01
-    assert reg.fitness > 0.99
-
-
 def test_filterreg_recovers_a_small_offset_of_the_library_point_cloud():
     from tacpat.geometry import pattern_point_cloud_mm
 
@@ -275,3 +265,16 @@ def test_cli_identify_bad_inputs_exit_2_with_a_clear_message(small, tmp_path):
     assert res.returncode == 2 and "--candidates" in res.stderr
     res = _cli("identify", str(good), "--library", str(tmp_path / "none.parquet"), "--config", str(cfg.source))
     assert res.returncode == 2 and "no pattern library" in res.stderr
+
+
+def test_recess_fill_frames_are_identified_with_the_registered_pose_on_the_truth(small):
+    # A prescribed recess fill grows the imprint's outline ~0.1 mm beyond the wall: the registered
+    # pose was 0.13-0.19 mm / up to 4.5 deg off and such frames were refused ("registration
+    # disagrees"); the registration now fits that offset with the pose.
+    lib, _, cfg, _ = small
+    x, y, theta = 0.4, -0.3, 1.5
+    for k, fill in ((5, 0.3), (11, 0.9)):
+        pat = lib.patterns[k]
+        r = identify_frame(_frame(pat, seed=k, params=SimParams(recess_fill=fill)), lib, config=cfg)
+        assert r.identified and r.pattern_id == pat.pattern_id, (fill, r.reason)
+        assert np.hypot(r.x_mm - x, r.y_mm - y) < 0.05 and abs(r.theta_deg - theta) < 0.3, (fill, r)
