@@ -278,3 +278,27 @@ def test_recess_fill_frames_are_identified_with_the_registered_pose_on_the_truth
         r = identify_frame(_frame(pat, seed=k, params=SimParams(recess_fill=fill)), lib, config=cfg)
         assert r.identified and r.pattern_id == pat.pattern_id, (fill, r.reason)
         assert np.hypot(r.x_mm - x, r.y_mm - y) < 0.05 and abs(r.theta_deg - theta) < 0.3, (fill, r)
+
+
+@pytest.mark.parametrize("pattern_id, twin, pose, blur_mm, seed", [
+    (450, 1057, (-0.22845, 1.53049, -2.69740), 0.06, 1083110061),
+    (450, 1057, (-0.35851, -2.82084, -0.92281), 0.10, 2146617450),
+    (1031, 975, (-2.75615, -2.61971, -2.37415), 0.15, 1852926449),
+])
+def test_a_pattern_whose_lone_triangle_did_not_imprint_is_not_read_as_its_twin(pattern_id, twin, pose, blur_mm,
+                                                                              seed):
+    # Grasps of the blur campaigns (seed 3) that were read as the twin without the lone triangle
+    # while that triangle counted as surely imprinting; now it is only possible (min_sure_piece_mm2).
+    from dataclasses import replace
+
+    from tacpat.perception.classify import ImprintModel
+    from tacpat.perception.pipeline import index_params
+
+    cfg = load_line_config()
+    lib = load_library(cfg.resolve(cfg.library.catalog))
+    sure, _ = ImprintModel.of(index_params(cfg.perception)).polygons(lib.by_id(pattern_id).triangles_mm)
+    assert len(sure) == 1                               # the lone triangles are not sure
+    params = replace(SimParams.from_config(cfg.sensor), blur_sigma_mm=blur_mm)
+    r = identify_frame(render_pattern_press(lib.by_id(pattern_id), *pose, params=params, seed=seed), lib, config=cfg)
+    assert r.pattern_id != twin
+    assert r.status == "rejected" or r.pattern_id == pattern_id
