@@ -111,3 +111,19 @@ def test_second_gelsight_frame_segments_against_the_truth(pattern, pose):
     assert seg.reason is None
     assert _iou(seg.mask, truth) > 0.4    # measured 0.51 and 0.47 (the Mini: ~0.87)
     assert seg.window[truth].mean() > 0.95  # the pattern lies in the sensing window
+
+
+def test_a_far_piece_at_the_edge_of_the_window_is_not_a_second_imprint():
+    # The cell's grasps of the cylinder: the gel bending at the corner of its flat left a 0.58 mm2
+    # piece far from the pattern, and the whole grasp was refused as "two imprints in view".
+    from tacpat.perception.segment import _clean
+
+    mpp = 0.0634
+    low = np.zeros((240, 320), bool)
+    low[100:140, 100:140] = True                    # the pattern
+    low[10:22, 250:262] = True                      # 0.58 mm2, 9 mm away
+    outside = np.zeros_like(low)
+    assert _clean(low, mpp, 0.05, 7.5, outside)[1] == pytest.approx(144 * mpp ** 2)   # a second imprint
+    outside[:8, :] = True                           # ... unless it touches where the part is absent
+    mask, far_mm2 = _clean(low, mpp, 0.05, 7.5, outside)
+    assert far_mm2 == 0.0 and mask[120, 120] and not mask[15, 255]

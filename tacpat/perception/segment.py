@@ -232,7 +232,7 @@ class ClassicalSegmenter:
         # Inside a wide recess the gel floor is flat again (no colour change): such a hole of the
         # outline lies below its rim; an island of face inside the pattern does not.
         candidate = _fill_recess_holes(candidate, rel, bottom, window, mpp, self.min_island_mm2)
-        mask, far_mm2 = _clean(candidate, mpp, self.min_component_mm2, self.pattern_diameter_mm)
+        mask, far_mm2 = _clean(candidate, mpp, self.min_component_mm2, self.pattern_diameter_mm, ~window)
         if far_mm2 >= self.second_imprint_mm2:
             return Segmentation(np.zeros_like(mask), window,
                                 f"two imprints in view: a second one of {far_mm2:.2f} mm2 lies beyond "
@@ -517,10 +517,13 @@ def _plane_image(plane: tuple, shape_hw: tuple[int, int], v0: int = 0, u0: int =
 
 
 def _clean(low: np.ndarray, mm_per_px: float, min_component_mm2: float,
-           pattern_diameter_mm: float) -> tuple[np.ndarray, float]:
+           pattern_diameter_mm: float, outside: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """Drop specks and pieces far from the main pattern piece.
 
-    Returns the mask and the area (mm2) of the largest piece dropped for lying too far away.
+    Returns the mask and the area (mm2) of the largest piece dropped for lying too far away that
+    could be a second imprint: a piece touching ``outside`` (not sensing window: the part's edge,
+    the end of the contact) is the gel bending there, not an imprint (measured in the cell: the
+    corner of a cylinder's flat, 0.58 mm2, refused a whole grasp as "two imprints").
     """
     n, labels, stats, cents = cv2.connectedComponentsWithStats(low.astype(np.uint8), connectivity=8)
     if n <= 1:
@@ -533,7 +536,11 @@ def _clean(low: np.ndarray, mm_per_px: float, min_component_mm2: float,
     near = np.linalg.norm(cents[big] - cents[main], axis=1) * mm_per_px <= pattern_diameter_mm / 2
     keep = np.zeros(n, bool)
     keep[big[near]] = True
-    far_mm2 = float(areas_mm2[big[~near] - 1].max()) if (~near).any() else 0.0
+    far = big[~near]
+    if outside is not None and far.size:
+        edge = cv2.dilate(outside.view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
+        far = far[~np.isin(far, np.unique(labels[edge]))]
+    far_mm2 = float(areas_mm2[far - 1].max()) if far.size else 0.0
     return keep[labels], far_mm2
 
 
