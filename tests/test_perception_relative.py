@@ -124,6 +124,6 @@ def test_a_far_piece_at_the_edge_of_the_window_is_not_a_second_imprint():
     low[10:22, 250:262] = True                      # 0.58 mm2, 9 mm away
     outside = np.zeros_like(low)
     assert _clean(low, mpp, 0.05, 7.5, outside)[1] == pytest.approx(144 * mpp ** 2)   # a second imprint
-    outside[:8, :] = True                           # ... unless it touches where the part is absent
+    outside[:10, :] = True                          # ... unless it touches where the part is absent
     mask, far_mm2 = _clean(low, mpp, 0.05, 7.5, outside)
     assert far_mm2 == 0.0 and mask[120, 120] and not mask[15, 255]
