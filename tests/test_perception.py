@@ -19,7 +19,7 @@ from tacpat.errors import TacpatError
 from tacpat.frame import TactileFrame, save_frame
 from tacpat.library import PatternLibrary, load_library, save_library
 from tacpat.pattern import Pattern, rasterize_mask
-from tacpat.perception.classify import IndexParams, _Scorer, build_index, load_index, save_index
+from tacpat.perception.classify import IndexParams, Scorer, build_index, load_index, save_index
 from tacpat.perception.pipeline import get_index, identify_frame
 from tacpat.perception.register import pattern_outline_mm, register, register_contour
 from tacpat.perception.segment import ClassicalSegmenter, FastSamSegmenter
@@ -169,7 +169,7 @@ def test_library_separability_is_the_closest_other_pattern(small):
     # Brute force over a pose grid, with the same imprint loss (what pattern j surely imprints
     # against pattern k's model), can not beat the aligned loss by much.
     imprint = idx.sure_mask(j, (200, 200), 0.0, 0.0, 0.0)
-    scorer = _Scorer(idx, imprint, np.ones_like(imprint))
+    scorer = Scorer(idx, imprint, np.ones_like(imprint))
     best = min(scorer.loss(k, dx, dy, dt) for dx in np.linspace(-0.6, 0.6, 13) for dy in np.linspace(-0.6, 0.6, 13)
                for dt in (-2, 0, 2))
     assert idx.nn_loss[j] <= best + 0.02
@@ -186,13 +186,13 @@ def test_imprint_model_tolerates_a_lost_narrow_piece_but_not_a_foreign_one(small
     full = rasterize_mask(idx.triangles_mm[row], 0.0634, (200, 200))
     sure = idx.sure_mask(row, (200, 200), 0.0, 0.0, 0.0)
     assert (sure & ~full).sum() == 0 and 0 < sure.sum() < full.sum()
-    scorer = _Scorer(idx, full, np.ones_like(full))
+    scorer = Scorer(idx, full, np.ones_like(full))
     assert scorer.loss(row, 0.0, 0.0, 0.0) == 0.0           # the whole pattern imprinted
-    scorer = _Scorer(idx, sure, np.ones_like(sure))
+    scorer = Scorer(idx, sure, np.ones_like(sure))
     assert scorer.loss(row, 0.0, 0.0, 0.0) == 0.0           # only what surely imprints
     blob = full.copy()
     blob[20:40, 20:40] = True                               # imprint where no pattern is
-    scorer = _Scorer(idx, blob, np.ones_like(blob))
+    scorer = Scorer(idx, blob, np.ones_like(blob))
     assert scorer.loss(row, 0.0, 0.0, 0.0) > 0.05
 
 

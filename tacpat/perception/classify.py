@@ -21,6 +21,7 @@ between pattern j's ideal mask and its closest other pattern, computed with the 
 from __future__ import annotations
 
 import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -33,7 +34,7 @@ from tacpat.coordinates import mm_from_px, rotation_2d
 from tacpat.errors import TacpatError
 from tacpat.pattern import Pattern, rasterize_mask
 
-CACHE_FORMAT = 5  # bump when the cached arrays change meaning
+CACHE_FORMAT = 6  # bump when the cached arrays change meaning
 N_PHASE_HARMONICS = 16  # angular harmonics kept with their phase, to estimate the rotation
 
 
@@ -119,18 +120,115 @@ class ImprintModel:
                 [np.asarray(c, float) for c in possible.to_polygons()])
 
 
-def sure_mask(model: ImprintModel, triangles_mm: np.ndarray, mm_per_px: float, shape_hw: tuple[int, int],
-              x_mm: float, y_mm: float, theta_deg: float, sure_polys: list | None = None) -> np.ndarray:
-    """(H, W) bool: what a pattern at a pose (sensor-frame convention) surely imprints."""
-    from tacpat.coordinates import pose_points_mm, px_from_mm
+# Lookup cells per sensor pixel of the imprint model's table, and the fine raster it is made from.
+LUT_CELLS_PER_PX = 4
+_LUT_FINE = 2  # fine raster pixels per lookup cell
+# L1 growth, fine pixels, on top of fillPoly's own outline (half a fine pixel): 3.5 / 8 px in all. Against
+# the polygons drawn per pose, the mean loss differs by +0.0001 with 3 and by -0.0013 with 4 (320
+# (imprint, pattern, pose) triples on simulator frames, docs/perception.md).
+_LUT_GROW_FINE = 3
+LUT_CACHE_PATTERNS = 4096  # lookup tables kept in memory per index (LibraryIndex.imprint_lut)
 
-    polys = model.polygons(triangles_mm)[0] if sure_polys is None else sure_polys
-    img = np.zeros(shape_hw, np.uint8)
-    fixed = [np.round(px_from_mm(pose_points_mm(c, x_mm, y_mm, theta_deg), shape_hw, mm_per_px) * 256.0)
-             .astype(np.int32) for c in polys]
-    if fixed:
-        cv2.fillPoly(img, fixed, 1, lineType=cv2.LINE_8, shift=8)
-    return img.view(bool)
+
+@dataclass(frozen=True)
+class ImprintLut:
+    """A pattern's imprint model as a lookup table in the pattern frame (the scorer's hot loop).
+
+    ``cells`` (H, W) uint8: bit 0 set where the sure polygon is, bit 1 where the possible one is,
+    cell (i, j) at pattern-frame point ``origin_mm + (j, i) * step_mm``; at least a pixel of empty
+    cells on every side, so a clipped index reads "outside". A sensor pixel is taken to be in a
+    polygon when its centre falls in a set cell. The table holds each polygon grown by about half a
+    pixel in the L1 norm, which is what OpenCV's ``fillPoly`` does (the scanline fill plus the
+    Bresenham outline: measured on squares and diamonds), so the loss keeps the meaning it had when
+    the polygons were drawn per pose (docs/perception.md, speed).
+    ``sure_px``: the sure polygon's expected pixel count (its grown area in px^2).
+    """
+
+    cells: np.ndarray
+    origin_mm: tuple[float, float]
+    step_mm: float
+    sure_px: float
+
+    @classmethod
+    def of(cls, sure: list[np.ndarray], possible: list[np.ndarray], mm_per_px: float) -> ImprintLut:
+        step = mm_per_px / LUT_CELLS_PER_PX
+        fine_step = step / _LUT_FINE
+        grow_fine = _LUT_GROW_FINE
+        contours = list(sure) + list(possible)
+        pts = np.concatenate(contours) if contours else np.zeros((1, 2))
+        pad = 1.5 * mm_per_px
+        lo = pts.min(axis=0) - pad
+        w = int(np.ceil((pts.max(axis=0)[0] + pad - lo[0]) / step)) + 1
+        h = int(np.ceil((pts.max(axis=0)[1] + pad - lo[1]) / step)) + 1
+        cells = np.zeros((h, w), np.uint8)
+        sure_px = 0.0
+        for bit, polys in ((1, sure), (2, possible)):
+            if not len(polys):
+                continue
+            fine = np.zeros((h * _LUT_FINE, w * _LUT_FINE), np.uint8)
+            # fine pixel centre k <-> pattern-frame lo - step / 2 + (k + 0.5) * fine_step
+            fixed = [np.round(((np.asarray(c, float) - lo + step / 2) / fine_step - 0.5) * 256).astype(np.int32)
+                     for c in polys]
+            cv2.fillPoly(fine, fixed, 1, lineType=cv2.LINE_8, shift=8)
+            dist = cv2.distanceTransform((fine == 0).view(np.uint8), cv2.DIST_L1, 3)
+            grown = (dist <= grow_fine).astype(np.float32)
+            inside = cv2.resize(grown, (w, h), interpolation=cv2.INTER_AREA) >= 0.5
+            cells[inside] |= bit
+            if bit == 1:
+                sure_px = float(inside.sum()) / LUT_CELLS_PER_PX ** 2
+        return cls(cells, (float(lo[0]), float(lo[1])), float(step), sure_px)
+
+    def place(self, mm_per_px: float, shape_hw: tuple[int, int], x_mm: float, y_mm: float, theta_deg: float,
+              bit: int = 1) -> np.ndarray:
+        """(H, W) bool image (sensor-frame convention): pixels whose centre falls in a ``bit`` cell."""
+        h, w = shape_hw
+        v, u = np.mgrid[0:h, 0:w]
+        uv_mm = mm_from_px(np.stack([u.ravel(), v.ravel()], axis=1).astype(float), shape_hw, mm_per_px)
+        idx = _cell_indices(uv_mm.T.astype(np.float32), [self], np.array([x_mm], float), np.array([y_mm], float),
+                            np.array([theta_deg], float))[0]
+        return (self.cells.ravel()[idx] & bit).astype(bool).reshape(h, w)
+
+
+def _cell_indices(uv_mm: np.ndarray, luts: list[ImprintLut], x_mm: np.ndarray, y_mm: np.ndarray,
+                  theta_deg: np.ndarray, geometry: tuple | None = None) -> np.ndarray:
+    """Flat cell indices (B, N) of sensor points ``uv_mm`` (2, N) float32 for B placed tables.
+
+    ``luts`` holds one table (placed at all B poses) or B tables (one pose each; ``geometry``: their
+    origins x, y and shapes h, w as arrays, if known). Sensor point s is
+    pattern point R(-theta) (s - (x, y)); the nearest cell, clipped to the table's empty border.
+    One matrix product for all poses (the scorer's hot loop).
+    """
+    step = luts[0].step_mm  # the same for every table of an index
+    t = np.deg2rad(theta_deg)
+    c, s_ = np.cos(t) / step, np.sin(t) / step
+    if len(luts) == 1:
+        ox, oy = luts[0].origin_mm
+        h, w = luts[0].cells.shape
+    elif geometry is not None:
+        ox, oy, h, w = geometry
+    else:
+        ox = np.array([lut.origin_mm[0] for lut in luts])
+        oy = np.array([lut.origin_mm[1] for lut in luts])
+        hw = np.array([lut.cells.shape for lut in luts])
+        h, w = hw[:, 0], hw[:, 1]
+    b = t.size
+    a = np.empty((2 * b, 2), np.float32)  # rows: column j of pose k, then row i of pose k
+    a[0::2, 0], a[0::2, 1], a[1::2, 0], a[1::2, 1] = c, s_, -s_, c
+    off = np.empty((2 * b, 1), np.float32)
+    # +0.5 then truncation: the nearest cell (the clip keeps the argument >= 0)
+    off[0::2, 0] = -(c * x_mm + s_ * y_mm) - np.divide(ox, step) + 0.5
+    off[1::2, 0] = s_ * x_mm - c * y_mm - np.divide(oy, step) + 0.5
+    hi = np.empty((2 * b, 1), np.float32)
+    hi[0::2, 0], hi[1::2, 0] = np.subtract(w, 1), np.subtract(h, 1)
+    # broadcast products, not a matrix product: BLAS threads waking for a (2B x 2) product cost more
+    # than the product on a busy machine (measured)
+    ji = a[:, :1] * uv_mm[0]
+    ji += a[:, 1:] * uv_mm[1]
+    ji += off
+    np.maximum(ji, 0, out=ji)
+    np.minimum(ji, hi, out=ji)
+    ji = ji.astype(np.int32)
+    return ji[1::2] * (np.asarray(w, np.int32).reshape(-1, 1)) + ji[0::2]
 
 
 def structuring_element(radius_px: int) -> np.ndarray | None:
@@ -223,7 +321,11 @@ class LibraryIndex:
         self.kernel = structuring_element(self.params.dilate_px(self.mm_per_px))
         self.model = ImprintModel.of(self.params)
         self._imprint_polys: dict[int, tuple[list, list]] = {}
-        self._packed: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
+        self._luts: OrderedDict[int, ImprintLut] = OrderedDict()  # least recently used first
+        # every table in one flat array (row r's cells from lut_offset[r]) when all are made: one
+        # gather scores many patterns at once
+        self.lut_pool: np.ndarray | None = None
+        self.lut_offset: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.pattern_ids)
@@ -244,17 +346,43 @@ class LibraryIndex:
             self._imprint_polys[int(row)] = polys
         return polys
 
-    def packed_imprint_polygons(self, row: int) -> tuple[np.ndarray, np.ndarray, int]:
-        """Pattern ``row``'s sure and possible contours as one (M, 2) array, the split points and the
-        number of sure contours: placed at a pose by one matrix product (the scorer's hot loop)."""
-        packed = self._packed.get(int(row))
-        if packed is None:
-            sure, possible = self.imprint_polygons(row)
-            contours = list(sure) + list(possible)
-            pts = np.concatenate(contours) if contours else np.zeros((0, 2))
-            packed = (pts, np.cumsum([len(c) for c in contours])[:-1], len(sure))
-            self._packed[int(row)] = packed
-        return packed
+    def imprint_lut(self, row: int) -> ImprintLut:
+        """Pattern ``row``'s imprint model as a lookup table (:class:`ImprintLut`), made once.
+
+        At most ``LUT_CACHE_PATTERNS`` tables are kept (~90 kB each at 0.0634 mm/px): all of the
+        default library, the recently used ones of a larger one.
+        """
+        lut = self._luts.get(int(row))
+        if lut is None:
+            lut = ImprintLut.of(*self.imprint_polygons(row), self.mm_per_px)
+            self._luts[int(row)] = lut
+            while len(self._luts) > LUT_CACHE_PATTERNS:
+                self._luts.popitem(last=False)
+        elif self.lut_pool is None:
+            self._luts.move_to_end(int(row))
+        return lut
+
+    def pool_luts(self) -> bool:
+        """Put every pattern's table into :attr:`lut_pool` (made if missing; not beyond
+        ``LUT_CACHE_PATTERNS`` patterns). True if the pool exists."""
+        if self.lut_pool is None and len(self) <= LUT_CACHE_PATTERNS and not self.model.plain:
+            luts = [self.imprint_lut(r) for r in range(len(self))]
+            self._set_pool(np.concatenate([lut.cells.ravel() for lut in luts]),
+                           np.array([lut.cells.shape for lut in luts], np.int64),
+                           np.array([lut.origin_mm for lut in luts], float), np.array([lut.sure_px for lut in luts]),
+                           luts[0].step_mm)
+        return self.lut_pool is not None
+
+    def _set_pool(self, flat: np.ndarray, shapes: np.ndarray, origins: np.ndarray, sure_px: np.ndarray,
+                  step_mm: float) -> None:
+        offset = np.concatenate([[0], np.cumsum(shapes[:, 0] * shapes[:, 1])]).astype(np.int64)
+        self._luts.clear()
+        for r in range(len(self)):
+            cells = flat[offset[r]:offset[r + 1]].reshape(int(shapes[r, 0]), int(shapes[r, 1]))
+            self._luts[r] = ImprintLut(cells, (float(origins[r, 0]), float(origins[r, 1])), float(step_mm),
+                                       float(sure_px[r]))
+        self.lut_pool, self.lut_offset = flat, offset[:-1]
+        self._lut_geometry = (origins[:, 0], origins[:, 1], shapes[:, 0], shapes[:, 1], np.asarray(sure_px, float))
 
     def sure_mask(self, row: int, shape_hw: tuple[int, int], x_mm: float, y_mm: float,
                   theta_deg: float) -> np.ndarray:
@@ -262,8 +390,7 @@ class LibraryIndex:
         if self.model.plain:
             return library_mask(self.triangles_mm[row], self.mm_per_px, shape_hw, x_mm, y_mm, theta_deg,
                                 self.kernel)
-        return sure_mask(self.model, self.triangles_mm[row], self.mm_per_px, shape_hw, x_mm, y_mm, theta_deg,
-                         self.imprint_polygons(row)[0])
+        return self.imprint_lut(row).place(self.mm_per_px, shape_hw, x_mm, y_mm, theta_deg)
 
     def describe(self, profile: np.ndarray) -> np.ndarray:
         return (_raw_descriptor(profile) - self.pca_mean) @ self.pca_basis
@@ -314,7 +441,8 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
     harm = np.empty((n, params.n_rings, N_PHASE_HARMONICS), np.complex64)
     area = np.empty(n, np.float32)
     cent = np.empty((n, 2), np.float32)
-    polys: dict[int, tuple[list, list]] = {}  # the imprint model's polygons, handed to the index
+    polys: dict[int, tuple[list, list]] = {}  # the imprint model's polygons and tables, handed to the index
+    luts: dict[int, ImprintLut] = {}
     for i, p in enumerate(patterns):
         m = library_mask(p.triangles_mm, mm_per_px, (size, size), 0.0, 0.0, 0.0, kernel)
         area[i] = m.sum()
@@ -324,7 +452,10 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
             sure = m
         else:
             polys[i] = model.polygons(p.triangles_mm)
-            sure = sure_mask(model, p.triangles_mm, mm_per_px, (size, size), 0.0, 0.0, 0.0, polys[i][0])
+            lut = ImprintLut.of(*polys[i], mm_per_px)
+            if n - i <= LUT_CACHE_PATTERNS:  # keep what the index would keep
+                luts[i] = lut
+            sure = lut.place(mm_per_px, (size, size), 0.0, 0.0, 0.0)
         expected = 0.5 * (m.astype(np.float32) + sure.astype(np.float32))
         c_uv = mask_centroid_uv(expected)
         cent[i] = mm_from_px(c_uv, (size, size), mm_per_px)
@@ -341,6 +472,9 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
                          ((raw - mean) @ basis).astype(np.float32), mean, basis, harm, float(mm_per_px),
                          params, version)
     index._imprint_polys.update(polys)
+    for i in list(luts)[-LUT_CACHE_PATTERNS:]:
+        index._luts[i] = luts[i]
+    index.pool_luts()
     return index
 
 
@@ -354,8 +488,14 @@ def save_index(index: LibraryIndex, path: Path) -> Path:
     """Write the index atomically as .npz."""
     tris = np.concatenate(index.triangles_mm).astype(np.float32)
     counts = np.array([len(t) for t in index.triangles_mm], np.int64)
+    tables = {}
+    if index.pool_luts():  # the imprint model's tables (seconds to make, mostly empty: compressed)
+        luts = [index.imprint_lut(r) for r in range(len(index))]
+        tables = {"lut_pool": index.lut_pool, "lut_shapes": np.array([lut.cells.shape for lut in luts], np.int64),
+                  "lut_origins": np.array([lut.origin_mm for lut in luts], float),
+                  "lut_sure_px": np.array([lut.sure_px for lut in luts]), "lut_step_mm": luts[0].step_mm}
     return atomic_save_npz(
-        path, compressed=False, pattern_ids=index.pattern_ids, tris=tris, counts=counts,
+        path, compressed=True, **tables, pattern_ids=index.pattern_ids, tris=tris, counts=counts,
         area_px=index.area_px, centroid_mm=index.centroid_mm, radius_mm=index.radius_mm,
         descriptors=index.descriptors, pca_mean=index.pca_mean, pca_basis=index.pca_basis,
         harmonics=index.harmonics, mm_per_px=index.mm_per_px, version=np.str_(index.version),
@@ -371,10 +511,14 @@ def load_index(path: Path, version: str, mm_per_px: float, params: IndexParams) 
                 return None
             counts = d["counts"]
             tris = np.split(d["tris"].astype(float), np.cumsum(counts)[:-1])
-            return LibraryIndex(d["pattern_ids"], tris, d["area_px"], d["centroid_mm"], float(d["radius_mm"]),
-                                d["descriptors"], d["pca_mean"], d["pca_basis"], d["harmonics"],
-                                float(d["mm_per_px"]),
-                                params, str(d["version"]), d["nn_loss"].copy(), d["nn_id"].copy())
+            index = LibraryIndex(d["pattern_ids"], tris, d["area_px"], d["centroid_mm"], float(d["radius_mm"]),
+                                 d["descriptors"], d["pca_mean"], d["pca_basis"], d["harmonics"],
+                                 float(d["mm_per_px"]),
+                                 params, str(d["version"]), d["nn_loss"].copy(), d["nn_id"].copy())
+            if "lut_pool" in d.files:
+                index._set_pool(d["lut_pool"], d["lut_shapes"], d["lut_origins"], d["lut_sure_px"],
+                                float(d["lut_step_mm"]))
+            return index
     except (OSError, KeyError, ValueError):
         return None
 
@@ -392,7 +536,7 @@ class Candidate:
     refined: bool = False
 
 
-class _Scorer:
+class Scorer:
     """IoU loss of the imprint against a library pattern at a pose, on a crop around the imprint."""
 
     def __init__(self, index: LibraryIndex, mask: np.ndarray, window: np.ndarray, incomplete: bool = False):
@@ -414,7 +558,6 @@ class _Scorer:
         self.crop, self.win = crop, win
         self._crop_u8, self._win_u8 = crop.view(np.uint8), win.view(np.uint8)
         self._buf = np.zeros((size, size), np.uint8)
-        self._buf2 = np.zeros((size, size), np.uint8)
         self._half_px = (size - 1) / 2.0
         self.all_window = bool(win.all())
         self.n_outside = int(mask.sum() - crop.sum())  # imprint pixels beyond the crop count as union
@@ -425,6 +568,88 @@ class _Scorer:
         self.centroid_mm = mm_from_px(c_uv, (h, w), self.mm_per_px)
         self.centroid_uv_crop = c_uv - np.array([u0, v0])
         self.evals = 0
+        # Crop pixels as points relative to the crop's centre (mm), for the imprint model's tables.
+        vi, ui = np.nonzero(crop)
+        self._imprint_uv_mm = (np.stack([ui, vi]) - half).astype(np.float32) * np.float32(self.mm_per_px)
+        vo, uo = np.nonzero(~win)
+        self._unseen_uv_mm = (np.stack([uo, vo]) - half).astype(np.float32) * np.float32(self.mm_per_px)
+        # every other pixel row and column, for ranking (coarse_losses)
+        sub = ((ui % 2) == 0) & ((vi % 2) == 0)
+        self._coarse_uv_mm = np.ascontiguousarray(self._imprint_uv_mm[:, sub])
+        self._coarse_weight = float(ui.size) / max(int(sub.sum()), 1)
+        sub_o = ((uo % 2) == 0) & ((vo % 2) == 0)
+        self._coarse_unseen_uv_mm = np.ascontiguousarray(self._unseen_uv_mm[:, sub_o])
+        self._coarse_unseen_weight = float(uo.size) / max(int(sub_o.sum()), 1)
+
+    def losses(self, row: int, x_mm, y_mm, theta_deg, count: bool = True) -> np.ndarray:
+        """Imprint-model losses of pattern ``row`` at B poses (arrays or scalars), in one pass: (B,).
+
+        ``1 - |I & sure| / (|sure| + |I - possible|)`` (:class:`ImprintModel`): the imprint's pixels
+        are looked up in the pattern's :class:`ImprintLut`; ``|sure|`` is the sure polygon's pixel
+        count, less what falls outside the sensing window.
+        """
+        x = np.atleast_1d(np.asarray(x_mm, float))
+        y = np.atleast_1d(np.asarray(y_mm, float))
+        t = np.atleast_1d(np.asarray(theta_deg, float))
+        if count:
+            self.evals += x.size
+        return self._model_losses([self.index.imprint_lut(row)], x, y, t, self._imprint_uv_mm,
+                                  self._unseen_uv_mm)
+
+    def row_losses(self, rows, x_mm, y_mm, theta_deg, coarse: bool = False) -> np.ndarray:
+        """Imprint-model losses of several patterns, one pose each: (C,).
+
+        ``coarse``: on every other pixel row and column of the imprint, counts scaled (a quarter of
+        the work; it ranks candidates, the best are scored again in full).
+        """
+        self.evals += len(rows)
+        luts = [self.index.imprint_lut(r) for r in rows]
+        args = (np.asarray(x_mm, float), np.asarray(y_mm, float), np.asarray(theta_deg, float))
+        rows = np.asarray(rows, np.int64)
+        if coarse:
+            return self._model_losses(luts, *args, self._coarse_uv_mm, self._coarse_unseen_uv_mm,
+                                      self._coarse_weight, self._coarse_unseen_weight, rows=rows)
+        return self._model_losses(luts, *args, self._imprint_uv_mm, self._unseen_uv_mm, rows=rows)
+
+    def _model_losses(self, luts, x, y, t, imprint_uv, unseen_uv, weight: float = 1.0,
+                      unseen_weight: float = 1.0, rows: np.ndarray | None = None) -> np.ndarray:
+        x = x - self.centre_mm[0]
+        y = y - self.centre_mm[1]
+        pooled = rows is not None and len(luts) > 1 and self.index.lut_pool is not None
+        geometry = tuple(g[rows] for g in self.index._lut_geometry) if pooled else None
+        idx = _cell_indices(imprint_uv, luts, x, y, t, geometry and geometry[:4])
+        b = idx.shape[0]
+        # counts of the cell codes 0-3 (bit 0 sure, bit 1 possible) per pose
+        if len(luts) == 1:
+            vals = luts[0].cells.ravel().take(idx)
+            if b == 1:
+                codes = np.bincount(vals[0], minlength=4)[None, :]
+            else:
+                codes = np.bincount((vals + (4 * np.arange(b, dtype=np.int32))[:, None]).ravel(),
+                                    minlength=4 * b).reshape(b, 4)
+        elif pooled:
+            vals = self.index.lut_pool.take(idx + self.index.lut_offset[rows][:, None])
+            codes = np.bincount((vals + (4 * np.arange(b, dtype=np.int32))[:, None]).ravel(),
+                                minlength=4 * b).reshape(b, 4)
+        else:
+            codes = np.array([np.bincount(lut.cells.ravel().take(ix), minlength=4) for lut, ix in zip(luts, idx)])
+        hit = (codes[:, 1] + codes[:, 3]) * weight
+        in_possible = (codes[:, 2] + codes[:, 3]) * weight
+        if pooled:
+            n_sure = geometry[4]
+        else:
+            n_sure = np.array([lut.sure_px for lut in luts]) if len(luts) > 1 else np.full(b, luts[0].sure_px)
+        if unseen_uv.shape[1]:  # what the sensor could not see does not count
+            uidx = _cell_indices(unseen_uv, luts, x, y, t, geometry and geometry[:4])
+            if len(luts) == 1:
+                n_sure = n_sure - unseen_weight * np.count_nonzero(luts[0].cells.ravel().take(uidx) & 1, axis=1)
+            else:
+                n_sure = n_sure - unseen_weight * np.array([np.count_nonzero(lut.cells.ravel().take(ix) & 1)
+                                                     for lut, ix in zip(luts, uidx)])
+        denom = n_sure + (self._n_crop - in_possible + self.n_outside)
+        # hit can exceed the expected sure count by a pixel or two (its raster at this pose): loss 0
+        loss = 1.0 - hit / np.maximum(denom, 1e-9)
+        return np.where(denom > 0, np.clip(loss, 0.0, 1.0), 1.0)
 
     def loss(self, row: int, x_mm: float, y_mm: float, theta_deg: float) -> float:
         """Loss of the imprint against pattern ``row`` at pose (x_mm, y_mm, theta_deg).
@@ -433,28 +658,7 @@ class _Scorer:
         """
         self.evals += 1
         if not self.index.model.plain:
-            pts_mm, splits, n_sure = self.index.packed_imprint_polygons(row)
-            t = np.deg2rad(theta_deg)
-            c, s_ = np.cos(t), np.sin(t)
-            scale = 256.0 / self.mm_per_px
-            # rotate, move, to 1/256 px in one affine product (the raster of rasterize_mask)
-            a = np.array([[c * scale, s_ * scale], [-s_ * scale, c * scale]])
-            b = ((x_mm - self.centre_mm[0]) * scale + 256.0 * self._half_px,
-                 (y_mm - self.centre_mm[1]) * scale + 256.0 * self._half_px)
-            fixed = np.split((pts_mm @ a + b).round().astype(np.int32), splits)
-            sure, possible = self._buf, self._buf2
-            sure.fill(0)
-            possible.fill(0)
-            if n_sure:
-                cv2.fillPoly(sure, fixed[:n_sure], 1, lineType=cv2.LINE_8, shift=8)
-            if len(fixed) > n_sure:
-                cv2.fillPoly(possible, fixed[n_sure:], 1, lineType=cv2.LINE_8, shift=8)
-            if not self.all_window:
-                sure = cv2.bitwise_and(sure, self._win_u8)  # what the sensor could not see does not count
-            hit = cv2.countNonZero(cv2.bitwise_and(sure, self._crop_u8))
-            stray = self._n_crop - cv2.countNonZero(cv2.bitwise_and(possible, self._crop_u8)) + self.n_outside
-            denom = cv2.countNonZero(sure) + stray
-            return 1.0 - hit / denom if denom else 1.0
+            return float(self.losses(row, x_mm, y_mm, theta_deg, count=False)[0])
         if self.index.kernel is not None:
             p = library_mask(self.index.triangles_mm[row], self.mm_per_px, self.shape, x_mm - self.centre_mm[0],
                              y_mm - self.centre_mm[1], theta_deg, self.index.kernel).view(np.uint8)
@@ -525,34 +729,42 @@ class _Scorer:
                 break
         return x_mm, y_mm
 
+    def pose_losses(self, row: int, poses: list[tuple[float, float, float]]) -> list[float]:
+        """:meth:`loss` at several poses of one pattern (one pass with the imprint model)."""
+        if self.index.model.plain:
+            return [self.loss(row, x, y, t) for x, y, t in poses]
+        xs, ys, ts = (np.array(c, float) for c in zip(*poses))
+        return self.losses(row, xs, ys, ts).tolist()
+
     def refine(self, cand: Candidate, step_px: float = 0.5, step_deg: float = 0.5,
                levels: int = 2) -> Candidate:
         """Pattern search on the exact IoU loss in (x, y, theta), halving the steps each level."""
         x, y, t, best = cand.x_mm, cand.y_mm, cand.theta_deg, cand.loss
         # The polar correlation can miss the rotation by a few degrees on nearly symmetric
-        # patterns: probe wider turns (re-centred) before the local search.
-        for dt in (-2.0, -1.0, 1.0, 2.0):
-            xi, yi = self.initial_pose(cand.row, t + dt) if not self.incomplete else (x, y)
-            li = self.loss(cand.row, xi, yi, t + dt)
-            if li < best:
-                best, x, y, t = li, xi, yi, t + dt
+        # patterns: probe wider turns (re-centred) before the local search. The probes go in
+        # order, each from the rotation the previous ones left: the ones after an improvement are
+        # scored again from there.
+        probes = [-2.0, -1.0, 1.0, 2.0]
+        while probes:
+            poses = [(*(self.initial_pose(cand.row, t + dt) if not self.incomplete else (x, y)), t + dt)
+                     for dt in probes]
+            losses = self.pose_losses(cand.row, poses)
+            better = next((k for k, li in enumerate(losses) if li < best), None)
+            if better is None:
+                break
+            best, (x, y, t) = losses[better], poses[better]
+            probes = probes[better + 1:]
         s_mm, s_deg = step_px * self.mm_per_px, step_deg
         for _ in range(levels):
             for _ in range(8):
                 moves = ((s_mm, 0, 0), (-s_mm, 0, 0), (0, s_mm, 0), (0, -s_mm, 0), (0, 0, s_deg), (0, 0, -s_deg))
-                trials = [(self.loss(cand.row, x + dx, y + dy, t + dt), dx, dy, dt) for dx, dy, dt in moves]
-                l_new, dx, dy, dt = min(trials)
+                losses = self.pose_losses(cand.row, [(x + dx, y + dy, t + dt) for dx, dy, dt in moves])
+                l_new, dx, dy, dt = min((li, *m) for li, m in zip(losses, moves))
                 if l_new >= best:
                     break
                 best, x, y, t = l_new, x + dx, y + dy, t + dt
             s_mm, s_deg = s_mm / 2, s_deg / 2
         return Candidate(cand.row, best, x, y, t, refined=True)
-
-
-def pose_loss(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, row: int, x_mm: float, y_mm: float,
-              theta_deg: float, incomplete: bool = False) -> float:
-    """The loss identification uses, of the imprint ``mask`` against pattern ``row`` at one pose."""
-    return _Scorer(index, mask, window, incomplete).loss(int(row), x_mm, y_mm, theta_deg)
 
 
 @lru_cache(maxsize=8)
@@ -571,7 +783,9 @@ def _best_rotations_deg(harm_a: np.ndarray, harm_b: np.ndarray, max_theta_deg: f
     """
     cross = np.einsum("rk,crk->ck", harm_a, np.conj(harm_b))  # (C, K)
     grid_deg, basis = _rotation_basis(float(max_theta_deg), cross.shape[1])
-    corr = (cross @ basis).real  # (C, G)
+    # einsum's own loop, not BLAS: waking BLAS threads for this small product took milliseconds on a
+    # busy machine (measured)
+    corr = np.einsum("ck,kg->cg", cross.astype(basis.dtype), basis).real  # (C, G)
     i = np.argmax(corr, axis=1)
     inner = (i > 0) & (i < corr.shape[1] - 1)
     ic = np.clip(i, 1, corr.shape[1] - 2)
@@ -608,10 +822,27 @@ class RankParams:
     max_refined: int = 8
 
 
+def _coarse_candidates(scorer: Scorer, rows: np.ndarray, thetas: np.ndarray, params: RankParams) -> list:
+    """Every shortlisted pattern at its centroid pose and estimated rotation, scored on a quarter of
+    the imprint's pixels; the best ``3 * max_refined`` (at least 24) scored again in full, so what is
+    refined (the best in full) is what the full score would pick."""
+    t = np.deg2rad(thetas)
+    c, s_ = np.cos(t), np.sin(t)
+    m = scorer.index.centroid_mm[rows].astype(float)
+    # initial_pose for all rows at once: the mask's centroid on the imprint's
+    xs = scorer.centroid_mm[0] - (c * m[:, 0] - s_ * m[:, 1])
+    ys = scorer.centroid_mm[1] - (s_ * m[:, 0] + c * m[:, 1])
+    losses = scorer.row_losses(rows, xs, ys, thetas, coarse=True)
+    top = np.argsort(losses, kind="stable")[:max(3 * params.max_refined, 24)]
+    losses[top] = scorer.row_losses(rows[top], xs[top], ys[top], thetas[top])
+    return [Candidate(int(r), float(lo), float(x), float(y), float(th))
+            for r, lo, x, y, th in zip(rows, losses, xs, ys, thetas)]
+
+
 def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, rows: np.ndarray | None,
                     params: RankParams = RankParams(), exclude_row: int | None = None,
                     stats: dict | None = None, incomplete: bool = False,
-                    robust: bool = False) -> list[Candidate]:
+                    robust: bool = False, scorer: Scorer | None = None) -> list[Candidate]:
     """Candidates sorted by aligned IoU loss, best first (the refined ones are exact).
 
     Parameters
@@ -626,8 +857,10 @@ def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, r
         centroid; the IoU counts only what the sensor could see
     robust : place candidates by the trimmed centroid too (slower; for imprints that lost pieces)
     stats : if given, receives ``shortlist_rows`` and ``evals``
+    scorer : a :class:`Scorer` of this mask and window, if the caller has one (it crops the mask once)
     """
-    scorer = _Scorer(index, mask, window, incomplete)
+    if scorer is None or scorer.incomplete != incomplete:
+        scorer = Scorer(index, mask, window, incomplete)
     profile = polar_profile(scorer.crop, scorer.centroid_uv_crop, index.mm_per_px, index.params)
     pool = np.arange(len(index)) if rows is None else np.asarray(rows, np.int64)
     if exclude_row is not None:
@@ -644,7 +877,12 @@ def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, r
     harm = np.fft.rfft(profile, axis=1)[:, 1:N_PHASE_HARMONICS + 1]
     thetas = _best_rotations_deg(harm, index.harmonics[short], params.max_theta_deg)
     coarse = []
-    for row, theta in zip(short, thetas):
+    if not incomplete and not index.model.plain:
+        coarse = _coarse_candidates(scorer, short, thetas, params)
+        short_loop = ()
+    else:
+        short_loop = zip(short, thetas)
+    for row, theta in short_loop:
         x, y = scorer.initial_pose(row, theta)
         if incomplete:
             # The visible part's polar profile misleads the rotation estimate: also try the

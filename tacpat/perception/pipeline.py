@@ -31,11 +31,11 @@ from tacpat.perception.classify import (
     IndexParams,
     LibraryIndex,
     RankParams,
+    Scorer,
     build_index,
     cache_key,
     library_mask,
     load_index,
-    pose_loss,
     rank_candidates,
     save_index,
 )
@@ -242,13 +242,16 @@ def identify_segmented(frame: TactileFrame, seg: Segmentation, library, candidat
     t0 = time.perf_counter()
     stats: dict = {}
     rp = rank_params(cfg)
-    ranked = rank_candidates(index, seg.mask, seg.window, rows, rp, stats=stats, incomplete=seg.incomplete)
+    scorer = Scorer(index, seg.mask, seg.window, seg.incomplete)  # the imprint cropped once, for every score
+    ranked = rank_candidates(index, seg.mask, seg.window, rows, rp, stats=stats, incomplete=seg.incomplete,
+                             scorer=scorer)
     full_search = False
     if (ranked[0].loss > cfg.full_search_above_loss and not seg.incomplete
             and rp.shortlist < n_cand <= cfg.full_search_max_candidates):
         # A poor best match may mean the descriptor shortlist missed the pattern (an imprint that
         # lost faint pieces has a shifted centroid): compare with every candidate.
-        ranked = rank_candidates(index, seg.mask, seg.window, rows, replace(rp, shortlist=n_cand), robust=True)
+        ranked = rank_candidates(index, seg.mask, seg.window, rows, replace(rp, shortlist=n_cand), robust=True,
+                                 scorer=scorer)
         full_search = True
     timings["classify"] = 1000 * (time.perf_counter() - t0)
     best = ranked[0]
@@ -298,7 +301,7 @@ def identify_segmented(frame: TactileFrame, seg: Segmentation, library, candidat
     # The registration refines the aligned pose; if the imprint fits the registered pose clearly
     # worse, it locked onto something else (the part's edge next to the pattern, measured on the
     # carved cube: 2 deg off) and its pose cannot be trusted.
-    reg_loss = pose_loss(index, seg.mask, seg.window, best.row, reg.x_mm, reg.y_mm, reg.theta_deg, seg.incomplete)
+    reg_loss = scorer.loss(best.row, reg.x_mm, reg.y_mm, reg.theta_deg)
     if reg_loss > l1 + cfg.max_registration_loss_rise:
         return _rejected(f"registration disagrees: the imprint fits the registered pose of pattern {best_id} "
                          f"with loss {reg_loss:.3f}, the aligned one with {l1:.3f}", timings, t_start, **common)

@@ -1,0 +1,129 @@
+"""The imprint model as a lookup table (the scorer's hot loop) against the polygons drawn per pose.
+
+Until issue 8's speed work the scorer drew the sure and possible polygons with OpenCV at every pose;
+the table must give the same loss (within the raster's own pixel noise) so that thresholds and the
+library's separability keep their meaning.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from tacpat.config import load_line_config
+from tacpat.library import load_library
+from tacpat.perception.classify import RankParams, Scorer, build_index, rank_candidates
+from tacpat.perception.pipeline import index_params
+
+MM_PER_PX = 0.0634
+
+
+@pytest.fixture(scope="module")
+def index():
+    lib = load_library()
+    return build_index(lib.patterns[:40], "table-test", MM_PER_PX, index_params(load_line_config().perception))
+
+
+def _drawn_loss(index, scorer: Scorer, row: int, x_mm: float, y_mm: float, theta_deg: float) -> float:
+    """The loss with the polygons drawn by cv2.fillPoly at the pose (the former hot loop)."""
+    sure_polys, possible_polys = index.imprint_polygons(row)
+    t = np.deg2rad(theta_deg)
+    c, s = np.cos(t), np.sin(t)
+    half = (scorer.shape[0] - 1) / 2.0
+
+    def draw(polys):
+        img = np.zeros(scorer.shape, np.uint8)
+        pts = [np.round(((p @ np.array([[c, s], [-s, c]]) + (x_mm - scorer.centre_mm[0], y_mm - scorer.centre_mm[1]))
+                         / index.mm_per_px + half) * 256).astype(np.int32) for p in polys]
+        if pts:
+            cv2.fillPoly(img, pts, 1, lineType=cv2.LINE_8, shift=8)
+        return img.view(bool)
+
+    sure, possible = draw(sure_polys) & scorer.win, draw(possible_polys)
+    hit = (sure & scorer.crop).sum()
+    denom = sure.sum() + (scorer.crop & ~possible).sum() + scorer.n_outside
+    return 1.0 - hit / denom
+
+
+def _imprint(index, row, x_mm, y_mm, theta_deg, rng):
+    """An imprint: the pattern's possible area at a pose, with a few pixels flipped along its edge."""
+    m = index.imprint_lut(row).place(MM_PER_PX, (240, 320), x_mm, y_mm, theta_deg, bit=2)
+    edge = m ^ cv2.erode(m.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+    v, u = np.nonzero(edge)
+    drop = rng.random(v.size) < 0.3
+    m[v[drop], u[drop]] = False
+    return m
+
+
+def test_table_loss_matches_the_polygons_drawn_at_each_pose(index):
+    rng = np.random.default_rng(0)
+    diffs = []
+    for k in range(6):
+        row = int(rng.integers(len(index)))
+        x, y, th = rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-5, 5)
+        mask = _imprint(index, row, x, y, th, rng)
+        scorer = Scorer(index, mask, np.ones_like(mask))
+        for q in range(12):
+            other = row if q < 6 else int(rng.integers(len(index)))
+            pose = (x + rng.normal(0, 0.05), y + rng.normal(0, 0.05), th + rng.normal(0, 1.0))
+            diffs.append(scorer.loss(other, *pose) - _drawn_loss(index, scorer, other, *pose))
+    d = np.abs(diffs)
+    # measured on simulator frames: max 0.019, p95 0.008 (docs/perception.md, speed); the raster of
+    # a polygon itself moves by as much between neighbouring sub-pixel poses
+    assert d.max() < 0.03 and np.percentile(d, 95) < 0.012 and abs(np.mean(diffs)) < 0.004
+
+
+def test_a_batch_of_poses_scores_like_single_poses(index):
+    rng = np.random.default_rng(1)
+    mask = _imprint(index, 3, 0.4, -0.3, 2.0, rng)
+    scorer = Scorer(index, mask, np.ones_like(mask))
+    poses = [(0.4 + dx, -0.3 + dy, 2.0 + dt) for dx, dy, dt in rng.normal(0, 0.05, (7, 3))]
+    batch = scorer.pose_losses(3, poses)
+    assert batch == pytest.approx([scorer.loss(3, *p) for p in poses], abs=1e-12)
+    rows = np.arange(10)
+    xs, ys, ts = rng.uniform(-0.5, 0.5, 10), rng.uniform(-0.5, 0.5, 10), rng.uniform(-3, 3, 10)
+    assert scorer.row_losses(rows, xs, ys, ts) == pytest.approx(
+        [scorer.loss(int(r), x, y, t) for r, x, y, t in zip(rows, xs, ys, ts)], abs=1e-12)
+    # the quarter-pixel ranking score stays close to the full one
+    assert np.abs(scorer.row_losses(rows, xs, ys, ts, coarse=True) - scorer.row_losses(rows, xs, ys, ts)).max() < 0.05
+
+
+def test_pixels_outside_the_window_do_not_count_as_missing(index):
+    rng = np.random.default_rng(2)
+    mask = _imprint(index, 5, 0.0, 0.0, 0.0, rng)
+    window = np.ones_like(mask)
+    window[:, :160] = False   # the left half of the view unseen
+    mask &= window
+    scorer = Scorer(index, mask, window, incomplete=True)
+    seen = scorer.loss(5, 0.0, 0.0, 0.0)
+    assert seen == pytest.approx(_drawn_loss(index, scorer, 5, 0.0, 0.0, 0.0), abs=0.02)
+    blind = Scorer(index, mask, np.ones_like(mask), incomplete=True)
+    assert seen < 0.05 < blind.loss(5, 0.0, 0.0, 0.0)   # the missing half counts only if it was visible
+
+
+def test_the_table_grows_polygons_like_fillpoly(index):
+    """OpenCV's fillPoly sets a pixel whose centre is within half a pixel (L1) of the polygon."""
+    from tacpat.perception.classify import ImprintLut
+
+    rng = np.random.default_rng(3)
+    for corners in (np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float),
+                    np.array([[10, 0], [20, 10], [10, 20], [0, 10]], float)):
+        drawn, table = [], []
+        for _ in range(20):
+            off = rng.uniform(-0.5, 0.5, 2) + 5
+            img = np.zeros((40, 40), np.uint8)
+            cv2.fillPoly(img, [np.round((corners + off) * 256).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=8)
+            drawn.append(img.sum())
+            poly_mm = [(corners + off - 19.5) * MM_PER_PX]   # sensor-frame mm of a 40 x 40 image
+            lut = ImprintLut.of(poly_mm, poly_mm, MM_PER_PX)
+            table.append(lut.place(MM_PER_PX, (40, 40), 0.0, 0.0, 0.0).sum())
+        assert np.mean(table) == pytest.approx(np.mean(drawn), rel=0.02)
+
+
+def test_ranking_still_finds_the_pattern(index):
+    rng = np.random.default_rng(4)
+    for row in (2, 17, 33):
+        mask = _imprint(index, row, rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-3, 3), rng)
+        ranked = rank_candidates(index, mask, np.ones_like(mask), None, RankParams(shortlist=24))
+        assert ranked[0].row == row and ranked[0].refined and ranked[1].loss - ranked[0].loss > 0.05
