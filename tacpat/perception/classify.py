@@ -89,7 +89,7 @@ class ImprintModel:
     imprint, with imprint where no pattern can be counted against it. With a zero band and feature
     it is the paper's IoU loss. Offsets are exact (Clipper, through manifold3d), in mm, so the
     model does not depend on the pixel grid; discs are rotation invariant, so the polygons are
-    computed once per pattern and placed like its triangles.
+    computed once per pattern, tabulated once (:class:`ImprintLut`) and placed like its triangles.
     """
 
     band_mm: float
@@ -196,7 +196,7 @@ def _cell_indices(uv_mm: np.ndarray, luts: list[ImprintLut], x_mm: np.ndarray, y
     ``luts`` holds one table (placed at all B poses) or B tables (one pose each; ``geometry``: their
     origins x, y and shapes h, w as arrays, if known). Sensor point s is
     pattern point R(-theta) (s - (x, y)); the nearest cell, clipped to the table's empty border.
-    One matrix product for all poses (the scorer's hot loop).
+    One pass for all poses (the scorer's hot loop).
     """
     step = luts[0].step_mm  # the same for every table of an index
     t = np.deg2rad(theta_deg)
@@ -568,6 +568,7 @@ class Scorer:
         self.centroid_mm = mm_from_px(c_uv, (h, w), self.mm_per_px)
         self.centroid_uv_crop = c_uv - np.array([u0, v0])
         self.evals = 0
+        self._near_imprint: dict[int, np.ndarray] = {}
         # Crop pixels as points relative to the crop's centre (mm), for the imprint model's tables.
         vi, ui = np.nonzero(crop)
         self._imprint_uv_mm = (np.stack([ui, vi]) - half).astype(np.float32) * np.float32(self.mm_per_px)
@@ -714,7 +715,9 @@ class Scorer:
         imprint (and inside the window), are matched, a few times over.
         """
         k = np.ones((2 * int(np.ceil(reach_mm / self.mm_per_px)) + 1,) * 2, np.uint8)
-        near_imprint = cv2.dilate(self.crop.view(np.uint8), k).view(bool)
+        near_imprint = self._near_imprint.get(k.shape[0])  # the same for every candidate
+        if near_imprint is None:
+            near_imprint = self._near_imprint[k.shape[0]] = cv2.dilate(self.crop.view(np.uint8), k).view(bool)
         for _ in range(iterations):
             p = library_mask(self.index.triangles_mm[row], self.mm_per_px, self.shape,
                              x_mm - self.centre_mm[0], y_mm - self.centre_mm[1], theta_deg, self.index.kernel)
