@@ -83,8 +83,12 @@ def test_a_batch_of_poses_scores_like_single_poses(index):
     assert batch == pytest.approx([scorer.loss(3, *p) for p in poses], abs=1e-12)
     rows = np.arange(10)
     xs, ys, ts = rng.uniform(-0.5, 0.5, 10), rng.uniform(-0.5, 0.5, 10), rng.uniform(-3, 3, 10)
+    # several patterns at once (the ranking's score: the sure polygon's expected pixel count)
     assert scorer.row_losses(rows, xs, ys, ts) == pytest.approx(
-        [scorer.loss(int(r), x, y, t) for r, x, y, t in zip(rows, xs, ys, ts)], abs=1e-12)
+        [scorer.losses(int(r), x, y, t, exact=False)[0] for r, x, y, t in zip(rows, xs, ys, ts)], abs=1e-12)
+    # ... which is within a few pixels of the count at the pose
+    assert np.abs(scorer.row_losses(rows, xs, ys, ts)
+                  - [scorer.loss(int(r), x, y, t) for r, x, y, t in zip(rows, xs, ys, ts)]).max() < 0.03
     # the quarter-pixel ranking score stays close to the full one
     assert np.abs(scorer.row_losses(rows, xs, ys, ts, coarse=True) - scorer.row_losses(rows, xs, ys, ts)).max() < 0.05
 

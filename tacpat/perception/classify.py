@@ -23,7 +23,7 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import cv2
@@ -177,6 +177,16 @@ class ImprintLut:
             if bit == 1:
                 sure_px = float(inside.sum()) / LUT_CELLS_PER_PX ** 2
         return cls(cells, (float(lo[0]), float(lo[1])), float(step), sure_px)
+
+    @cached_property
+    def sure_box_mm(self) -> np.ndarray:
+        """(4, 2) corners, pattern-frame mm, of the box around the sure cells."""
+        i, j = np.nonzero(self.cells & 1)
+        if i.size == 0:
+            return np.zeros((4, 2))
+        x0, x1 = self.origin_mm[0] + (j.min() - 0.5) * self.step_mm, self.origin_mm[0] + (j.max() + 0.5) * self.step_mm
+        y0, y1 = self.origin_mm[1] + (i.min() - 0.5) * self.step_mm, self.origin_mm[1] + (i.max() + 0.5) * self.step_mm
+        return np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
 
     def place(self, mm_per_px: float, shape_hw: tuple[int, int], x_mm: float, y_mm: float, theta_deg: float,
               bit: int = 1) -> np.ndarray:
@@ -569,6 +579,7 @@ class Scorer:
         self.centroid_uv_crop = c_uv - np.array([u0, v0])
         self.evals = 0
         self._near_imprint: dict[int, np.ndarray] = {}
+        self._grid_mm = ((np.arange(size) - half) * self.mm_per_px).astype(np.float32)
         # Crop pixels as points relative to the crop's centre (mm), for the imprint model's tables.
         vi, ui = np.nonzero(crop)
         self._imprint_uv_mm = (np.stack([ui, vi]) - half).astype(np.float32) * np.float32(self.mm_per_px)
@@ -582,12 +593,13 @@ class Scorer:
         self._coarse_unseen_uv_mm = np.ascontiguousarray(self._unseen_uv_mm[:, sub_o])
         self._coarse_unseen_weight = float(uo.size) / max(int(sub_o.sum()), 1)
 
-    def losses(self, row: int, x_mm, y_mm, theta_deg, count: bool = True) -> np.ndarray:
+    def losses(self, row: int, x_mm, y_mm, theta_deg, count: bool = True, exact: bool = True) -> np.ndarray:
         """Imprint-model losses of pattern ``row`` at B poses (arrays or scalars), in one pass: (B,).
 
         ``1 - |I & sure| / (|sure| + |I - possible|)`` (:class:`ImprintModel`): the imprint's pixels
         are looked up in the pattern's :class:`ImprintLut`; ``|sure|`` is the sure polygon's pixel
-        count, less what falls outside the sensing window.
+        count, less what falls outside the sensing window: counted at the pose (``exact``), or the
+        polygon's expected count (its area; a few % off on grid-aligned edges, for the search).
         """
         x = np.atleast_1d(np.asarray(x_mm, float))
         y = np.atleast_1d(np.asarray(y_mm, float))
@@ -595,13 +607,14 @@ class Scorer:
         if count:
             self.evals += x.size
         return self._model_losses([self.index.imprint_lut(row)], x, y, t, self._imprint_uv_mm,
-                                  self._unseen_uv_mm)
+                                  self._unseen_uv_mm, exact=exact)
 
     def row_losses(self, rows, x_mm, y_mm, theta_deg, coarse: bool = False) -> np.ndarray:
         """Imprint-model losses of several patterns, one pose each: (C,).
 
         ``coarse``: on every other pixel row and column of the imprint, counts scaled (a quarter of
-        the work; it ranks candidates, the best are scored again in full).
+        the work; it ranks candidates, the best are scored again in full). The sure polygon's
+        expected count (see :meth:`losses`): these scores rank and start the refinement.
         """
         self.evals += len(rows)
         luts = [self.index.imprint_lut(r) for r in rows]
@@ -609,11 +622,11 @@ class Scorer:
         rows = np.asarray(rows, np.int64)
         if coarse:
             return self._model_losses(luts, *args, self._coarse_uv_mm, self._coarse_unseen_uv_mm,
-                                      self._coarse_weight, self._coarse_unseen_weight, rows=rows)
-        return self._model_losses(luts, *args, self._imprint_uv_mm, self._unseen_uv_mm, rows=rows)
+                                      self._coarse_weight, self._coarse_unseen_weight, rows=rows, exact=False)
+        return self._model_losses(luts, *args, self._imprint_uv_mm, self._unseen_uv_mm, rows=rows, exact=False)
 
     def _model_losses(self, luts, x, y, t, imprint_uv, unseen_uv, weight: float = 1.0,
-                      unseen_weight: float = 1.0, rows: np.ndarray | None = None) -> np.ndarray:
+                      unseen_weight: float = 1.0, rows: np.ndarray | None = None, exact: bool = True) -> np.ndarray:
         x = x - self.centre_mm[0]
         y = y - self.centre_mm[1]
         pooled = rows is not None and len(luts) > 1 and self.index.lut_pool is not None
@@ -636,11 +649,17 @@ class Scorer:
             codes = np.array([np.bincount(lut.cells.ravel().take(ix), minlength=4) for lut, ix in zip(luts, idx)])
         hit = (codes[:, 1] + codes[:, 3]) * weight
         in_possible = (codes[:, 2] + codes[:, 3]) * weight
-        if pooled:
+        if exact:  # |sure| as drawn at each pose (the expected count moves by a few % on grid-aligned edges)
+            if len(luts) == 1:
+                n_sure = self._sure_counts(luts[0], x, y, t)
+            else:
+                n_sure = np.array([self._sure_counts(lut, x[k:k + 1], y[k:k + 1], t[k:k + 1])[0]
+                                   for k, lut in enumerate(luts)], float)
+        elif pooled:
             n_sure = geometry[4]
         else:
             n_sure = np.array([lut.sure_px for lut in luts]) if len(luts) > 1 else np.full(b, luts[0].sure_px)
-        if unseen_uv.shape[1]:  # what the sensor could not see does not count
+        if not exact and unseen_uv.shape[1]:  # what the sensor could not see does not count
             uidx = _cell_indices(unseen_uv, luts, x, y, t, geometry and geometry[:4])
             if len(luts) == 1:
                 n_sure = n_sure - unseen_weight * np.count_nonzero(luts[0].cells.ravel().take(uidx) & 1, axis=1)
@@ -651,6 +670,28 @@ class Scorer:
         # hit can exceed the expected sure count by a pixel or two (its raster at this pose): loss 0
         loss = 1.0 - hit / np.maximum(denom, 1e-9)
         return np.where(denom > 0, np.clip(loss, 0.0, 1.0), 1.0)
+
+    def _sure_counts(self, lut: ImprintLut, x: np.ndarray, y: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(B,) sensor pixels in the sure polygon (and in the window) at B poses (crop-relative mm):
+        the table looked up at every crop pixel of the box the poses place the polygon in."""
+        r = np.deg2rad(t)[:, None]
+        c, s_ = np.cos(r), np.sin(r)
+        box = lut.sure_box_mm
+        u = (box[:, 0] * c - box[:, 1] * s_ + x[:, None]) / self.mm_per_px + self._half_px
+        v = (box[:, 0] * s_ + box[:, 1] * c + y[:, None]) / self.mm_per_px + self._half_px
+        n = self.shape[0]
+        u0, u1 = max(int(np.floor(u.min())), 0), min(int(np.ceil(u.max())), n - 1)
+        v0, v1 = max(int(np.floor(v.min())), 0), min(int(np.ceil(v.max())), n - 1)
+        if u1 < u0 or v1 < v0:
+            return np.zeros(len(x))
+        g = self._grid_mm
+        uv = np.empty((2, v1 - v0 + 1, u1 - u0 + 1), np.float32)
+        uv[0] = g[None, u0:u1 + 1]
+        uv[1] = g[v0:v1 + 1, None]
+        sure = lut.cells.ravel().take(_cell_indices(uv.reshape(2, -1), [lut], x, y, t)) & 1
+        if not self.all_window:  # what the sensor could not see does not count
+            sure &= self._win_u8[v0:v1 + 1, u0:u1 + 1].reshape(1, -1)
+        return np.count_nonzero(sure, axis=1)
 
     def loss(self, row: int, x_mm: float, y_mm: float, theta_deg: float) -> float:
         """Loss of the imprint against pattern ``row`` at pose (x_mm, y_mm, theta_deg).
@@ -732,17 +773,24 @@ class Scorer:
                 break
         return x_mm, y_mm
 
-    def pose_losses(self, row: int, poses: list[tuple[float, float, float]]) -> list[float]:
-        """:meth:`loss` at several poses of one pattern (one pass with the imprint model)."""
+    def pose_losses(self, row: int, poses: list[tuple[float, float, float]], exact: bool = True) -> list[float]:
+        """:meth:`loss` at several poses of one pattern (one pass with the imprint model; see
+        :meth:`losses` for ``exact``)."""
         if self.index.model.plain:
             return [self.loss(row, x, y, t) for x, y, t in poses]
         xs, ys, ts = (np.array(c, float) for c in zip(*poses))
-        return self.losses(row, xs, ys, ts).tolist()
+        return self.losses(row, xs, ys, ts, exact=exact).tolist()
 
     def refine(self, cand: Candidate, step_px: float = 0.5, step_deg: float = 0.5,
                levels: int = 2) -> Candidate:
-        """Pattern search on the exact IoU loss in (x, y, theta), halving the steps each level."""
-        x, y, t, best = cand.x_mm, cand.y_mm, cand.theta_deg, cand.loss
+        """Pattern search on the IoU loss in (x, y, theta), halving the steps each level.
+
+        With the imprint model the search runs on the loss with the sure polygon's expected pixel
+        count (a quarter of the work) and the loss at the pose found is counted exactly.
+        """
+        search = not self.index.model.plain
+        x, y, t = cand.x_mm, cand.y_mm, cand.theta_deg
+        best = self.pose_losses(cand.row, [(x, y, t)], exact=False)[0] if search else cand.loss
         # The polar correlation can miss the rotation by a few degrees on nearly symmetric
         # patterns: probe wider turns (re-centred) before the local search. The probes go in
         # order, each from the rotation the previous ones left: the ones after an improvement are
@@ -751,7 +799,7 @@ class Scorer:
         while probes:
             poses = [(*(self.initial_pose(cand.row, t + dt) if not self.incomplete else (x, y)), t + dt)
                      for dt in probes]
-            losses = self.pose_losses(cand.row, poses)
+            losses = self.pose_losses(cand.row, poses, exact=not search)
             better = next((k for k, li in enumerate(losses) if li < best), None)
             if better is None:
                 break
@@ -761,12 +809,15 @@ class Scorer:
         for _ in range(levels):
             for _ in range(8):
                 moves = ((s_mm, 0, 0), (-s_mm, 0, 0), (0, s_mm, 0), (0, -s_mm, 0), (0, 0, s_deg), (0, 0, -s_deg))
-                losses = self.pose_losses(cand.row, [(x + dx, y + dy, t + dt) for dx, dy, dt in moves])
+                losses = self.pose_losses(cand.row, [(x + dx, y + dy, t + dt) for dx, dy, dt in moves],
+                                          exact=not search)
                 l_new, dx, dy, dt = min((li, *m) for li, m in zip(losses, moves))
                 if l_new >= best:
                     break
                 best, x, y, t = l_new, x + dx, y + dy, t + dt
             s_mm, s_deg = s_mm / 2, s_deg / 2
+        if search:
+            best = self.loss(cand.row, x, y, t)
         return Candidate(cand.row, best, x, y, t, refined=True)
 
 
