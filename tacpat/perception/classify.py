@@ -693,6 +693,13 @@ class Scorer:
             sure &= self._win_u8[v0:v1 + 1, u0:u1 + 1].reshape(1, -1)
         return np.count_nonzero(sure, axis=1)
 
+    def search_loss(self, row: int, x_mm: float, y_mm: float, theta_deg: float) -> float:
+        """:meth:`loss` for ranking and search (the imprint model's expected ``|sure|``, see
+        :meth:`losses`); the refined candidates are scored exactly."""
+        if self.index.model.plain:
+            return self.loss(row, x_mm, y_mm, theta_deg)
+        return float(self.losses(row, x_mm, y_mm, theta_deg, exact=False)[0])
+
     def loss(self, row: int, x_mm: float, y_mm: float, theta_deg: float) -> float:
         """Loss of the imprint against pattern ``row`` at pose (x_mm, y_mm, theta_deg).
 
@@ -946,19 +953,19 @@ def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, r
             # pattern 30 % outside), for every candidate: the true one must not be missed.
             x, y = scorer.clipped_centroid_pose(int(row), theta, x, y, iterations=2)
             x, y = scorer.trimmed_centroid_pose(int(row), theta, x, y, iterations=10)
-            first = Candidate(int(row), scorer.loss(int(row), x, y, theta), x, y, theta)
+            first = Candidate(int(row), scorer.search_loss(int(row), x, y, theta), x, y, theta)
             x0, y0 = scorer.clipped_centroid_pose(int(row), 0.0, *scorer.initial_pose(row, 0.0), iterations=2)
             x0, y0 = scorer.trimmed_centroid_pose(int(row), 0.0, x0, y0, iterations=10)
-            second = Candidate(int(row), scorer.loss(int(row), x0, y0, 0.0), x0, y0, 0.0)
+            second = Candidate(int(row), scorer.search_loss(int(row), x0, y0, 0.0), x0, y0, 0.0)
             coarse.append(min(first, second, key=lambda c: c.loss))
             continue
-        coarse.append(Candidate(int(row), scorer.loss(int(row), x, y, theta), x, y, theta))
+        coarse.append(Candidate(int(row), scorer.search_loss(int(row), x, y, theta), x, y, theta))
     coarse.sort(key=lambda c: c.loss)
     if robust and not incomplete:
         # The trimmed centroid (robust to lost or unseen pieces) for the best coarse candidates.
         for i, c in enumerate(coarse[:params.robust_top]):
             x, y = scorer.trimmed_centroid_pose(c.row, c.theta_deg, c.x_mm, c.y_mm)
-            loss = scorer.loss(c.row, x, y, c.theta_deg)
+            loss = scorer.search_loss(c.row, x, y, c.theta_deg)
             if loss < c.loss:
                 coarse[i] = Candidate(c.row, loss, x, y, c.theta_deg)
         coarse.sort(key=lambda c: c.loss)
