@@ -70,7 +70,7 @@ perception:                   # docs/perception.md
   shortlist: 200              # descriptor-nearest patterns that get the aligned IoU (a loose imprint needs many)
   max_theta_deg: 10.0         # in-plane rotations searched
   accept_fraction: 0.5        # identified only if loss < accept_fraction x the pattern's separation
-  max_loss: 0.35              # ... and loss < max_loss
+  max_loss: 0.09              # ... and loss < max_loss (no correct read above 0.082 in 820; docs/perception.md)
   max_loss_incomplete: 0.08   # ... or < this when the imprint touches the edge of the view
   min_visible_fraction: 0.6   # ... and then at least this share of the pattern in view
   min_margin: 0.05            # ... and second-best loss - best loss >= min_margin

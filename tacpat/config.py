@@ -109,7 +109,7 @@ class PerceptionConfig(_Section):
     shortlist: int = Field(200, ge=2)            # descriptor-nearest patterns given an aligned IoU
     max_theta_deg: float = Field(10.0, gt=0, le=180)
     accept_fraction: float = Field(0.5, gt=0, le=0.5)  # loss < accept_fraction x nn separation
-    max_loss: float = Field(0.35, gt=0, lt=1)
+    max_loss: float = Field(0.09, gt=0, lt=1)   # no correct read scored above 0.082 (docs/perception.md)
     max_loss_incomplete: float = Field(0.08, gt=0, lt=1)  # stricter when part is out of view
     min_visible_fraction: float = Field(0.6, ge=0, le=1)  # ... and at least this much of it seen
     max_registration_loss_rise: float = Field(0.03, ge=0, le=1)  # registered pose may lose this much

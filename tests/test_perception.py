@@ -302,3 +302,17 @@ def test_a_pattern_whose_lone_triangle_did_not_imprint_is_not_read_as_its_twin(p
     r = identify_frame(render_pattern_press(lib.by_id(pattern_id), *pose, params=params, seed=seed), lib, config=cfg)
     assert r.pattern_id != twin
     assert r.status == "rejected" or r.pattern_id == pattern_id
+
+
+def test_a_weak_press_that_lost_a_quarter_of_the_pattern_is_not_read_as_its_neighbour():
+    # press 0.2 mm campaign, seed 0: pattern 194's imprint lost a quarter of it and fitted its library
+    # neighbour 481 at loss 0.097-0.104, inside 481's separation; no correct read scores above 0.082.
+    from dataclasses import replace
+
+    cfg = load_line_config()
+    lib = load_library(cfg.resolve(cfg.library.catalog))
+    params = replace(SimParams.from_config(cfg.sensor), press_depth_mm=0.2)
+    frame = render_pattern_press(lib.by_id(194), -0.593813, -0.723499, 0.166261, params=params, seed=40714152)
+    r = identify_frame(frame, lib, config=cfg)
+    assert r.pattern_id != 481
+    assert r.status == "rejected" or r.pattern_id == 194
