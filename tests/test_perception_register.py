@@ -83,7 +83,7 @@ def test_simulated_frame_registers_within_0_05_mm_and_0_3_deg_of_the_truth(sim):
         frame = render_pattern_press(pat, x, y, theta, params=SimParams(**sim), seed=k)
         seg = ClassicalSegmenter().segment(frame)
         assert seg.reason is None
-        contour, _ = imprint_contour_mm(frame, seg)
+        contour = imprint_contour_mm(frame, seg)
         # From a start as coarse as the classifier's aligned pose (p95 ~2 deg).
         reg = register_contour(pattern_outline(pat.triangles_mm), contour, (x + 0.04, y - 0.03, theta + 2.0))
         assert np.hypot(reg.x_mm - x, reg.y_mm - y) < 0.05, (k, reg)

@@ -512,10 +512,10 @@ def save_index(index: LibraryIndex, path: Path) -> Path:
     counts = np.array([len(t) for t in index.triangles_mm], np.int64)
     tables = {}
     if index.pool_luts():  # the imprint model's tables (seconds to make, mostly empty: compressed)
-        luts = [index.imprint_lut(r) for r in range(len(index))]
-        tables = {"lut_pool": index.lut_pool, "lut_shapes": np.array([lut.cells.shape for lut in luts], np.int64),
-                  "lut_origins": np.array([lut.origin_mm for lut in luts], float),
-                  "lut_sure_px": np.array([lut.sure_px for lut in luts]), "lut_step_mm": luts[0].step_mm}
+        ox, oy, hh, ww, sure_px = index._lut_geometry
+        tables = {"lut_pool": index.lut_pool, "lut_shapes": np.column_stack([hh, ww]).astype(np.int64),
+                  "lut_origins": np.column_stack([ox, oy]), "lut_sure_px": sure_px,
+                  "lut_step_mm": index.imprint_lut(0).step_mm}
     return atomic_save_npz(
         path, compressed=True, **tables, pattern_ids=index.pattern_ids, tris=tris, counts=counts,
         area_px=index.area_px, centroid_mm=index.centroid_mm, radius_mm=index.radius_mm,

@@ -159,19 +159,18 @@ def get_index(library, mm_per_px: float, cfg: PerceptionConfig, cache_dir: Path 
     if separability and not idx.has_separability:
         todo = np.nonzero(~np.isfinite(idx.nn_loss))[0]
         say(f"measuring the separability of {len(todo)} patterns (each against its nearest rivals)")
-        done = [0]
         tenth = max(1, len(todo) // 10)
+        with progress_bar(f"library separability at {mm_per_px} mm/px", len(todo), show_progress) as advance:
+            done = 0
 
-        def logged(advance):
             def step(n=1):
+                nonlocal done
                 advance(n)
-                done[0] += n
-                if done[0] % tenth == 0 or done[0] == len(todo):
-                    say(f"separability {done[0]}/{len(todo)} ({time.perf_counter() - t0:.0f} s)")
-            return step
+                done += n
+                if done % tenth == 0 or done == len(todo):
+                    say(f"separability {done}/{len(todo)} ({time.perf_counter() - t0:.0f} s)")
 
-        with progress_bar(f"library separability at {mm_per_px} mm/px", len(todo), show_progress) as adv:
-            idx.separability(progress=logged(adv), rows=todo, rank=rank_params(cfg))
+            idx.separability(progress=step, rows=todo, rank=rank_params(cfg))
         if path is not None:
             save_index(idx, path)
         say(f"perception index ready in {time.perf_counter() - t0:.0f} s")
@@ -366,7 +365,7 @@ def _register(frame: TactileFrame, seg: Segmentation, pattern, version, init_pos
 
     vis = None if not seg.incomplete else visible
     if method == "contour":
-        contour, _ = imprint_contour_mm(frame, seg)
+        contour = imprint_contour_mm(frame, seg)
         return register_contour(pattern_outline(pattern.triangles_mm), contour, init_pose, visible=vis)
     source = _PointClouds.get(pattern, str(version), cache_dir)
     target = frame.point_cloud_mm(seg.mask)

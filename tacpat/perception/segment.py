@@ -590,8 +590,8 @@ def make_segmenter(name: str, weights: Path | None = None) -> Segmenter:
     raise TacpatError(f"unknown segmenter {name!r}; use 'classical' or 'fastsam'")
 
 
-def imprint_contour_mm(frame: TactileFrame, seg: Segmentation) -> tuple[np.ndarray, np.ndarray]:
-    """(K, 2) sub-pixel outline of the imprint in the sensor frame, mm, and its (K, 2) unit normals.
+def imprint_contour_mm(frame: TactileFrame, seg: Segmentation) -> np.ndarray:
+    """(K, 2) sub-pixel outline of the imprint in the sensor frame, mm.
 
     Marching squares (skimage) on the segmentation's ``boundary`` field at 0 (the level that
     defines the mask: halfway between face and floor), on a crop around the mask; only outline
@@ -620,13 +620,11 @@ def imprint_contour_mm(frame: TactileFrame, seg: Segmentation) -> tuple[np.ndarr
         pts.append(c)
         tangents.append(nxt - prv)
     if not pts:
-        return np.zeros((0, 2)), np.zeros((0, 2))
+        return np.zeros((0, 2))
     rc, tg = np.concatenate(pts), np.concatenate(tangents)
     ri = np.clip(np.round(rc[:, 0]).astype(int), 0, v1 - v0 - 1)
     ci = np.clip(np.round(rc[:, 1]).astype(int), 0, u1 - u0 - 1)
-    keep = inner[ri, ci] & (np.hypot(tg[:, 0], tg[:, 1]) > 1e-9)
-    rc, tg = rc[keep], tg[keep]
+    keep = inner[ri, ci] & (np.hypot(tg[:, 0], tg[:, 1]) > 1e-9)  # a repeated point has no direction
+    rc = rc[keep]
     uv = np.column_stack([rc[:, 1] + u0, rc[:, 0] + v0])
-    normal = np.column_stack([-tg[:, 0], tg[:, 1]])  # (u, v) normal: tangent (du, dv) turned by 90 deg
-    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-    return mm_from_px(uv, (h, w), frame.mm_per_px), normal
+    return mm_from_px(uv, (h, w), frame.mm_per_px)
