@@ -2,10 +2,10 @@
 # Relative paths are resolved against this file's folder.
 
 library:                      # pattern library, paper §III-B; docs/library.md
-  catalog: catalogs/patterns.parquet   # the default library (v1, the paper's). The keys below are its
-                              # build parameters, so `tacpat library build` reproduces it. The
-                              # readable library v2 is catalogs/patterns_v2.parquet (not yet the
-                              # default: its measured readability is below 99.9 %, docs/library.md)
+  catalog: catalogs/patterns_v2.parquet   # the default library (v2, readable by design: measured
+                              # 100.00 % readable, docs/library.md). The keys below are its build
+                              # parameters, so `tacpat library build` reproduces it. The paper's
+                              # library v1 is catalogs/patterns.parquet (`--like` it to rebuild it)
   grid_rows: 4                # Delaunay grid of staggered rows, 4x4 as in the paper
   grid_cols: 4
   pattern_size_mm: 5.0
@@ -14,14 +14,14 @@ library:                      # pattern library, paper §III-B; docs/library.md
   n_triangles_max: 20
   alpha: 0.1                  # dispersion threshold: delta(S) > alpha
   symmetric_check: true       # also require d(Pj, Pnew) > alpha (the paper checks d(Pnew, Pj) only)
-  min_iou_loss: 0.0           # > 0: also refuse a candidate whose centroid-aligned mask IoU loss to
-                              # a library pattern is <= this (0 = off, the paper's library)
-  min_feature_mm: 0.0         # readability: every edge-connected piece of a pattern must hold a disc
+  min_iou_loss: 0.3           # > 0: also refuse a candidate whose centroid-aligned mask IoU loss to
+                              # a library pattern is <= this (0 = off, the paper's library v1)
+  min_feature_mm: 0.6         # readability: every edge-connected piece of a pattern must hold a disc
                               # of this radius, mm (the simulated gel does not enter narrower
-                              # pieces); 0 = off, the paper's library. v2 uses 0.6
+                              # pieces); 0 = off, the paper's library v1
   min_piece_triangles: 1      # readability: fewest triangles in a piece (1 = off)
-  first_id: 0                 # id of a new library's first pattern; libraries' ids never overlap
-                              # (v1: 0 .. 1094; v2, catalogs/patterns_v2.parquet: 1,000,000 ..)
+  first_id: 1000000           # id of a new library's first pattern; libraries' ids never overlap
+                              # (v2: 1,000,000 .. 1,001,094; v1, catalogs/patterns.parquet: 0 .. 1094)
   seed: 1095
   size: 1095
 

@@ -22,7 +22,8 @@ class _Section(BaseModel):
 
 
 class LibraryConfig(_Section):
-    """Pattern library (paper §III-B)."""
+    """Pattern library (paper §III-B). The defaults are the paper's library v1 and its rules;
+    the shipped line_config.yaml selects the readable library v2 (docs/library.md)."""
 
     catalog: Path = Path("catalogs/patterns.parquet")
     grid_rows: int = Field(4, ge=2, le=64)

@@ -217,8 +217,7 @@ def test_every_pattern_lands_on_the_face_below_the_top_edge():
 
     lib = load_library()
     cube = sample_parts.cube()
-    for pid in range(0, len(lib), 37):
-        p = lib.by_id(pid)
+    for p in lib.patterns[::37]:
         placement = find_placement(cube, p, SETTINGS)
         result = carve(cube, p, placement)  # raises if the removed volume is not area x depth
         assert result.removed_volume_mm3 == pytest.approx(p.area_mm2 * p.depth_mm, rel=0.01)

@@ -101,6 +101,13 @@ def test_the_sign_of_the_papers_y_end_to_end(setup, finger):
         for part in cell.world.parts:
             model = job.models[part.model]
             T0 = translation(400.0, -100.0, 0.0) @ rot_z(10.0)
+            # where the pattern lies in the view at the nominal grasp (each pattern's own centroid
+            # offset on the face), then the grasp displaced by +2 mm along the paper's Y
+            cell.place_on_table(part.name, T0)
+            cell.pick(T0 @ nominal_grasp(model, mount))
+            x_nominal_mm = cell.capture_tactile().truth.x_mm
+            cell.release()
+            cell.held = None
             cell.place_on_table(part.name, T0)
             grip = cell.pick(T0 @ nominal_grasp(model, mount) @ translation(0.0, 2.0, 0.0))
             frame = cell.capture_tactile()
@@ -114,9 +121,8 @@ def test_the_sign_of_the_papers_y_end_to_end(setup, finger):
             read += 1
             assert ident.pattern_id == part.pattern_id
             T_part_pattern = np.asarray(part.T_part_pattern).reshape(4, 4)
-            # where the sensor sees it (the simulator's truth, and what perception reads); the
-            # tolerance covers each pattern's own centroid offset on the face
-            assert frame.truth.x_mm == pytest.approx(-2.0 * image_sign, abs=0.35)
+            # where the sensor sees it (the simulator's truth, and what perception reads)
+            assert frame.truth.x_mm - x_nominal_mm == pytest.approx(-2.0 * image_sign, abs=0.05)
             assert ident.x_mm == pytest.approx(frame.truth.x_mm, abs=0.1)
             T_nom = inv(nominal_grasp(model, mount))
             T_est = T_tool_part_from_imprint(mount, T_part_pattern, grip.width_mm, ident.x_mm, ident.y_mm,

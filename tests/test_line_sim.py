@@ -17,7 +17,8 @@ def library():
     return load_library()
 
 
-CUBE_POSES = ((17, (0.0, 0.0, 0.0)), (503, (-2.2, 0.4, 2.5)), (1094, (2.4, -0.5, -3.0)), (600, (-1.5, 1.5, -2.0)))
+CUBE_POSES = ((1_000_017, (0.0, 0.0, 0.0)), (1_000_503, (-2.2, 0.4, 2.5)), (1_001_094, (2.4, -0.5, -3.0)),
+              (1_000_600, (-1.5, 1.5, -2.0)))
 
 
 @pytest.fixture(scope="module")
@@ -44,14 +45,14 @@ def cube_frames(library):
 def test_the_mask_matches_the_imprint_with_the_parts_edge_in_view(library, cube_frames):
     # The colour change along the part's edge is a sharp step; taking the colour's broad trend
     # out with a Gaussian smeared it over a band and raised the contact's noise scale, which cut
-    # 503's and 600's masks to IoU 0.61 / 0.54 (every demo part rejected, 2026-12-18).
+    # v1's 503's and 600's masks to IoU 0.61 / 0.54 (every demo part rejected, 2026-12-18).
     seg = _segmenter(load_line_config().perception)
     for pattern_id, pose, frame in cube_frames:
         truth = rasterize_mask(library.by_id(pattern_id).triangles_mm, frame.mm_per_px, frame.shape_hw, *pose)
         s = seg.segment(frame)
         assert s.reason is None, (pattern_id, s.reason)
         iou = (s.mask & truth).sum() / (s.mask | truth).sum()
-        assert iou > 0.8, (pattern_id, iou)   # measured 0.84-0.93
+        assert iou > 0.8, (pattern_id, iou)   # measured 0.91-0.94 (v2)
 
 
 def test_carved_cube_with_its_top_edge_in_view_is_identified_or_refused(library, cube_frames):
@@ -67,7 +68,7 @@ def test_carved_cube_with_its_top_edge_in_view_is_identified_or_refused(library,
             assert not result.segmentation.window[:3].any()  # the part's absence is found, not read
             assert abs(result.x_mm - pose[0]) < 0.1 and abs(result.y_mm - pose[1]) < 0.1
             # With the part's edge 1 mm above the pattern the outline is less sharp than in the
-            # default campaign (theta p95 0.4 deg): measured 0.71 deg on pattern 17 (a limit,
-            # docs/perception.md); a registration that locks onto the edge is refused (1094).
+            # default campaign (theta p95 0.33 deg): measured up to 0.46 deg (v2's 1,001,094); a
+            # registration that locks onto the edge is refused ("registration disagrees").
             assert abs(result.theta_deg - pose[2]) < 1.0
-    assert identified >= 2  # 2 of 4 measured (17, 600; 503 and 1094: "registration disagrees")
+    assert identified >= 3  # 4 of 4 measured on v2 (v1's 17, 503, 1094, 600: 2 of 4)

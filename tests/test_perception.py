@@ -132,9 +132,12 @@ def test_indistinguishable_patterns_are_rejected_as_ambiguous(small, tmp_path):
 
 def test_pattern_partly_outside_the_view_is_flagged_and_never_wrong(small):
     lib, _, cfg, _ = small
+    from tacpat.perception.evaluate import outside_fraction
+
     for k in (2, 30):
         pat = lib.patterns[k]
-        f = _frame(pat, x=9.0, y=0.5, theta=-1.0, seed=k)  # the right edge of the 20.3 mm wide view
+        f = _frame(pat, x=9.6, y=0.5, theta=-1.0, seed=k)  # the right edge of the 20.3 mm wide view
+        assert outside_fraction(pat.triangles_mm, (9.6, 0.5, -1.0), f.shape_hw, f.mm_per_px) > 0.05
         r = identify_frame(f, lib, config=cfg)
         assert r.incomplete
         assert r.status == "rejected" or r.pattern_id == pat.pattern_id
@@ -183,12 +186,14 @@ def test_library_separability_is_the_closest_other_pattern(small):
     idx = get_index(lib, 0.0634, cfg.perception, cfg.resolve(cfg.perception.cache_dir))
     j = int(np.argmin(idx.nn_loss))
     k = idx.rows([int(idx.nn_id[j])])[0]
-    # Brute force over a pose grid, with the same imprint loss (what pattern j surely imprints
-    # against pattern k's model), can not beat the aligned loss by much.
-    imprint = idx.sure_mask(j, (200, 200), 0.0, 0.0, 0.0)
-    scorer = Scorer(idx, imprint, np.ones_like(imprint))
-    best = min(scorer.loss(k, dx, dy, dt) for dx in np.linspace(-0.6, 0.6, 13) for dy in np.linspace(-0.6, 0.6, 13)
-               for dt in (-2, 0, 2))
+    # Brute force over a pose grid, with the same imprint loss both ways (j's sure imprint against
+    # k's model, and k's against j's), can not beat the aligned loss by much.
+    best = 1.0
+    for a, b in ((j, k), (k, j)):
+        imprint = idx.sure_mask(a, (200, 200), 0.0, 0.0, 0.0)
+        scorer = Scorer(idx, imprint, np.ones_like(imprint))
+        best = min(best, min(scorer.loss(b, dx, dy, dt) for dx in np.linspace(-0.6, 0.6, 13)
+                             for dy in np.linspace(-0.6, 0.6, 13) for dt in (-2, 0, 2)))
     assert idx.nn_loss[j] <= best + 0.02
     # With the plain IoU (no imprint model) the library's separation is that of the raw masks.
     plain = build_index(lib.patterns, "plain", 0.0634)
@@ -280,6 +285,21 @@ def test_recess_fill_frames_are_identified_with_the_registered_pose_on_the_truth
         assert np.hypot(r.x_mm - x, r.y_mm - y) < 0.05 and abs(r.theta_deg - theta) < 0.3, (fill, r)
 
 
+V1_CATALOG = Path(__file__).resolve().parent.parent / "catalogs" / "patterns.parquet"
+
+
+def v1_around(*pattern_ids: int, every: int = 10) -> PatternLibrary:
+    """The paper's library v1 (parts printed with it stay in circulation) cut to these patterns and
+    every 10th other one: the twins the decision must keep apart stay in it, and its index builds
+    in seconds rather than minutes. Its acceptances come from its own separations, which are never
+    closer than the whole library's, so a twin is no easier to refuse here."""
+    from tacpat.library.catalog import library_from_rows
+
+    v1 = load_library(V1_CATALOG)
+    keep = set(pattern_ids) | set(v1.ids[::every].tolist())
+    return library_from_rows(v1.table[v1.table["pattern_id"].isin(keep)], v1.spec)
+
+
 @pytest.mark.parametrize("pattern_id, twin, pose, blur_mm, seed", [
     (450, 1057, (-0.22845, 1.53049, -2.69740), 0.06, 1083110061),
     (450, 1057, (-0.35851, -2.82084, -0.92281), 0.10, 2146617450),
@@ -287,15 +307,16 @@ def test_recess_fill_frames_are_identified_with_the_registered_pose_on_the_truth
 ])
 def test_a_pattern_whose_lone_triangle_did_not_imprint_is_not_read_as_its_twin(pattern_id, twin, pose, blur_mm,
                                                                               seed):
-    # Grasps of the blur campaigns (seed 3) that were read as the twin without the lone triangle
+    # Grasps of v1's blur campaigns (seed 3) that were read as the twin without the lone triangle
     # while that triangle counted as surely imprinting; now it is only possible (min_sure_piece_mm2).
+    # v2 has no such pattern (every piece holds a 0.6 mm disc), so the case lives on v1.
     from dataclasses import replace
 
     from tacpat.perception.classify import ImprintModel
     from tacpat.perception.pipeline import index_params
 
     cfg = load_line_config()
-    lib = load_library(cfg.resolve(cfg.library.catalog))
+    lib = v1_around(pattern_id, twin)
     sure, _ = ImprintModel.of(index_params(cfg.perception)).polygons(lib.by_id(pattern_id).triangles_mm)
     assert len(sure) == 1                               # the lone triangles are not sure
     params = replace(SimParams.from_config(cfg.sensor), blur_sigma_mm=blur_mm)
@@ -305,12 +326,13 @@ def test_a_pattern_whose_lone_triangle_did_not_imprint_is_not_read_as_its_twin(p
 
 
 def test_a_weak_press_that_lost_a_quarter_of_the_pattern_is_not_read_as_its_neighbour():
-    # press 0.2 mm campaign, seed 0: pattern 194's imprint lost a quarter of it and fitted its library
-    # neighbour 481 at loss 0.097-0.104, inside 481's separation; no correct read scores above 0.082.
+    # v1's press 0.2 mm campaign, seed 0: pattern 194's imprint lost a quarter of it and fitted its
+    # library neighbour 481 at loss 0.097-0.104, inside 481's separation; no correct read scores
+    # above 0.082.
     from dataclasses import replace
 
     cfg = load_line_config()
-    lib = load_library(cfg.resolve(cfg.library.catalog))
+    lib = v1_around(194, 481)
     params = replace(SimParams.from_config(cfg.sensor), press_depth_mm=0.2)
     frame = render_pattern_press(lib.by_id(194), -0.593813, -0.723499, 0.166261, params=params, seed=40714152)
     r = identify_frame(frame, lib, config=cfg)

@@ -83,15 +83,15 @@ def test_swapped_colour_channels_would_be_caught():
 
 def test_cli_renders_a_library_pattern_to_a_frame_file(tmp_path):
     out = tmp_path / "f.npz"
-    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--x-mm", "1.5", "--theta-deg", "30",
+    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "1000003", "--x-mm", "1.5", "--theta-deg", "30",
                               "--seed", "2", "--out", str(out), "--png", str(tmp_path / "f.png"), "--json"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)
-    assert summary["pattern_id"] == 3 and summary["usable"]
+    assert summary["pattern_id"] == 1000003 and summary["usable"]
     f = load_frame(out)
-    assert f.truth.pattern_id == 3 and f.truth.x_mm == 1.5 and f.truth.theta_deg == 30.0
+    assert f.truth.pattern_id == 1000003 and f.truth.x_mm == 1.5 and f.truth.theta_deg == 30.0
     assert f.rgb.shape == (240, 320, 3) and (tmp_path / "f.png").stat().st_size > 1000
-    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--resolution", "640x480",
+    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "1000003", "--resolution", "640x480",
                               "--out", str(tmp_path / "g.npz")])
     assert res.exit_code == 0, res.output
     g = load_frame(tmp_path / "g.npz")
@@ -102,9 +102,9 @@ def test_cli_bad_input_is_a_clear_error_and_writes_nothing(tmp_path):
     out = tmp_path / "f.npz"
     res = runner.invoke(app, ["sim", "frame", "--pattern-id", "99999999", "--out", str(out)])
     assert res.exit_code != 0 and "not in library" in str(res.exception)
-    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--out", str(tmp_path / "f.txt")])
+    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "1000003", "--out", str(tmp_path / "f.txt")])
     assert res.exit_code != 0 and ".npz" in str(res.exception)
-    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--resolution", "1x1", "--out", str(out)])
+    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "1000003", "--resolution", "1x1", "--out", str(out)])
     assert res.exit_code != 0 and "--resolution" in str(res.exception)
     assert list(tmp_path.iterdir()) == []
 
@@ -125,12 +125,12 @@ def test_cli_validate_produces_the_realism_and_reconstruction_figures():
 
 def test_cli_frame_modes_and_the_second_sensor(tmp_path):
     out = tmp_path / "e.npz"
-    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--depth-mode", "exact",
+    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "1000003", "--depth-mode", "exact",
                               "--sensor-model", "gelsight", "--out", str(out), "--json"])
     assert res.exit_code == 0, res.output
     f = load_frame(out)
     assert f.depth_kind == "exact" and f.sensor_id == "sim:gelsight"
     assert np.array_equal(f.depth_mm, f.true_depth_mm)
-    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "3", "--out", str(out), "--json"])
+    res = runner.invoke(app, ["sim", "frame", "--pattern-id", "1000003", "--out", str(out), "--json"])
     g = load_frame(out)
     assert res.exit_code == 0 and g.depth_kind == "reconstructed" and (g.depth_mm < 0).any()

@@ -78,7 +78,7 @@ def build(
     config: str = _CONFIG,
     as_json: bool = _JSON,
 ) -> None:
-    """Build a new library from its seed (the default reproduces catalogs/patterns.parquet)."""
+    """Build a new library from its seed (the default reproduces catalogs/patterns_v2.parquet)."""
     from tacpat.library import build_library, save_library
     cfg, lcfg = _library_config(config)
     path = Path(out) if out is not None else cfg.resolve(lcfg.catalog)

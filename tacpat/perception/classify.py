@@ -13,8 +13,9 @@ descriptor (magnitudes of the angular Fourier series of its polar profile around
 projected on the library's principal components). A frame is compared with all descriptors in one
 matrix product; only the ``shortlist`` nearest patterns get the exact, aligned IoU.
 
-The open-set decision uses the library's own separability: ``nn_loss[j]``, the best-aligned IoU loss
-between pattern j's ideal mask and its closest other pattern, computed with the same code (see
+The open-set decision uses the library's own separability: ``nn_loss[j]``, the smallest best-aligned
+IoU loss between pattern j and any other pattern (j's imprint against the other's model, or the
+other's imprint against j's), computed with the same code (see
 :func:`LibraryIndex.separability` and :mod:`tacpat.perception.pipeline`).
 """
 
@@ -34,7 +35,7 @@ from tacpat.coordinates import mm_from_px, rotation_2d
 from tacpat.errors import TacpatError
 from tacpat.pattern import Pattern, rasterize_mask
 
-CACHE_FORMAT = 6  # bump when the cached arrays change meaning
+CACHE_FORMAT = 7  # bump when the cached arrays change meaning
 N_PHASE_HARMONICS = 16  # angular harmonics kept with their phase, to estimate the rotation
 
 
@@ -424,10 +425,15 @@ class LibraryIndex:
     # ----------------------------------------------------------------------------- separability
     def separability(self, progress=None, rows: np.ndarray | None = None,
                      rank: RankParams | None = None) -> None:
-        """Fill ``nn_loss``/``nn_id``: each pattern's best-aligned IoU loss to its closest other pattern.
+        """Fill ``nn_loss``/``nn_id``: each pattern's separation from its closest other pattern, both ways.
 
         The ideal (dilated) mask of pattern j, drawn at a sub-pixel pose in a frame-sized image, is
-        identified against the library with the same shortlist and alignment as a real frame.
+        identified against the library with the same shortlist and alignment as a real frame. The
+        loss is not symmetric (j's sure imprint against k's model is not k's against j's), and what
+        protects a winner k from being read for its neighbour j's imprint is the loss of j's
+        imprint against k: so every rival's loss in j's ranking also lowers that rival's
+        separation. (Measured on v1: 1031's imprint fits 975 at 0.016 while 975's own nearest
+        scored 0.007 or 0.03 depending on the sub-pixel pose; one direction and one pose is noise.)
         """
         rows = np.arange(len(self)) if rows is None else rows
         rng = np.random.default_rng(0)
@@ -439,11 +445,19 @@ class LibraryIndex:
             mask = self.sure_mask(j, (size, size), x, y, 0.0)
             if not mask.any():
                 mask = library_mask(self.triangles_mm[j], self.mm_per_px, (size, size), x, y, 0.0, self.kernel)
-            ranked = rank_candidates(self, mask, np.ones_like(mask), None, rank or RankParams(), exclude_row=j)
-            self.nn_loss[j] = ranked[0].loss if ranked else 1.0
-            self.nn_id[j] = self.pattern_ids[ranked[0].row] if ranked else -1
+            stats: dict = {}
+            ranked = rank_candidates(self, mask, np.ones_like(mask), None, rank or RankParams(), exclude_row=j,
+                                     stats=stats)
+            self._lower_separation(j, ranked[0].loss if ranked else 1.0, ranked[0].row if ranked else -1)
+            for c in ranked[:stats.get("refined", 0)]:      # exact losses only
+                self._lower_separation(c.row, c.loss, j)
             if progress is not None:
                 progress()
+
+    def _lower_separation(self, row: int, loss: float, other_row: int) -> None:
+        if not loss >= self.nn_loss[row]:          # NaN (not measured yet) or lower
+            self.nn_loss[row] = loss
+            self.nn_id[row] = self.pattern_ids[other_row] if other_row >= 0 else -1
 
 
 def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
@@ -929,7 +943,8 @@ def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, r
         of the visible part, so every candidate is tried (no shortlist) and placed by the clipped
         centroid; the IoU counts only what the sensor could see
     robust : place candidates by the trimmed centroid too (slower; for imprints that lost pieces)
-    stats : if given, receives ``shortlist_rows`` and ``evals``
+    stats : if given, receives ``shortlist_rows``, ``evals`` and ``refined`` (the first that many
+        candidates have exact losses, the rest their coarse ones)
     scorer : a :class:`Scorer` of this mask and window, if the caller has one (it crops the mask once)
     """
     if scorer is None or scorer.incomplete != incomplete:
@@ -994,4 +1009,5 @@ def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, r
     if stats is not None:
         stats["shortlist_rows"] = short
         stats["evals"] = scorer.evals
+        stats["refined"] = len(done)
     return ranked
