@@ -12,6 +12,7 @@ import pytest
 from tacpat.errors import TacpatError
 from tacpat.sensor.calibration import (
     BallPresses,
+    ball_gradients,
     calibrate,
     evaluate_on_presses,
     lighting_gain_offset,
@@ -275,3 +276,43 @@ def test_drifted_background_alone_is_still_no_contact(presses, cal_first_half):
     noisy = np.clip(bg * 1.15 + 3.0 + rng.normal(0, 2.0, bg.shape), 0, 255).astype(np.uint8)
     assert unusable_reason(noisy, bg).startswith("no contact")
     assert cal_first_half.calibration.depth_mm(noisy, bg).max() < 0.05
+
+
+def _unevenly_lit_presses(centres_px, shape_hw=(120, 200), ball_r_px=60.0, contact_r_px=14.0):
+    """Ball presses on a gel lit unevenly (brightness 0.5 at the left to 1.0 at the right), whose
+    colour change is the slope times the local light, as a LED-lit gel's is."""
+    h, w = shape_hw
+    light = np.linspace(0.5, 1.0, w)[None, :, None]
+    background = np.clip(np.array([150.0, 140.0, 160.0]) * light * np.ones((h, 1, 1)), 0, 255)
+    shading = np.array([[60.0, -20.0], [-30.0, 50.0], [20.0, 40.0]])   # (gx, gy) -> RGB change
+    rgb = []
+    for c in centres_px:
+        gx, gy, _ = ball_gradients((h, w), c, contact_r_px, ball_r_px)
+        change = np.stack([gx, gy], axis=-1) @ shading.T
+        rgb.append(np.clip(np.rint(background + light * change), 0, 255).astype(np.uint8))
+    centres = np.asarray(centres_px, float)
+    return BallPresses(np.stack(rgb), np.rint(background).astype(np.uint8), centres,
+                       np.full(len(centres), contact_r_px))
+
+
+def test_a_press_on_the_dim_side_of_the_gel_reads_like_one_on_the_bright_side():
+    # Calibrated with presses on the bright right half only, a ball pressed on the dim left reads
+    # the ball's radius only when the colour change is flat-fielded by the background.
+    train = _unevenly_lit_presses([(150.0, 40.0), (165.0, 80.0), (140.0, 65.0), (175.0, 50.0)])
+    dim = _unevenly_lit_presses([(40.0, 60.0)])
+    radius_mm = {}
+    for flat_field in (True, False):
+        cal = calibrate(train, 60.0 * 0.05, 0.05, bin_size=2.0, flat_field=flat_field).calibration
+        radius_mm[flat_field] = evaluate_on_presses(cal, dim)[0].sphere_radius_mm
+    assert radius_mm[True] == pytest.approx(3.0, rel=0.15)
+    assert abs(radius_mm[False] - 3.0) > 2 * abs(radius_mm[True] - 3.0)
+
+
+def test_a_calibration_file_without_flat_field_loads_as_before(tmp_path, cal_first_half):
+    cal = cal_first_half.calibration
+    path = save_calibration(cal, tmp_path / "cal.npz")
+    with np.load(path) as d:
+        old = {k: d[k] for k in d.files if k != "flat_field"}
+    np.savez(tmp_path / "old.npz", **old)
+    assert cal.flat_field and not load_calibration(tmp_path / "old.npz").flat_field
+    assert load_calibration(path).flat_field

@@ -17,15 +17,17 @@ Method (Johnson & Adelson 2009; Yuan et al. 2017; the calibration Taxim and gsro
 At run time each pixel's colour difference is looked up to get its gradient, and
 :mod:`tacpat.sensor.reconstruct` integrates the gradients to depth.
 
-Assumptions (stated, not hidden): the colour change depends on the surface gradient only, not on
-the position in the image (true to first order near the centre of the gel, where presses and
-parts are); the ball is rigid and the gel conforms to it exactly inside the contact; the
+Assumptions (stated, not hidden): the colour change depends on the surface gradient only, up to
+the local brightness of the lighting (the change is flat-fielded by the background, so one table
+serves the dim and the bright parts of the gel; what remains of the position dependence, e.g. a
+change of colour balance across the gel, is not modelled); the ball is rigid and the gel conforms to it exactly inside the contact; the
 background frame was taken under the same lighting as the presses.
 
 Calibration file (``.npz``, written atomically by :func:`save_calibration`): ``table_gxy``
 (Nr, Ng, Nb, 2) float32 gradients, ``diff_lo`` (3,) float32 colour difference of cell 0,
 ``bin_size`` float, ``mm_per_px`` float, ``shape_hw`` (2,) int, ``ball_radius_mm`` float,
-``n_presses`` int, ``blur_sigma_px`` float, ``noise_diff`` float,
+``n_presses`` int, ``blur_sigma_px`` float, ``noise_diff`` float, ``flat_field`` bool (optional,
+absent = False),
 ``format`` = "tacpat.colour_lut.v1".
 """
 
@@ -319,13 +321,17 @@ def colour_difference(
     background_rgb: np.ndarray,
     blur_sigma_px: float = 1.0,
     correct_lighting: bool = True,
+    flat_field: bool = False,
 ) -> np.ndarray:
     """Signed colour change (H, W, 3) float32 of a frame against its background, lightly blurred.
 
     With ``correct_lighting`` (default) the frame is first brought to the background's lighting
     (:func:`lighting_corrected`): a uniform brightness or black-level change since the background
     was taken is not a colour change. The blur (Gaussian, ``blur_sigma_px``) removes pixel noise
-    before the lookup; it is small against any contact feature.
+    before the lookup; it is small against any contact feature. With ``flat_field`` the change is
+    divided by the background's local brightness relative to its mean, per channel
+    (:func:`flat_field_gain`): the LEDs light the gel unevenly, and a slope's colour change scales
+    with the light that falls there.
     """
     if rgb.shape != background_rgb.shape or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise TacpatError(
@@ -339,7 +345,21 @@ def colour_difference(
         diff = cv2.subtract(rgb, background_rgb, dtype=cv2.CV_32F)  # signed, float32
     if blur_sigma_px > 0:
         diff = cv2.GaussianBlur(diff, (0, 0), blur_sigma_px)
+    if flat_field:
+        diff *= flat_field_gain(background_rgb)
     return diff
+
+
+def flat_field_gain(background_rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32: the background's mean brightness over its local brightness, per channel.
+
+    Local = a Gaussian over 1/64 of the image's larger side (5 px at 320 x 240): the lighting's
+    slow change across the gel, not the background's own noise or texture.
+    """
+    sigma_px = max(background_rgb.shape[:2]) / 64.0
+    local = cv2.GaussianBlur(background_rgb.astype(np.float32), (0, 0), sigma_px)
+    np.maximum(local, np.float32(1.0), out=local)
+    return local.reshape(-1, 3).mean(axis=0) / local
 
 
 def noise_level(diff: np.ndarray) -> float:
@@ -395,13 +415,14 @@ class ColourCalibration:
     n_presses: int
     blur_sigma_px: float = 1.0
     noise_diff: float = 0.0
+    flat_field: bool = False   # colour change flat-fielded by the background (calibrate's default)
 
     def gradients(
         self, rgb: np.ndarray, background_rgb: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel gradient (gx, gy) of the indentation depth, dimensionless, from colour."""
         self._check_shape(rgb.shape[:2])
-        diff = colour_difference(rgb, background_rgb, self.blur_sigma_px)
+        diff = colour_difference(rgb, background_rgb, self.blur_sigma_px, flat_field=self.flat_field)
         tx, ty, cell_max, strides = self._flat_tables
         # cell index per channel; truncation equals floor here because negatives clip to cell 0
         q = diff - self.diff_lo
@@ -481,6 +502,7 @@ def calibrate(
     blur_sigma_px: float = 1.0,
     flat_ring_factor: float = 2.0,
     flat_stride_px: int = 4,
+    flat_field: bool = True,
 ) -> CalibrationReport:
     """Build the colour -> gradient lookup table from ball presses of a known radius.
 
@@ -496,6 +518,10 @@ def calibrate(
         flat gel (gradient 0); the ring between the contact and this distance, where the gel bends
         outside the contact in an unknown way, is not used.
     flat_stride_px : take every n-th flat pixel in u and v, so that flat gel does not dominate.
+    flat_field : look up the colour change flat-fielded by the background (:func:`colour_difference`),
+        so that one table serves the dim and the bright parts of the gel. Measured on the simulated
+        Mini (whose colour response varies over the gel as Taxim's real per-pixel calibration
+        does): pose error theta p95 0.33 -> 0.24 deg, xy p95 0.021 -> 0.013 mm (docs/perception.md).
 
     A press whose contact cannot be found or is implausible is skipped (and reported), the
     others go on; at least one usable press is needed.
@@ -522,7 +548,7 @@ def calibrate(
         except TacpatError as exc:
             skipped.append((name, str(exc)))
             continue
-        diff = colour_difference(rgb, presses.background_rgb, blur_sigma_px)
+        diff = colour_difference(rgb, presses.background_rgb, blur_sigma_px, flat_field=flat_field)
         d2 = (uu - centre[0]) ** 2 + (vv - centre[1]) ** 2
         flat = (d2 > (flat_ring_factor * radius) ** 2) & stride
         noises.append(noise_level(diff[d2 > (flat_ring_factor * radius) ** 2][:, None, :]))
@@ -559,6 +585,7 @@ def calibrate(
         n_presses=len(used),
         blur_sigma_px=float(blur_sigma_px),
         noise_diff=float(np.median(noises)),
+        flat_field=bool(flat_field),
     )
     return CalibrationReport(cal, tuple(used), tuple(skipped), len(diff_all), int(filled.sum()))
 
@@ -583,6 +610,7 @@ def save_calibration(cal: ColourCalibration, path: str | Path) -> Path:
         "n_presses": np.int64(cal.n_presses),
         "blur_sigma_px": np.float64(cal.blur_sigma_px),
         "noise_diff": np.float64(cal.noise_diff),
+        "flat_field": np.bool_(cal.flat_field),
     }
     return atomic_save_npz(path, **data)
 
@@ -621,6 +649,7 @@ def load_calibration(path: str | Path) -> ColourCalibration:
         n_presses=int(d["n_presses"]),
         blur_sigma_px=float(d["blur_sigma_px"]),
         noise_diff=float(d["noise_diff"]),
+        flat_field=bool(d["flat_field"]) if "flat_field" in d else False,   # files before it: off
     )
 
 
