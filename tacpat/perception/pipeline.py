@@ -366,10 +366,24 @@ def _register(frame: TactileFrame, seg: Segmentation, pattern, version, init_pos
     vis = None if not seg.incomplete else visible
     if method == "contour":
         contour = imprint_contour_mm(frame, seg)
-        return register_contour(pattern_outline(pattern.triangles_mm), contour, init_pose, visible=vis)
+        return register_contour(_outline(pattern, str(version)), contour, init_pose, visible=vis)
     source = _PointClouds.get(pattern, str(version), cache_dir)
     target = frame.point_cloud_mm(seg.mask)
     return register(source, target, init_pose, method=method, voxel_mm=voxel_mm, visible=vis)
+
+
+_OUTLINES: dict[tuple[str, int], object] = {}
+
+
+def _outline(pattern, version: str):
+    """The pattern's outline for the registration, made once per (library version, pattern id):
+    ~2 ms a frame otherwise."""
+    key = (version, int(pattern.pattern_id))
+    if key not in _OUTLINES:
+        if len(_OUTLINES) > 20_000:
+            _OUTLINES.clear()
+        _OUTLINES[key] = pattern_outline(pattern.triangles_mm)
+    return _OUTLINES[key]
 
 
 def _rejected(reason: str, timings: dict, t_start: float, seg: Segmentation | None = None,
