@@ -35,7 +35,9 @@ from tacpat.coordinates import mm_from_px, rotation_2d
 from tacpat.errors import TacpatError
 from tacpat.pattern import Pattern, rasterize_mask
 
-CACHE_FORMAT = 7  # bump when the cached arrays change meaning
+CACHE_FORMAT = 8  # bump when the cached arrays change meaning
+# Sub-pixel offsets (px) at which the library's separability is measured, the minimum kept.
+SEPARABILITY_PHASES_PX = ((0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5))
 N_PHASE_HARMONICS = 16  # angular harmonics kept with their phase, to estimate the rotation
 
 
@@ -436,21 +438,22 @@ class LibraryIndex:
         scored 0.007 or 0.03 depending on the sub-pixel pose; one direction and one pose is noise.)
         """
         rows = np.arange(len(self)) if rows is None else rows
-        rng = np.random.default_rng(0)
+        size = int(np.ceil(2 * (self.radius_mm + 1.0) / self.mm_per_px)) + 8
         for j in rows:
-            size = int(np.ceil(2 * (self.radius_mm + 1.0) / self.mm_per_px)) + 8
-            # A random sub-pixel pose: the separation must not depend on a lucky pixel grid.
-            x, y = rng.uniform(-0.5, 0.5, 2) * self.mm_per_px
-            # What pattern j surely imprints is what another pattern must not be confused with.
-            mask = self.sure_mask(j, (size, size), x, y, 0.0)
-            if not mask.any():
-                mask = library_mask(self.triangles_mm[j], self.mm_per_px, (size, size), x, y, 0.0, self.kernel)
-            stats: dict = {}
-            ranked = rank_candidates(self, mask, np.ones_like(mask), None, rank or RankParams(), exclude_row=j,
-                                     stats=stats)
-            self._lower_separation(j, ranked[0].loss if ranked else 1.0, ranked[0].row if ranked else -1)
-            for c in ranked[:stats.get("refined", 0)]:      # exact losses only
-                self._lower_separation(c.row, c.loss, j)
+            # The worst of the pixel grid's phases: the separation must not depend on a lucky grid
+            # (v1's 1031 against 975 measured 0.0007-0.028 over eight random sub-pixel poses).
+            for du, dv in SEPARABILITY_PHASES_PX:
+                x, y = du * self.mm_per_px, dv * self.mm_per_px
+                # What pattern j surely imprints is what another pattern must not be confused with.
+                mask = self.sure_mask(j, (size, size), x, y, 0.0)
+                if not mask.any():
+                    mask = library_mask(self.triangles_mm[j], self.mm_per_px, (size, size), x, y, 0.0, self.kernel)
+                stats: dict = {}
+                ranked = rank_candidates(self, mask, np.ones_like(mask), None, rank or RankParams(), exclude_row=j,
+                                         stats=stats)
+                self._lower_separation(j, ranked[0].loss if ranked else 1.0, ranked[0].row if ranked else -1)
+                for c in ranked[:stats.get("refined", 0)]:      # exact losses only
+                    self._lower_separation(c.row, c.loss, j)
             if progress is not None:
                 progress()
 
