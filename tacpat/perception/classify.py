@@ -429,22 +429,19 @@ class LibraryIndex:
                      rank: RankParams | None = None) -> None:
         """Fill ``nn_loss``/``nn_id``: each pattern's separation from its closest other pattern, both ways.
 
-        The ideal (dilated) mask of pattern j, drawn at a sub-pixel pose in a frame-sized image, is
-        identified against the library with the same shortlist and alignment as a real frame. The
-        loss is not symmetric (j's sure imprint against k's model is not k's against j's), and what
-        protects a winner k from being read for its neighbour j's imprint is the loss of j's
-        imprint against k: so every rival's loss in j's ranking also lowers that rival's
-        separation. (Measured on v1: 1031's imprint fits 975 at 0.016 while 975's own nearest
-        scored 0.007 or 0.03 depending on the sub-pixel pose; one direction and one pose is noise.)
+        What pattern j surely imprints, drawn at each of :data:`SEPARABILITY_PHASES_PX` in a
+        frame-sized image, is identified against the library with the same shortlist and alignment
+        as a real frame; the smallest loss is kept, so the separation does not depend on a lucky
+        pixel grid (v1's 1031 against 975 measured 0.0007-0.028 over eight random sub-pixel poses).
+        The loss is not symmetric (j's imprint against k's model is not k's against j's), and what
+        protects a winner k from being read for its neighbour j's imprint is j's imprint against
+        k: so every refined rival in j's ranking also lowers that rival's separation.
         """
         rows = np.arange(len(self)) if rows is None else rows
         size = int(np.ceil(2 * (self.radius_mm + 1.0) / self.mm_per_px)) + 8
         for j in rows:
-            # The worst of the pixel grid's phases: the separation must not depend on a lucky grid
-            # (v1's 1031 against 975 measured 0.0007-0.028 over eight random sub-pixel poses).
             for du, dv in SEPARABILITY_PHASES_PX:
                 x, y = du * self.mm_per_px, dv * self.mm_per_px
-                # What pattern j surely imprints is what another pattern must not be confused with.
                 mask = self.sure_mask(j, (size, size), x, y, 0.0)
                 if not mask.any():
                     mask = library_mask(self.triangles_mm[j], self.mm_per_px, (size, size), x, y, 0.0, self.kernel)

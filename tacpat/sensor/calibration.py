@@ -33,6 +33,7 @@ absent = False),
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -354,8 +355,26 @@ def flat_field_gain(background_rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) float32: the background's mean brightness over its local brightness, per channel.
 
     Local = a Gaussian over 1/64 of the image's larger side (5 px at 320 x 240): the lighting's
-    slow change across the gel, not the background's own noise or texture.
+    slow change across the gel, not the background's own noise or texture. Every frame of a sensor
+    shares its background, so the gain is kept for the last background seen (by content: a 0.3 ms
+    hash against the 4.4 ms blur at 320 x 240). Read-only.
     """
+    global _last_flat_field_gain
+    bg = np.ascontiguousarray(background_rgb)
+    key = (bg.shape, hashlib.blake2b(memoryview(bg), digest_size=16).digest())
+    last = _last_flat_field_gain            # one (key, gain) pair, replaced whole: thread-safe
+    if last is not None and last[0] == key:
+        return last[1]
+    gain = _flat_field_gain(bg)
+    gain.setflags(write=False)
+    _last_flat_field_gain = (key, gain)
+    return gain
+
+
+_last_flat_field_gain: tuple | None = None
+
+
+def _flat_field_gain(background_rgb: np.ndarray) -> np.ndarray:
     sigma_px = max(background_rgb.shape[:2]) / 64.0
     local = cv2.GaussianBlur(background_rgb.astype(np.float32), (0, 0), sigma_px)
     np.maximum(local, np.float32(1.0), out=local)
