@@ -308,11 +308,62 @@ def test_a_press_on_the_dim_side_of_the_gel_reads_like_one_on_the_bright_side():
     assert abs(radius_mm[False] - 3.0) > 2 * abs(radius_mm[True] - 3.0)
 
 
+def _presses_lit_from_a_turning_direction(centres_px, shape_hw=(120, 220), ball_r_px=60.0,
+                                          contact_r_px=14.0):
+    """Ball presses on a gel whose light comes from a direction that turns by 120 degrees from the
+    left edge to the right (LEDs at the sides seen from different places), evenly bright."""
+    h, w = shape_hw
+    background = np.full((h, w, 3), [150.0, 140.0, 160.0])
+    turn = np.radians(np.linspace(-60.0, 60.0, w))[None, :]
+    rgb = []
+    for c in centres_px:
+        gx, gy, _ = ball_gradients((h, w), c, contact_r_px, ball_r_px)
+        along = gx * np.cos(turn) + gy * np.sin(turn)     # slope towards the light
+        across = -gx * np.sin(turn) + gy * np.cos(turn)
+        change = np.stack([60.0 * along, 50.0 * across, 20.0 * along + 40.0 * across], axis=-1)
+        rgb.append(np.clip(np.rint(background + change), 0, 255).astype(np.uint8))
+    centres = np.asarray(centres_px, float)
+    return BallPresses(np.stack(rgb), np.rint(background).astype(np.uint8), centres,
+                       np.full(len(centres), contact_r_px))
+
+
+def test_a_gel_whose_light_turns_across_it_reads_a_ball_everywhere_with_anchored_tables():
+    # Presses spread over the gel; a ball pressed between them (at a quarter of the width, where the
+    # light comes from 30 degrees off the centre's direction) reads the ball's radius only with
+    # the position-dependent tables: one table for every position mixes up the slope's direction.
+    train = _presses_lit_from_a_turning_direction(
+        [(u, v) for u in (20.0, 70.0, 120.0, 170.0, 205.0) for v in (30.0, 90.0)])
+    probe = _presses_lit_from_a_turning_direction([(50.0, 60.0), (150.0, 55.0)])
+    radius_mm = {}
+    for anchors in ((3, 5), None):
+        cal = calibrate(train, 60.0 * 0.05, 0.05, bin_size=2.0, anchors=anchors).calibration
+        radius_mm[anchors] = [r.sphere_radius_mm for r in evaluate_on_presses(cal, probe)]
+    assert radius_mm[(3, 5)] == pytest.approx([3.0, 3.0], rel=0.15)
+    worst = lambda radii: max(abs(r - 3.0) for r in radii)  # noqa: E731
+    assert worst(radius_mm[None]) > 2 * worst(radius_mm[(3, 5)])
+
+
+def test_anchored_tables_survive_the_file_and_a_damaged_one_is_refused(tmp_path, cal_first_half):
+    cal = cal_first_half.calibration
+    assert cal.anchor_tables is not None and cal.anchor_tables.shape[:2] == (7, 9)
+    path = save_calibration(cal, tmp_path / "cal.npz")
+    back = load_calibration(path)
+    assert np.array_equal(back.anchor_tables, cal.anchor_tables)
+    with np.load(path) as d:
+        data = {k: d[k] for k in d.files}
+    data["anchor_tables"] = data["anchor_tables"][:1]
+    np.savez(tmp_path / "bad.npz", **data)
+    with pytest.raises(TacpatError, match="anchor_tables"):
+        load_calibration(tmp_path / "bad.npz")
+
+
 def test_a_calibration_file_without_flat_field_loads_as_before(tmp_path, cal_first_half):
     cal = cal_first_half.calibration
     path = save_calibration(cal, tmp_path / "cal.npz")
     with np.load(path) as d:
-        old = {k: d[k] for k in d.files if k != "flat_field"}
+        old = {k: d[k] for k in d.files if k not in ("flat_field", "anchor_tables")}
     np.savez(tmp_path / "old.npz", **old)
-    assert cal.flat_field and not load_calibration(tmp_path / "old.npz").flat_field
+    before = load_calibration(tmp_path / "old.npz")
+    assert cal.flat_field and not before.flat_field and before.anchor_tables is None
     assert load_calibration(path).flat_field
+

@@ -24,10 +24,10 @@ Nothing here compares with an absolute press depth. The segmenter works locally:
    grows the mask by the blur's width. Only relief next to colour contact counts (the
    reconstruction's halo has height but no slope); solid pieces of colour contact the relief
    missed (small recesses the gel hardly enters) join, filled;
-5. the part's edge: a deep low region that touches the image border and is larger than any pattern
-   (``pattern_diameter_mm``) is where the part is absent (its edge in view, or the free gel beyond
-   the contact of a tilted face); it, the pieces touching it and a band around it are outside the
-   sensing window;
+5. the part's edge: a deep low region, or a piece of relief the outline rule took, that touches the
+   image border and is larger than any pattern (``pattern_diameter_mm``) is where the part is
+   absent (its edge in view, or the free gel beyond the contact of a tilted face); it, the pieces
+   touching it and a band around it are outside the sensing window;
 6. cleaning: small holes filled, specks removed, pieces far from the main piece dropped.
 
 Any segmenter implements :class:`Segmenter` (``segment(frame) -> Segmentation``); a learned one
@@ -215,7 +215,13 @@ class ClassicalSegmenter:
         # strongest step (a pattern's recess floor, or the part's edge).
         step = float(np.median(contrast[relief])) if relief.any() else thr
         deep = rel < -max(thr, self.boundary_fraction * step, self.absent_step_fraction * strong)
-        absent = _absent(deep, mpp, self.pattern_diameter_mm)
+        # The free gel beyond the part's edge may also read no deeper than a recess floor (the
+        # reconstruction underestimates a cliff's height); as a piece of the outline's relief it is
+        # still larger than any pattern (measured on the carved cube: a 2 mm strip along the view's
+        # top read 0.04-0.17 mm low against a 0.48 mm step, and refused 6 of 25 grasps as "two
+        # imprints").
+        absent = (_absent(deep, mpp, self.pattern_diameter_mm)
+                  | _absent(candidate, mpp, self.pattern_diameter_mm))
         window = np.ones((h, w), bool)
         if absent.any():
             # The slope of the gel at the part's edge joins the absent region: not the pattern.

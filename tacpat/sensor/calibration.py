@@ -47,6 +47,8 @@ from tacpat.errors import TacpatError
 from tacpat.sensor.reconstruct import depth_mm_from_gradients
 
 CALIBRATION_FORMAT = "tacpat.colour_lut.v1"
+#: Anchor positions of a new calibration's position-dependent tables, (rows, columns).
+ANCHORS = (7, 9)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 BACKGROUND_STEMS = ("background", "bg", "f0")
 
@@ -435,6 +437,10 @@ class ColourCalibration:
     blur_sigma_px: float = 1.0
     noise_diff: float = 0.0
     flat_field: bool = False   # colour change flat-fielded by the background (calibrate's default)
+    #: (Av, Au, Nr, Ng, Nb, 2) float32 or None: the table as seen around each of a grid of anchor
+    #: positions spread evenly over the image (corners included); a pixel's gradient blends the
+    #: four anchors around it bilinearly. None: one table for every position.
+    anchor_tables: np.ndarray | None = field(default=None, repr=False)
 
     def gradients(
         self, rgb: np.ndarray, background_rgb: np.ndarray
@@ -455,18 +461,48 @@ class ColourCalibration:
         # noise and slow lighting drift do not integrate into phantom depth. They look up the
         # extra all-zero cell at the end of the tables.
         still = np.einsum("hwc,hwc->hw", diff, diff) < np.float32((3.0 * self.noise_diff) ** 2)
-        cell[still] = tx.size - 1
-        return np.take(tx, cell), np.take(ty, cell)
+        n_cells = self.table_gxy[..., 0].size + 1
+        cell[still] = n_cells - 1
+        if self.anchor_tables is None:
+            return np.take(tx, cell), np.take(ty, cell)
+        gx = np.zeros(cell.shape, np.float32)
+        gy = np.zeros(cell.shape, np.float32)
+        for offset, weight in self._anchor_blend:
+            at = cell + offset
+            gx += np.take(tx, at) * weight
+            gy += np.take(ty, at) * weight
+        return gx, gy
 
     @cached_property
     def _flat_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]:
-        """The gradient tables flattened (plus a zero cell), the last cell per channel, strides."""
+        """The gradient tables flattened, each followed by a zero cell, the last cell per channel,
+        strides. With anchors, the anchors' tables one after the other (anchor k's cell c at
+        k * (cells + 1) + c)."""
         nr, ng, nb = self.table_gxy.shape[:3]
-        flat = self.table_gxy.reshape(-1, 2)
-        tx = np.append(flat[:, 0], np.float32(0.0)).astype(np.float32)
-        ty = np.append(flat[:, 1], np.float32(0.0)).astype(np.float32)
+        tables = self.table_gxy[None] if self.anchor_tables is None else self.anchor_tables.reshape(-1, nr, ng, nb, 2)
+        flat = np.concatenate([tables.reshape(len(tables), -1, 2),
+                               np.zeros((len(tables), 1, 2), np.float32)], axis=1).reshape(-1, 2)
+        tx = np.ascontiguousarray(flat[:, 0], np.float32)
+        ty = np.ascontiguousarray(flat[:, 1], np.float32)
         cell_max = np.array([nr - 1, ng - 1, nb - 1], np.float32)
         return tx, ty, cell_max, (ng * nb, nb)
+
+    @cached_property
+    def _anchor_blend(self) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+        """For each of the four anchors around a pixel: (H, W) offset of its table, (H, W) weight."""
+        av, au = self.anchor_tables.shape[:2]
+        h, w = self.shape_hw
+        n_cells = self.table_gxy[..., 0].size + 1
+        fu = np.linspace(0.0, au - 1.0, w, dtype=np.float32)[None, :].repeat(h, 0)
+        fv = np.linspace(0.0, av - 1.0, h, dtype=np.float32)[:, None].repeat(w, 1)
+        u0 = np.minimum(fu.astype(np.int32), au - 2)
+        v0 = np.minimum(fv.astype(np.int32), av - 2)
+        tu, tv = fu - u0, fv - v0
+        blend = []
+        for dv, du, weight in ((0, 0, (1 - tu) * (1 - tv)), (0, 1, tu * (1 - tv)),
+                               (1, 0, (1 - tu) * tv), (1, 1, tu * tv)):
+            blend.append((((v0 + dv) * au + (u0 + du)) * n_cells, weight.astype(np.float32)))
+        return tuple(blend)
 
     def depth_mm(self, rgb: np.ndarray, background_rgb: np.ndarray) -> np.ndarray:
         """Indentation depth (H, W) float32 mm from a frame and its background."""
@@ -522,6 +558,8 @@ def calibrate(
     flat_ring_factor: float = 2.0,
     flat_stride_px: int = 4,
     flat_field: bool = True,
+    anchors: tuple[int, int] | None = ANCHORS,
+    anchor_prior: float = 2.0,
 ) -> CalibrationReport:
     """Build the colour -> gradient lookup table from ball presses of a known radius.
 
@@ -541,6 +579,14 @@ def calibrate(
         so that one table serves the dim and the bright parts of the gel. Measured on the simulated
         Mini (whose colour response varies over the gel as Taxim's real per-pixel calibration
         does): pose error theta p95 0.33 -> 0.24 deg, xy p95 0.021 -> 0.013 mm (docs/perception.md).
+    anchors : (rows, columns) of anchor positions spread evenly over the image, corners included,
+        each with a table of its own (None: one table for all positions). A slope's colour depends
+        on where on the gel it is, beyond the lighting's brightness (the light's direction varies),
+        as GelSight's own reconstruction models by taking the pixel position as an input. An
+        anchor's cell is the mean gradient of the samples in it weighted by a Gaussian of their
+        distance to the anchor (sigma: the anchors' spacing), plus ``anchor_prior`` samples' worth
+        of the global table's value, which a cell the presses near the anchor did not reach keeps.
+        Press all over the gel: where no press came near, the table is the global one.
 
     A press whose contact cannot be found or is implausible is skipped (and reported), the
     others go on; at least one usable press is needed.
@@ -554,7 +600,7 @@ def calibrate(
     h, w = presses.shape_hw
     vv, uu = np.mgrid[0:h, 0:w]
     stride = (uu % flat_stride_px == 0) & (vv % flat_stride_px == 0)
-    diffs, grads, used, skipped = [], [], [], []
+    diffs, grads, where, used, skipped = [], [], [], [], []
     noises = []
     for i, name in enumerate(presses.names):
         rgb = presses.rgb[i]
@@ -574,6 +620,7 @@ def calibrate(
         take = inside | flat
         diffs.append(diff[take])
         grads.append(np.column_stack([gx[take], gy[take]]))
+        where.append(np.column_stack([uu[take], vv[take]]).astype(np.float32))
         used.append(name)
     if not used:
         raise TacpatError("no usable ball press: " + "; ".join(f"{n}: {r}" for n, r in skipped))
@@ -594,6 +641,10 @@ def calibrate(
     # Unreached cells take the nearest reached cell's gradient (nearest in colour space).
     _, nearest = ndimage.distance_transform_edt(~filled.reshape(n_bins), return_indices=True)
     table = table[nearest[0], nearest[1], nearest[2]]
+    anchor_tables = None
+    if anchors is not None:
+        anchor_tables = _anchor_tables(anchors, (h, w), np.concatenate(where), flat_idx, grad_all,
+                                       table.reshape(-1, 2), anchor_prior).reshape(*anchors, *n_bins, 2)
     cal = ColourCalibration(
         table_gxy=table.astype(np.float32),
         diff_lo=diff_lo.astype(np.float32),
@@ -605,8 +656,30 @@ def calibrate(
         blur_sigma_px=float(blur_sigma_px),
         noise_diff=float(np.median(noises)),
         flat_field=bool(flat_field),
+        anchor_tables=anchor_tables,
     )
     return CalibrationReport(cal, tuple(used), tuple(skipped), len(diff_all), int(filled.sum()))
+
+
+def _anchor_tables(anchors: tuple[int, int], shape_hw: tuple[int, int], where_uv: np.ndarray,
+                   cell: np.ndarray, grad: np.ndarray, global_table: np.ndarray,
+                   prior: float) -> np.ndarray:
+    """(Av * Au, cells, 2) float32: each anchor's table (see :func:`calibrate`, ``anchors``)."""
+    av, au = anchors
+    if av < 2 or au < 2:
+        raise TacpatError(f"anchors {anchors}: need at least 2 x 2 anchor positions (or none)")
+    h, w = shape_hw
+    us, vs = np.linspace(0.0, w - 1.0, au), np.linspace(0.0, h - 1.0, av)
+    sigma = max(us[1] - us[0], vs[1] - vs[0])
+    n_cells = len(global_table)
+    out = np.empty((av * au, n_cells, 2), np.float32)
+    for k, (v, u) in enumerate((v, u) for v in vs for u in us):
+        weight = np.exp(-((where_uv[:, 0] - u) ** 2 + (where_uv[:, 1] - v) ** 2) / (2.0 * sigma * sigma))
+        total = np.bincount(cell, weights=weight, minlength=n_cells) + prior
+        for c in range(2):
+            out[k, :, c] = (np.bincount(cell, weights=weight * grad[:, c], minlength=n_cells)
+                            + prior * global_table[:, c]) / total
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -631,6 +704,8 @@ def save_calibration(cal: ColourCalibration, path: str | Path) -> Path:
         "noise_diff": np.float64(cal.noise_diff),
         "flat_field": np.bool_(cal.flat_field),
     }
+    if cal.anchor_tables is not None:
+        data["anchor_tables"] = cal.anchor_tables
     return atomic_save_npz(path, **data)
 
 
@@ -669,7 +744,20 @@ def load_calibration(path: str | Path) -> ColourCalibration:
         blur_sigma_px=float(d["blur_sigma_px"]),
         noise_diff=float(d["noise_diff"]),
         flat_field=bool(d["flat_field"]) if "flat_field" in d else False,   # files before it: off
+        anchor_tables=_loaded_anchor_tables(path, d.get("anchor_tables"), table.shape),
     )
+
+
+def _loaded_anchor_tables(path: Path, anchor_tables: np.ndarray | None, table_shape) -> np.ndarray | None:
+    """A file's anchor tables, checked (files before them have none: one table for all positions)."""
+    if anchor_tables is None:
+        return None
+    if (anchor_tables.ndim != 6 or anchor_tables.shape[2:] != tuple(table_shape)
+            or min(anchor_tables.shape[:2]) < 2 or not np.isfinite(anchor_tables).all()):
+        raise TacpatError(f"{path}: 'anchor_tables' must be a finite (Av, Au) + {tuple(table_shape)} "
+                          f"array with Av, Au >= 2, got {anchor_tables.shape}; recreate the file with "
+                          "`tacpat sensor calibrate`")
+    return anchor_tables.astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------------

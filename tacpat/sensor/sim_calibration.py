@@ -7,7 +7,7 @@ the same :func:`tacpat.sensor.calibration.calibrate` code. Two sources (``SimPar
 - ``"simulated"`` (default): ball presses *of the simulated sensor itself* (what a user does with a
   real sensor: press a ball of known radius where the sensor sees, then calibrate the sensor they
   have). :data:`N_PRESSES` presses of a :data:`BALL_DIAMETER_MM` ball, contact centres on a jittered
-  grid over the central part of the view, press depths 0.3 to 1.0 mm (the range of taxim's real
+  grid over the view (:data:`CENTRE_SPAN`: all of a flat gel, the cap of a domed one), press depths 0.3 to 1.0 mm (the range of taxim's real
   Mini presses: contact radii 1.0 to 1.7 mm), rendered with the sensor's own noise, measurement
   blur and markers, on the output grid. The labels (centre, contact radius) are the geometry the
   simulator pressed, as a careful user's hand labels would be.
@@ -54,14 +54,19 @@ from tacpat.sensor.taxim_data import (
 if TYPE_CHECKING:
     from tacpat.sensor.sim import SimParams
 
-#: Simulated calibration presses (taxim's real Mini set has 24).
-N_PRESSES = 24
+#: Simulated calibration presses (taxim's real sets: 24 for the Mini, 48 for "gelsight"). Enough
+#: to spread over the view, as the calibration's position-dependent tables need.
+N_PRESSES = 48
 #: Ball of the simulated calibration (the same 4 mm ball as the real Mini presses).
 SIM_BALL_DIAMETER_MM = BALL_DIAMETER_MM
 #: Press depths of the simulated calibration, mm (contact radius 1.05 to 1.73 mm with a 4 mm ball).
 PRESS_DEPTH_RANGE_MM = (0.3, 1.0)
-#: Contact centres stay within this share of the half-width / half-height from the view's centre.
-CENTRE_SPAN = 0.6
+#: Contact centres stay within this share of the half-width / half-height from the view's centre,
+#: per sensor model. A flat gel (the Mini) is pressed all over, contacts reaching the view's edges:
+#: a slope's colour depends on where it is, and the calibration learns that only where it was
+#: pressed. A domed gel ("gelsight") is pressed on its cap only: the ball model of ``calibrate``
+#: takes the gel at rest as flat, which the dome's flanks (0.5 to 1.4 mm lower) are not.
+CENTRE_SPAN = {"mini": 0.9, "gelsight": 0.6}
 _FAR_Z_MM = 5.0
 _SEED = 20260101  # fixed: the calibration is part of the sensor, not of any one experiment
 _CODE_FILES = ("sim.py", "sim_calibration.py", "calibration.py", "reconstruct.py", "taxim_data.py")
@@ -91,13 +96,14 @@ def simulated_ball_presses(params: SimParams, n_presses: int = N_PRESSES,
     cols = int(np.ceil(np.sqrt(n_presses * w / h)))
     rows = int(np.ceil(n_presses / cols))
     x, y = grid_xy_mm(grid.padded_hw, p.mm_per_px)
+    span = CENTRE_SPAN[p.sensor_model]
     imgs, centres, radii = [], [], []
     background = None
     for k in range(n_presses):
         i, j = divmod(k, cols)
         # jittered grid of contact centres over the central part of the view (px, output grid)
-        fu = ((j + rng.uniform(0.2, 0.8)) / cols - 0.5) * 2 * CENTRE_SPAN
-        fv = ((i + rng.uniform(0.2, 0.8)) / rows - 0.5) * 2 * CENTRE_SPAN
+        fu = ((j + rng.uniform(0.2, 0.8)) / cols - 0.5) * 2 * span
+        fv = ((i + rng.uniform(0.2, 0.8)) / rows - 0.5) * 2 * span
         cu, cv = (w - 1) / 2.0 * (1 + fu), (h - 1) / 2.0 * (1 + fv)
         depth = float(rng.uniform(*PRESS_DEPTH_RANGE_MM))
         cx, cy = (cu - (w - 1) / 2.0) * p.mm_per_px, (cv - (h - 1) / 2.0) * p.mm_per_px
@@ -169,6 +175,7 @@ def calibration_key(params: SimParams) -> dict:
                    noise_std_rgb=[round(s * params.noise_scale, 6) for s in params.noise_std_rgb],
                    blur_sigma_mm=params.blur_sigma_mm, marker_pitch_mm=params.marker_pitch_mm,
                    marker_radius_mm=params.marker_radius_mm, n_presses=N_PRESSES, seed=_SEED,
+                   centre_span=CENTRE_SPAN[params.sensor_model],
                    ball_diameter_mm=SIM_BALL_DIAMETER_MM, press_depth_range_mm=PRESS_DEPTH_RANGE_MM)
     return key
 
