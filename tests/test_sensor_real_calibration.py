@@ -339,8 +339,8 @@ def test_a_gel_whose_light_turns_across_it_reads_a_ball_everywhere_with_anchored
         cal = calibrate(train, 60.0 * 0.05, 0.05, bin_size=2.0, anchors=anchors).calibration
         radius_mm[anchors] = [r.sphere_radius_mm for r in evaluate_on_presses(cal, probe)]
     assert radius_mm[(3, 5)] == pytest.approx([3.0, 3.0], rel=0.15)
-    worst = lambda radii: max(abs(r - 3.0) for r in radii)  # noqa: E731
-    assert worst(radius_mm[None]) > 2 * worst(radius_mm[(3, 5)])
+    worst = {k: max(abs(r - 3.0) for r in radii) for k, radii in radius_mm.items()}
+    assert worst[None] > 2 * worst[(3, 5)]
 
 
 def test_anchored_tables_survive_the_file_and_a_damaged_one_is_refused(tmp_path, cal_first_half):
