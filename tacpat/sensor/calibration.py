@@ -13,21 +13,27 @@ Method (Johnson & Adelson 2009; Yuan et al. 2017; the calibration Taxim and gsro
 4. Each such pixel's colour *difference* to the background (RGB, signed) is binned in a 3-D lookup
    table; each cell stores the mean gradient of the pixels that fell in it. Cells no press
    reached take the value of the nearest reached cell (colour-space nearest neighbour).
+5. The colour of a slope also depends on where on the gel it is (the light's brightness, and its
+   direction seen from different places): the change is flat-fielded by the background's local
+   brightness, and beside the global table each anchor of a grid over the image has a table of
+   its own, made from the samples weighted by their distance to it (:func:`calibrate`,
+   ``anchors``); a pixel blends the four anchors around it.
 
 At run time each pixel's colour difference is looked up to get its gradient, and
 :mod:`tacpat.sensor.reconstruct` integrates the gradients to depth.
 
-Assumptions (stated, not hidden): the colour change depends on the surface gradient only, up to
-the local brightness of the lighting (the change is flat-fielded by the background, so one table
-serves the dim and the bright parts of the gel; what remains of the position dependence, e.g. a
-change of colour balance across the gel, is not modelled); the ball is rigid and the gel conforms to it exactly inside the contact; the
-background frame was taken under the same lighting as the presses.
+Assumptions (stated, not hidden): the colour change depends on the surface gradient and the position
+only, and varies slowly enough across the gel for anchors ~40 px apart (at 320 x 240); where no
+press came near an anchor, its table is the nearest presses' (press all over the gel); the ball
+is rigid and the gel conforms to it exactly inside the contact; the background frame was taken
+under the same lighting as the presses.
 
 Calibration file (``.npz``, written atomically by :func:`save_calibration`): ``table_gxy``
 (Nr, Ng, Nb, 2) float32 gradients, ``diff_lo`` (3,) float32 colour difference of cell 0,
 ``bin_size`` float, ``mm_per_px`` float, ``shape_hw`` (2,) int, ``ball_radius_mm`` float,
 ``n_presses`` int, ``blur_sigma_px`` float, ``noise_diff`` float, ``flat_field`` bool (optional,
-absent = False),
+absent = False), ``anchor_tables`` (Av, Au, Nr, Ng, Nb, 2) float32 (optional, absent = one table for
+every position),
 ``format`` = "tacpat.colour_lut.v1".
 """
 
