@@ -347,16 +347,41 @@ def colour_difference(
             f"frame {rgb.shape} and background {background_rgb.shape} must both be "
             f"(H, W, 3) of the same size"
         )
-    if correct_lighting:
-        diff = lighting_corrected(rgb, background_rgb)
-        diff -= background_rgb.astype(np.float32)
+    # A frame's change is asked for twice, by the depth reconstruction and by the segmenter's colour
+    # contact: the last one is kept (by content, 0.3 ms to hash against ~5 ms for the lighting fit
+    # and the blur at 320 x 240) and handed out as a copy.
+    key = (_content_key(rgb), _content_key(background_rgb), float(blur_sigma_px), bool(correct_lighting))
+    last = _last_colour_difference          # one (key, diff) pair, replaced whole: thread-safe
+    if last is not None and last[0] == key:
+        diff = last[1].copy()
     else:
-        diff = cv2.subtract(rgb, background_rgb, dtype=cv2.CV_32F)  # signed, float32
-    if blur_sigma_px > 0:
-        diff = cv2.GaussianBlur(diff, (0, 0), blur_sigma_px)
+        if correct_lighting:
+            diff = lighting_corrected(rgb, background_rgb)
+            diff -= background_rgb.astype(np.float32)
+        else:
+            diff = cv2.subtract(rgb, background_rgb, dtype=cv2.CV_32F)  # signed, float32
+        if blur_sigma_px > 0:
+            diff = cv2.GaussianBlur(diff, (0, 0), blur_sigma_px)
+        _remember_colour_difference(key, diff)
     if flat_field:
         diff *= flat_field_gain(background_rgb)
     return diff
+
+
+_last_colour_difference: tuple | None = None
+
+
+def _remember_colour_difference(key: tuple, diff: np.ndarray) -> None:
+    global _last_colour_difference
+    kept = diff.copy()
+    kept.setflags(write=False)
+    _last_colour_difference = (key, kept)
+
+
+def _content_key(a: np.ndarray) -> tuple:
+    """An array's shape, type and a 128-bit hash of its bytes (what a memo compares)."""
+    a = np.ascontiguousarray(a)
+    return a.shape, a.dtype.str, hashlib.blake2b(memoryview(a).cast("B"), digest_size=16).digest()
 
 
 def flat_field_gain(background_rgb: np.ndarray) -> np.ndarray:
@@ -369,7 +394,7 @@ def flat_field_gain(background_rgb: np.ndarray) -> np.ndarray:
     """
     global _last_flat_field_gain
     bg = np.ascontiguousarray(background_rgb)
-    key = (bg.shape, hashlib.blake2b(memoryview(bg), digest_size=16).digest())
+    key = _content_key(bg)
     last = _last_flat_field_gain            # one (key, gain) pair, replaced whole: thread-safe
     if last is not None and last[0] == key:
         return last[1]
