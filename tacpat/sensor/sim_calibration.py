@@ -20,7 +20,7 @@ The calibration is cached in memory and on disk, keyed by its content: every par
 changes what the presses look like, the bytes of the sensor's calibration files, and the bytes of
 the code that renders and calibrates. The disk cache lives in ``$TACPAT_CACHE_DIR`` (default
 ``~/.cache/tacpat``) under ``sensor_calibrations/``; deleting it only costs the rebuild (about
-0.5 s at 320 x 240, 3 s at 640 x 480).
+1.5 s at 320 x 240, 6 s at 640 x 480, with the 48 presses and the anchor tables).
 """
 
 from __future__ import annotations
