@@ -367,3 +367,17 @@ def test_a_calibration_file_without_flat_field_loads_as_before(tmp_path, cal_fir
     assert cal.flat_field and not before.flat_field and before.anchor_tables is None
     assert load_calibration(path).flat_field
 
+
+
+def test_a_frames_colour_change_asked_twice_is_the_same_and_editing_one_does_not_change_the_other(presses):
+    from tacpat.sensor.calibration import colour_difference
+
+    rgb, bg = presses.rgb[3], presses.background_rgb
+    first = colour_difference(rgb, bg, 1.0, flat_field=True)
+    expected = first.copy()
+    plain = colour_difference(rgb, bg, 1.0)            # the kept change, not flat-fielded
+    first -= 100.0                                      # a caller edits its copy
+    again = colour_difference(rgb, bg, 1.0, flat_field=True)
+    assert np.array_equal(again, expected) and not np.array_equal(plain, again)
+    other = colour_difference(presses.rgb[4], bg, 1.0, flat_field=True)   # another frame: recomputed
+    assert not np.array_equal(other, again)
