@@ -350,32 +350,48 @@ def colour_difference(
     # A frame's change is asked for twice, by the depth reconstruction and by the segmenter's colour
     # contact: the last one is kept (by content, 0.3 ms to hash against ~5 ms for the lighting fit
     # and the blur at 320 x 240) and handed out as a copy.
-    key = (_content_key(rgb), _content_key(background_rgb), float(blur_sigma_px), bool(correct_lighting))
-    last = _last_colour_difference          # one (key, diff) pair, replaced whole: thread-safe
-    if last is not None and last[0] == key:
-        diff = last[1].copy()
-    else:
-        if correct_lighting:
-            diff = lighting_corrected(rgb, background_rgb)
-            diff -= background_rgb.astype(np.float32)
-        else:
-            diff = cv2.subtract(rgb, background_rgb, dtype=cv2.CV_32F)  # signed, float32
-        if blur_sigma_px > 0:
-            diff = cv2.GaussianBlur(diff, (0, 0), blur_sigma_px)
-        _remember_colour_difference(key, diff)
+    background_key = _content_key(background_rgb)
+    key = (_content_key(rgb), background_key, float(blur_sigma_px), bool(correct_lighting))
+    diff = _KEPT_COLOUR_CHANGE.get(
+        key, lambda: _colour_change(rgb, background_rgb, blur_sigma_px, correct_lighting)).copy()
     if flat_field:
-        diff *= flat_field_gain(background_rgb)
+        diff *= _KEPT_FLAT_FIELD_GAIN.get(background_key, lambda: _flat_field_gain(background_rgb))
     return diff
 
 
-_last_colour_difference: tuple | None = None
+def _colour_change(rgb: np.ndarray, background_rgb: np.ndarray, blur_sigma_px: float,
+                   correct_lighting: bool) -> np.ndarray:
+    if correct_lighting:
+        diff = lighting_corrected(rgb, background_rgb)
+        diff -= background_rgb.astype(np.float32)
+    else:
+        diff = cv2.subtract(rgb, background_rgb, dtype=cv2.CV_32F)  # signed, float32
+    if blur_sigma_px > 0:
+        diff = cv2.GaussianBlur(diff, (0, 0), blur_sigma_px)
+    return diff
 
 
-def _remember_colour_difference(key: tuple, diff: np.ndarray) -> None:
-    global _last_colour_difference
-    kept = diff.copy()
-    kept.setflags(write=False)
-    _last_colour_difference = (key, kept)
+class _KeptLast:
+    """The last result of a computation and its key (one pair, replaced whole: thread-safe).
+
+    The result is made read-only: callers that change it take a copy.
+    """
+
+    def __init__(self) -> None:
+        self._last: tuple | None = None
+
+    def get(self, key, compute):
+        last = self._last
+        if last is not None and last[0] == key:
+            return last[1]
+        value = compute()
+        value.setflags(write=False)
+        self._last = (key, value)
+        return value
+
+
+_KEPT_COLOUR_CHANGE = _KeptLast()
+_KEPT_FLAT_FIELD_GAIN = _KeptLast()
 
 
 def _content_key(a: np.ndarray) -> tuple:
@@ -392,19 +408,7 @@ def flat_field_gain(background_rgb: np.ndarray) -> np.ndarray:
     shares its background, so the gain is kept for the last background seen (by content: a 0.3 ms
     hash against the 4.4 ms blur at 320 x 240). Read-only.
     """
-    global _last_flat_field_gain
-    bg = np.ascontiguousarray(background_rgb)
-    key = _content_key(bg)
-    last = _last_flat_field_gain            # one (key, gain) pair, replaced whole: thread-safe
-    if last is not None and last[0] == key:
-        return last[1]
-    gain = _flat_field_gain(bg)
-    gain.setflags(write=False)
-    _last_flat_field_gain = (key, gain)
-    return gain
-
-
-_last_flat_field_gain: tuple | None = None
+    return _KEPT_FLAT_FIELD_GAIN.get(_content_key(background_rgb), lambda: _flat_field_gain(background_rgb))
 
 
 def _flat_field_gain(background_rgb: np.ndarray) -> np.ndarray:

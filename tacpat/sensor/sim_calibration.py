@@ -101,7 +101,7 @@ def simulated_ball_presses(params: SimParams, n_presses: int = N_PRESSES,
     background = None
     for k in range(n_presses):
         i, j = divmod(k, cols)
-        # jittered grid of contact centres over the central part of the view (px, output grid)
+        # jittered grid of contact centres over the span of the view (px, output grid)
         fu = ((j + rng.uniform(0.2, 0.8)) / cols - 0.5) * 2 * span
         fv = ((i + rng.uniform(0.2, 0.8)) / rows - 0.5) * 2 * span
         cu, cv = (w - 1) / 2.0 * (1 + fu), (h - 1) / 2.0 * (1 + fv)
