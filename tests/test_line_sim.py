@@ -65,10 +65,10 @@ def test_carved_cube_with_its_top_edge_in_view_is_identified_or_refused(library,
         assert result.status == "rejected" or result.pattern_id == pattern_id, result.pattern_id
         if result.identified:
             identified += 1
-            # The part's absence is found, not read: beyond the edge is not sensing window (all of
-            # it on three frames; since the calibration's flat field a strip of 45 of 320 columns
-            # stays window on 1,001,094, docs/perception.md).
-            assert result.segmentation.window[:3].mean() < 0.2
+            # The part's absence is found, not read: beyond the edge is not sensing window (with
+            # one colour table for the whole gel a strip of 45 of 320 columns stayed window on
+            # 1,001,094; with the position-dependent tables none does).
+            assert not result.segmentation.window[:3].any()
             assert abs(result.x_mm - pose[0]) < 0.1 and abs(result.y_mm - pose[1]) < 0.1
             # With the part's edge 1 mm above the pattern the outline is less sharp than in the
             # default campaign (theta p95 0.33 deg): measured up to 0.46 deg (v2's 1,001,094); a
