@@ -104,6 +104,35 @@ def test_pixels_outside_the_window_do_not_count_as_missing(index):
     assert seen == pytest.approx(_drawn_loss(index, scorer, 5, 0.0, 0.0, 0.0), abs=0.02)
     blind = Scorer(index, mask, np.ones_like(mask), incomplete=True)
     assert seen < 0.05 < blind.loss(5, 0.0, 0.0, 0.0)   # the missing half counts only if it was visible
+    # the ranking's pooled score leaves the unseen part out the same way
+    rows, zeros = np.array([5, 6, 7]), np.zeros(3)
+    assert scorer.row_losses(rows, zeros, zeros, zeros) == pytest.approx(
+        [scorer.losses(int(r), 0.0, 0.0, 0.0, exact=False)[0] for r in rows], abs=1e-12)
+
+
+def test_the_packed_pool_holds_every_patterns_table_and_survives_the_cache(index, tmp_path):
+    """The tables live packed, four 2-bit codes to a byte (100,000 patterns' tables fit in memory)."""
+    from tacpat.perception.classify import (
+        ImprintLut,
+        load_index,
+        pack_cells,
+        save_index,
+        unpack_cells,
+    )
+
+    codes = np.random.default_rng(5).integers(0, 4, (7, 9), dtype=np.uint8)  # 63 cells: not whole bytes
+    assert np.array_equal(unpack_cells(pack_cells(codes), codes.shape), codes)
+    cells = 0
+    for row in range(len(index)):
+        made = ImprintLut.of(*index.imprint_polygons(row), MM_PER_PX)
+        pooled = index.imprint_lut(row)
+        assert np.array_equal(pooled.cells, made.cells), row
+        assert pooled.origin_mm == pytest.approx(made.origin_mm) and pooled.sure_px == pytest.approx(made.sure_px)
+        cells += made.cells.size
+    assert index.lut_pool.nbytes <= cells / 4 + len(index)
+    again = load_index(save_index(index, tmp_path / "index.npz"), index.version, MM_PER_PX, index.params)
+    assert np.array_equal(again.lut_pool, index.lut_pool)
+    assert np.array_equal(again.imprint_lut(39).cells, index.imprint_lut(39).cells)
 
 
 def test_the_table_grows_polygons_like_fillpoly(index):

@@ -103,7 +103,13 @@ def _stat_ms(values) -> dict:
 def run(out_dir: Path) -> dict:
     from tacpat.bench.library import bench_library
     from tacpat.library import load_library
-    from tacpat.perception.pipeline import _PointClouds, _segmenter, get_index, identify_segmented
+    from tacpat.perception.pipeline import (
+        _OUTLINES,
+        _PointClouds,
+        _segmenter,
+        get_index,
+        identify_segmented,
+    )
 
     cfg = load_line_config()
     pc = cfg.perception
@@ -119,17 +125,18 @@ def run(out_dir: Path) -> dict:
                      "segmentation": _stat_ms(seg_t), "sizes": {}}
     figures["whole_frame"] = _whole_frame(frames, base, cfg)
 
-    def cloud(p):
-        return _PointClouds.get(p, str(base.version), cfg.resolve(pc.cache_dir))
+    def clouds_of(lib):
+        return lambda p: _PointClouds.get(p, str(lib.version), cfg.resolve(pc.cache_dir))
 
     for p in base.patterns:  # the point clouds exist before timing (cached on disk after one run)
         if any(p.pattern_id == f.truth.pattern_id for f in frames):
-            cloud(p)
+            clouds_of(base)(p)
     rows = []
     import os
 
     sizes = tuple(int(x) for x in os.environ.get(SIZES_ENV, "").split(",") if x) or SIZES
     for size in sizes:
+        size_frames, size_segs = frames, segs
         if size < len(base):
             # A job's leased set: the true pattern and size - 1 others.
             lib = base
@@ -140,16 +147,26 @@ def run(out_dir: Path) -> dict:
         elif size == len(base):
             lib, cand_sets = base, [None] * len(frames)
         else:
+            # Frames of this library's own patterns (the expanded libraries grow v1, not the default).
             lib = bench_library(size, progress=False)
             cand_sets = [None] * len(frames)
+            size_frames = _frames(lib, N_FRAMES, seed=size)
+            size_segs = [seg_fn.segment(f) for f in size_frames]
         t0 = time.perf_counter()
         # Separability (the decision's thresholds) is precomputed for the default library; for the
         # bench's 10k / 100k libraries the index alone is built (the decision falls back to max_loss).
+        if lib is not base:
+            print(f"index of the {size:,}-pattern library: loaded if cached, else built (~15 ms a pattern)",
+                  flush=True)
         index = get_index(lib, frames[0].mm_per_px, pc, cfg.resolve(pc.cache_dir),
                           separability=lib is base, show_progress=False)
         build_s = time.perf_counter() - t0
+        # Each part's pattern is new to the line: nothing kept per pattern from earlier frames
+        # (its registration outline, its unpacked table) helps the timed frames.
+        _OUTLINES.clear()
+        index._luts.clear()
         ours_t, ours_ok = [], 0
-        for f, s, cands in zip(frames, segs, cand_sets):
+        for f, s, cands in zip(size_frames, size_segs, cand_sets):
             t0 = time.perf_counter()
             r = identify_segmented(f, s, lib, cands, cfg, index)
             ours_t.append(time.perf_counter() - t0)
@@ -157,10 +174,10 @@ def run(out_dir: Path) -> dict:
         nb = min(N_BASELINE_FRAMES[size], len(frames))
         base_t, base_ok = [], 0
         pats_all = lib.patterns
-        for f, s, cands in list(zip(frames, segs, cand_sets))[:nb]:
+        for f, s, cands in list(zip(size_frames, size_segs, cand_sets))[:nb]:
             pats = pats_all if cands is None else [lib.by_id(int(i)) for i in cands]
             t0 = time.perf_counter()
-            pid, _, _ = baseline_identify(f, s, pats, cloud)
+            pid, _, _ = baseline_identify(f, s, pats, clouds_of(lib))
             base_t.append(time.perf_counter() - t0)
             base_ok += int(pid == f.truth.pattern_id)
         o, b = _stat_ms(ours_t), _stat_ms(base_t)

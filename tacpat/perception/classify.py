@@ -35,7 +35,7 @@ from tacpat.coordinates import mm_from_px, rotation_2d
 from tacpat.errors import TacpatError
 from tacpat.pattern import Pattern, rasterize_mask
 
-CACHE_FORMAT = 8  # bump when the cached arrays change meaning
+CACHE_FORMAT = 9  # bump when the cached arrays change meaning
 # Sub-pixel offsets (px) at which the library's separability is measured, the minimum kept.
 SEPARABILITY_PHASES_PX = ((0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5))
 N_PHASE_HARMONICS = 16  # angular harmonics kept with their phase, to estimate the rotation
@@ -142,7 +142,8 @@ _LUT_FINE = 2  # fine raster pixels per lookup cell
 # the polygons drawn per pose, the mean loss differs by +0.0001 with 3 and by -0.0013 with 4 (320
 # (imprint, pattern, pose) triples on simulator frames, docs/perception.md).
 _LUT_GROW_FINE = 3
-LUT_CACHE_PATTERNS = 4096  # lookup tables kept in memory per index (LibraryIndex.imprint_lut)
+LUT_CACHE_PATTERNS = 4096  # unpacked lookup tables kept in memory per index (LibraryIndex.imprint_lut)
+_CELLS_PER_BYTE = 4  # the pool holds the 2-bit cell codes packed, 4 to a byte (cell k at bits 2 (k % 4))
 
 
 @dataclass(frozen=True)
@@ -203,46 +204,61 @@ class ImprintLut:
         y0, y1 = self.origin_mm[1] + (i.min() - 0.5) * self.step_mm, self.origin_mm[1] + (i.max() + 0.5) * self.step_mm
         return np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
 
+    @property
+    def geometry(self) -> tuple[float, float, int, int]:
+        """(origin x mm, origin y mm, rows, columns): where the table sits in the pattern frame."""
+        return self.origin_mm[0], self.origin_mm[1], self.cells.shape[0], self.cells.shape[1]
+
     def place(self, mm_per_px: float, shape_hw: tuple[int, int], x_mm: float, y_mm: float, theta_deg: float,
               bit: int = 1) -> np.ndarray:
         """(H, W) bool image (sensor-frame convention): pixels whose centre falls in a ``bit`` cell."""
         h, w = shape_hw
         v, u = np.mgrid[0:h, 0:w]
         uv_mm = mm_from_px(np.stack([u.ravel(), v.ravel()], axis=1).astype(float), shape_hw, mm_per_px)
-        idx = _cell_indices(uv_mm.T.astype(np.float32), [self], np.array([x_mm], float), np.array([y_mm], float),
-                            np.array([theta_deg], float))[0]
+        idx = _cell_indices(uv_mm.T.astype(np.float32), self.step_mm, self.geometry, np.array([x_mm], float),
+                            np.array([y_mm], float), np.array([theta_deg], float))[0]
         return (self.cells.ravel()[idx] & bit).astype(bool).reshape(h, w)
 
 
-def _cell_indices(uv_mm: np.ndarray, luts: list[ImprintLut], x_mm: np.ndarray, y_mm: np.ndarray,
-                  theta_deg: np.ndarray, geometry: tuple | None = None) -> np.ndarray:
-    """Flat cell indices (B, N) of sensor points ``uv_mm`` (2, N) float32 for B placed tables.
+def pack_cells(cells: np.ndarray) -> np.ndarray:
+    """A table's 2-bit cell codes, row-major, 4 to a byte (zero-padded to a whole byte)."""
+    flat = cells.ravel()
+    n = -(-flat.size // _CELLS_PER_BYTE) * _CELLS_PER_BYTE
+    c = np.zeros(n, np.uint8)
+    c[:flat.size] = flat
+    c = c.reshape(-1, _CELLS_PER_BYTE)
+    return c[:, 0] | (c[:, 1] << 2) | (c[:, 2] << 4) | (c[:, 3] << 6)
 
-    ``luts`` holds one table (placed at all B poses) or B tables (one pose each; ``geometry``: their
-    origins x, y and shapes h, w as arrays, if known). Sensor point s is
-    pattern point R(-theta) (s - (x, y)); the nearest cell, clipped to the table's empty border.
-    One pass for all poses (the scorer's hot loop).
+
+def unpack_cells(packed: np.ndarray, shape_hw: tuple[int, int]) -> np.ndarray:
+    """The (H, W) uint8 cell codes :func:`pack_cells` packed."""
+    out = np.empty((packed.size, _CELLS_PER_BYTE), np.uint8)
+    for k in range(_CELLS_PER_BYTE):
+        out[:, k] = (packed >> (2 * k)) & 3
+    h, w = shape_hw
+    return out.ravel()[:h * w].reshape(h, w)
+
+
+def _cell_indices(uv_mm: np.ndarray, step_mm: float, geometry: tuple, x_mm: np.ndarray, y_mm: np.ndarray,
+                  theta_deg: np.ndarray) -> np.ndarray:
+    """Flat cell indices (B, N) int32 of sensor points ``uv_mm`` (2, N) float32 for B placed tables.
+
+    ``geometry``: the tables' (origin x mm, origin y mm, rows, columns) (:attr:`ImprintLut.geometry`),
+    scalars for one table placed at all B poses, or (B,) arrays for B tables, one pose each; the
+    cell pitch ``step_mm`` is the same for every table of an index. Sensor point s is pattern
+    point R(-theta) (s - (x, y)); the nearest cell, clipped to the table's empty border. One pass
+    for all poses (the scorer's hot loop).
     """
-    step = luts[0].step_mm  # the same for every table of an index
     t = np.deg2rad(theta_deg)
-    c, s_ = np.cos(t) / step, np.sin(t) / step
-    if len(luts) == 1:
-        ox, oy = luts[0].origin_mm
-        h, w = luts[0].cells.shape
-    elif geometry is not None:
-        ox, oy, h, w = geometry
-    else:
-        ox = np.array([lut.origin_mm[0] for lut in luts])
-        oy = np.array([lut.origin_mm[1] for lut in luts])
-        hw = np.array([lut.cells.shape for lut in luts])
-        h, w = hw[:, 0], hw[:, 1]
+    c, s_ = np.cos(t) / step_mm, np.sin(t) / step_mm
+    ox, oy, h, w = geometry
     b = t.size
     a = np.empty((2 * b, 2), np.float32)  # rows: column j of pose k, then row i of pose k
     a[0::2, 0], a[0::2, 1], a[1::2, 0], a[1::2, 1] = c, s_, -s_, c
     off = np.empty((2 * b, 1), np.float32)
     # +0.5 then truncation: the nearest cell (the clip keeps the argument >= 0)
-    off[0::2, 0] = -(c * x_mm + s_ * y_mm) - np.divide(ox, step) + 0.5
-    off[1::2, 0] = s_ * x_mm - c * y_mm - np.divide(oy, step) + 0.5
+    off[0::2, 0] = -(c * x_mm + s_ * y_mm) - np.divide(ox, step_mm) + 0.5
+    off[1::2, 0] = s_ * x_mm - c * y_mm - np.divide(oy, step_mm) + 0.5
     hi = np.empty((2 * b, 1), np.float32)
     hi[0::2, 0], hi[1::2, 0] = np.subtract(w, 1), np.subtract(h, 1)
     # broadcast products, not a matrix product: BLAS threads waking for a (2B x 2) product cost more
@@ -347,8 +363,9 @@ class LibraryIndex:
         self.model = ImprintModel.of(self.params)
         self._imprint_polys: dict[int, tuple[list, list]] = {}
         self._luts: OrderedDict[int, ImprintLut] = OrderedDict()  # least recently used first
-        # every table in one flat array (row r's cells from lut_offset[r]) when all are made: one
-        # gather scores many patterns at once
+        # every table in one flat array of packed cell codes (:func:`pack_cells`; row r's cells
+        # from cell lut_offset[r], a multiple of 4): one gather scores many patterns at once, and
+        # 100,000 patterns' tables fit in memory (~2.4 GB; unpacked 4x that)
         self.lut_pool: np.ndarray | None = None
         self.lut_offset: np.ndarray | None = None
 
@@ -372,41 +389,51 @@ class LibraryIndex:
         return polys
 
     def imprint_lut(self, row: int) -> ImprintLut:
-        """Pattern ``row``'s imprint model as a lookup table (:class:`ImprintLut`), made once.
+        """Pattern ``row``'s imprint model as a lookup table (:class:`ImprintLut`): unpacked from the
+        pool, or made from its polygons if there is no pool.
 
-        At most ``LUT_CACHE_PATTERNS`` tables are kept (~90 kB each at 0.0634 mm/px): all of the
-        default library, the recently used ones of a larger one.
+        At most ``LUT_CACHE_PATTERNS`` unpacked tables are kept (~97 kB each at 0.0634 mm/px), the
+        recently used ones.
         """
         lut = self._luts.get(int(row))
         if lut is None:
-            lut = ImprintLut.of(*self.imprint_polygons(row), self.mm_per_px)
+            if self.lut_pool is not None:
+                ox, oy, hh, ww, sure_px = (g[int(row)] for g in self._lut_geometry)
+                start = int(self.lut_offset[int(row)]) // _CELLS_PER_BYTE
+                packed = self.lut_pool[start:start + -(-int(hh * ww) // _CELLS_PER_BYTE)]
+                lut = ImprintLut(unpack_cells(packed, (int(hh), int(ww))), (float(ox), float(oy)),
+                                 self._lut_step_mm, float(sure_px))
+            else:
+                lut = ImprintLut.of(*self.imprint_polygons(row), self.mm_per_px)
             self._luts[int(row)] = lut
             while len(self._luts) > LUT_CACHE_PATTERNS:
                 self._luts.popitem(last=False)
-        elif self.lut_pool is None:
+        else:
             self._luts.move_to_end(int(row))
         return lut
 
     def pool_luts(self) -> bool:
-        """Put every pattern's table into :attr:`lut_pool` (made if missing; not beyond
-        ``LUT_CACHE_PATTERNS`` patterns). True if the pool exists."""
-        if self.lut_pool is None and len(self) <= LUT_CACHE_PATTERNS and not self.model.plain:
-            luts = [self.imprint_lut(r) for r in range(len(self))]
-            self._set_pool(np.concatenate([lut.cells.ravel() for lut in luts]),
+        """Put every pattern's table into :attr:`lut_pool` (made if missing). True if the pool exists
+        (not for the plain model, which has no tables)."""
+        if self.lut_pool is None and not self.model.plain:
+            luts = [ImprintLut.of(*self.imprint_polygons(r), self.mm_per_px) if r not in self._luts
+                    else self._luts[r] for r in range(len(self))]
+            self._set_pool(np.concatenate([pack_cells(lut.cells) for lut in luts]),
                            np.array([lut.cells.shape for lut in luts], np.int64),
                            np.array([lut.origin_mm for lut in luts], float), np.array([lut.sure_px for lut in luts]),
                            luts[0].step_mm)
         return self.lut_pool is not None
 
-    def _set_pool(self, flat: np.ndarray, shapes: np.ndarray, origins: np.ndarray, sure_px: np.ndarray,
+    def _set_pool(self, packed: np.ndarray, shapes: np.ndarray, origins: np.ndarray, sure_px: np.ndarray,
                   step_mm: float) -> None:
-        offset = np.concatenate([[0], np.cumsum(shapes[:, 0] * shapes[:, 1])]).astype(np.int64)
+        n_cells = shapes[:, 0] * shapes[:, 1]
+        whole = -(-n_cells // _CELLS_PER_BYTE) * _CELLS_PER_BYTE  # each table starts on a byte
+        offset = np.concatenate([[0], np.cumsum(whole)]).astype(np.int64)
+        if packed.dtype != np.uint8 or packed.size * _CELLS_PER_BYTE != offset[-1]:
+            raise ValueError(f"lookup-table pool of {packed.size} bytes does not hold tables of {offset[-1]} cells")
         self._luts.clear()
-        for r in range(len(self)):
-            cells = flat[offset[r]:offset[r + 1]].reshape(int(shapes[r, 0]), int(shapes[r, 1]))
-            self._luts[r] = ImprintLut(cells, (float(origins[r, 0]), float(origins[r, 1])), float(step_mm),
-                                       float(sure_px[r]))
-        self.lut_pool, self.lut_offset = flat, offset[:-1]
+        self.lut_pool, self.lut_offset = packed, offset[:-1]
+        self._lut_step_mm = float(step_mm)
         self._lut_geometry = (origins[:, 0], origins[:, 1], shapes[:, 0], shapes[:, 1], np.asarray(sure_px, float))
 
     def sure_mask(self, row: int, shape_hw: tuple[int, int], x_mm: float, y_mm: float,
@@ -477,8 +504,7 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
     harm = np.empty((n, params.n_rings, N_PHASE_HARMONICS), np.complex64)
     area = np.empty(n, np.float32)
     cent = np.empty((n, 2), np.float32)
-    polys: dict[int, tuple[list, list]] = {}  # the imprint model's polygons and tables, handed to the index
-    luts: dict[int, ImprintLut] = {}
+    packed, shapes, origins, sure_px = [], np.zeros((n, 2), np.int64), np.zeros((n, 2)), np.zeros(n)
     for i, p in enumerate(patterns):
         m = library_mask(p.triangles_mm, mm_per_px, (size, size), 0.0, 0.0, 0.0, kernel)
         area[i] = m.sum()
@@ -487,10 +513,9 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
         if model.plain:
             sure = m
         else:
-            polys[i] = model.polygons(p.triangles_mm)
-            lut = ImprintLut.of(*polys[i], mm_per_px)
-            if n - i <= LUT_CACHE_PATTERNS:  # keep what the index would keep
-                luts[i] = lut
+            lut = ImprintLut.of(*model.polygons(p.triangles_mm), mm_per_px)
+            packed.append(pack_cells(lut.cells))
+            shapes[i], origins[i], sure_px[i] = lut.cells.shape, lut.origin_mm, lut.sure_px
             sure = lut.place(mm_per_px, (size, size), 0.0, 0.0, 0.0)
         expected = 0.5 * (m.astype(np.float32) + sure.astype(np.float32))
         c_uv = mask_centroid_uv(expected)
@@ -507,10 +532,8 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
                          [np.asarray(p.triangles_mm, float) for p in patterns], area, cent, radius_mm,
                          ((raw - mean) @ basis).astype(np.float32), mean, basis, harm, float(mm_per_px),
                          params, version)
-    index._imprint_polys.update(polys)
-    for i in list(luts)[-LUT_CACHE_PATTERNS:]:
-        index._luts[i] = luts[i]
-    index.pool_luts()
+    if packed:
+        index._set_pool(np.concatenate(packed), shapes, origins, sure_px, mm_per_px / LUT_CELLS_PER_PX)
     return index
 
 
@@ -529,7 +552,7 @@ def save_index(index: LibraryIndex, path: Path) -> Path:
         ox, oy, hh, ww, sure_px = index._lut_geometry
         tables = {"lut_pool": index.lut_pool, "lut_shapes": np.column_stack([hh, ww]).astype(np.int64),
                   "lut_origins": np.column_stack([ox, oy]), "lut_sure_px": sure_px,
-                  "lut_step_mm": index.imprint_lut(0).step_mm}
+                  "lut_step_mm": index._lut_step_mm}
     return atomic_save_npz(
         path, compressed=True, **tables, pattern_ids=index.pattern_ids, tris=tris, counts=counts,
         area_px=index.area_px, centroid_mm=index.centroid_mm, radius_mm=index.radius_mm,
@@ -632,7 +655,7 @@ class Scorer:
         t = np.atleast_1d(np.asarray(theta_deg, float))
         if count:
             self.evals += x.size
-        return self._model_losses([self.index.imprint_lut(row)], x, y, t, self._imprint_uv_mm,
+        return self._model_losses(self.index.imprint_lut(row), x, y, t, self._imprint_uv_mm,
                                   self._unseen_uv_mm, exact=exact)
 
     def row_losses(self, rows, x_mm, y_mm, theta_deg, coarse: bool = False) -> np.ndarray:
@@ -640,58 +663,59 @@ class Scorer:
 
         ``coarse``: on every other pixel row and column of the imprint, counts scaled (a quarter of
         the work; it ranks candidates, the best are scored again in full). The sure polygon's
-        expected count (see :meth:`losses`): these scores rank and start the refinement.
+        expected count (see :meth:`losses`): these scores rank and start the refinement. The
+        tables are read from the index's pool, in one gather.
         """
         self.evals += len(rows)
-        luts = [self.index.imprint_lut(r) for r in rows]
+        self.index.pool_luts()
         args = (np.asarray(x_mm, float), np.asarray(y_mm, float), np.asarray(theta_deg, float))
         rows = np.asarray(rows, np.int64)
         if coarse:
-            return self._model_losses(luts, *args, self._coarse_uv_mm, self._coarse_unseen_uv_mm,
+            return self._model_losses(None, *args, self._coarse_uv_mm, self._coarse_unseen_uv_mm,
                                       self._coarse_weight, self._coarse_unseen_weight, rows=rows, exact=False)
-        return self._model_losses(luts, *args, self._imprint_uv_mm, self._unseen_uv_mm, rows=rows, exact=False)
+        return self._model_losses(None, *args, self._imprint_uv_mm, self._unseen_uv_mm, rows=rows, exact=False)
 
-    def _model_losses(self, luts, x, y, t, imprint_uv, unseen_uv, weight: float = 1.0,
+    def _model_losses(self, lut: ImprintLut | None, x, y, t, imprint_uv, unseen_uv, weight: float = 1.0,
                       unseen_weight: float = 1.0, rows: np.ndarray | None = None, exact: bool = True) -> np.ndarray:
+        """Losses at B poses of one table ``lut``, or (``lut`` None) of B pooled patterns ``rows``,
+        one pose each (expected ``|sure|`` only)."""
         x = x - self.centre_mm[0]
         y = y - self.centre_mm[1]
-        pooled = rows is not None and len(luts) > 1 and self.index.lut_pool is not None
-        geometry = tuple(g[rows] for g in self.index._lut_geometry) if pooled else None
-        idx = _cell_indices(imprint_uv, luts, x, y, t, geometry and geometry[:4])
-        b = idx.shape[0]
+        b = x.size
+        index = self.index
+        if rows is None:
+            step, geometry, cells = lut.step_mm, lut.geometry, lut.cells.ravel()
+
+            def codes_at(idx):
+                return cells.take(idx)
+        else:
+            if exact:
+                raise ValueError("pooled losses count the expected |sure| only (exact=False)")
+            step, geometry = index._lut_step_mm, tuple(g[rows] for g in index._lut_geometry[:4])
+            pool = index.lut_pool
+            start = index.lut_offset[rows].astype(np.int32 if pool.size < 2**29 else np.int64)[:, None]
+
+            def codes_at(idx):
+                k = idx + start
+                return pool.take(k >> 2) >> ((k & 3) << 1).astype(np.uint8) & 3
+        vals = codes_at(_cell_indices(imprint_uv, step, geometry, x, y, t))
         # counts of the cell codes 0-3 (bit 0 sure, bit 1 possible) per pose
-        if len(luts) == 1:
-            vals = luts[0].cells.ravel().take(idx)
-            if b == 1:
-                codes = np.bincount(vals[0], minlength=4)[None, :]
-            else:
-                codes = np.bincount((vals + (4 * np.arange(b, dtype=np.int32))[:, None]).ravel(),
-                                    minlength=4 * b).reshape(b, 4)
-        elif pooled:
-            vals = self.index.lut_pool.take(idx + self.index.lut_offset[rows][:, None])
+        if b == 1:
+            codes = np.bincount(vals[0], minlength=4)[None, :]
+        else:
             codes = np.bincount((vals + (4 * np.arange(b, dtype=np.int32))[:, None]).ravel(),
                                 minlength=4 * b).reshape(b, 4)
-        else:
-            codes = np.array([np.bincount(lut.cells.ravel().take(ix), minlength=4) for lut, ix in zip(luts, idx)])
         hit = (codes[:, 1] + codes[:, 3]) * weight
         in_possible = (codes[:, 2] + codes[:, 3]) * weight
         if exact:  # |sure| as drawn at each pose (the expected count moves by a few % on grid-aligned edges)
-            if len(luts) == 1:
-                n_sure = self._sure_counts(luts[0], x, y, t)
-            else:
-                n_sure = np.array([self._sure_counts(lut, x[k:k + 1], y[k:k + 1], t[k:k + 1])[0]
-                                   for k, lut in enumerate(luts)], float)
-        elif pooled:
-            n_sure = geometry[4]
+            n_sure = self._sure_counts(lut, x, y, t)
+        elif rows is not None:
+            n_sure = index._lut_geometry[4][rows]
         else:
-            n_sure = np.array([lut.sure_px for lut in luts]) if len(luts) > 1 else np.full(b, luts[0].sure_px)
+            n_sure = np.full(b, lut.sure_px)
         if not exact and unseen_uv.shape[1]:  # what the sensor could not see does not count
-            uidx = _cell_indices(unseen_uv, luts, x, y, t, geometry and geometry[:4])
-            if len(luts) == 1:
-                n_sure = n_sure - unseen_weight * np.count_nonzero(luts[0].cells.ravel().take(uidx) & 1, axis=1)
-            else:
-                n_sure = n_sure - unseen_weight * np.array([np.count_nonzero(lut.cells.ravel().take(ix) & 1)
-                                                     for lut, ix in zip(luts, uidx)])
+            unseen = codes_at(_cell_indices(unseen_uv, step, geometry, x, y, t))
+            n_sure = n_sure - unseen_weight * np.count_nonzero(unseen & 1, axis=1)
         denom = n_sure + (self._n_crop - in_possible + self.n_outside)
         # hit can exceed the expected sure count by a pixel or two (its raster at this pose): loss 0
         loss = 1.0 - hit / np.maximum(denom, 1e-9)
@@ -714,7 +738,7 @@ class Scorer:
         uv = np.empty((2, v1 - v0 + 1, u1 - u0 + 1), np.float32)
         uv[0] = g[None, u0:u1 + 1]
         uv[1] = g[v0:v1 + 1, None]
-        sure = lut.cells.ravel().take(_cell_indices(uv.reshape(2, -1), [lut], x, y, t)) & 1
+        sure = lut.cells.ravel().take(_cell_indices(uv.reshape(2, -1), lut.step_mm, lut.geometry, x, y, t)) & 1
         if not self.all_window:  # what the sensor could not see does not count
             sure &= self._win_u8[v0:v1 + 1, u0:u1 + 1].reshape(1, -1)
         return np.count_nonzero(sure, axis=1)
