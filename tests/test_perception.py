@@ -270,6 +270,12 @@ def test_cli_identify_bad_inputs_exit_2_with_a_clear_message(small, tmp_path):
     assert res.returncode == 2 and "--candidates" in res.stderr
     res = _cli("identify", str(good), "--library", str(tmp_path / "none.parquet"), "--config", str(cfg.source))
     assert res.returncode == 2 and "no pattern library" in res.stderr
+    # the project's config copied elsewhere: its relative catalog path now points into the new folder
+    copied = tmp_path / "copied" / "line_config.yaml"
+    copied.parent.mkdir()
+    copied.write_text((Path(__file__).parents[1] / "line_config.yaml").read_text())
+    res = _cli("identify", str(good), "--config", str(copied))
+    assert res.returncode == 2 and "relative to the config's folder" in res.stderr and str(copied.parent) in res.stderr
 
 
 def test_recess_fill_frames_are_identified_with_the_registered_pose_on_the_truth(small):

@@ -78,15 +78,14 @@ def evaluate_perception(
     """Identification and pose accuracy on simulator frames (fixed seeds), with plots and a confusion summary."""
     from tacpat.config import load_line_config
     from tacpat.perception.evaluate import CAMPAIGNS, run_campaigns
+    from tacpat.perception.pipeline import library_path
 
     cfg = load_line_config(config)
     names = [c for c in campaigns.replace(" ", "").split(",") if c]
     unknown = [c for c in names if c not in CAMPAIGNS]
     if unknown or not names:
         raise TacpatError(f"--campaigns: unknown {unknown}; choose from {list(CAMPAIGNS)}")
-    lib_path = Path(library) if library is not None else cfg.resolve(cfg.library.catalog)
-    if not lib_path.exists():
-        raise TacpatError(f"{lib_path}: no pattern library there; build it (tacpat library build) or pass --library")
+    lib_path = library_path(library, cfg)
     summary = run_campaigns(lib_path, cfg, out, names, grasps=grasps, hard_grasps=hard_grasps, seed=seed,
                             workers=workers, resolution=resolution, compare_registration=compare_registration,
                             compare_exact=exact)

@@ -396,11 +396,26 @@ def _rejected(reason: str, timings: dict, t_start: float, seg: Segmentation | No
                           timings_ms={k: round(v, 3) for k, v in timings.items()}, segmentation=seg)
 
 
+def library_path(path: str | Path | None, config: LineConfig) -> Path:
+    """The pattern library's path (the configured catalog by default); a TacpatError if it is missing."""
+    if path is not None:
+        path = Path(path)
+        if not path.exists():
+            raise TacpatError(f"{path}: no pattern library there; build it (tacpat library build) or pass --library")
+        return path
+    path = config.resolve(config.library.catalog)
+    if not path.exists():
+        where = ""
+        if not Path(config.library.catalog).is_absolute() and config.source is not None:
+            where = (f" (library.catalog '{config.library.catalog}' is relative to the config's folder "
+                     f"{config.source.parent}: a copied config needs absolute paths)")
+        raise TacpatError(f"{path}: no pattern library there{where}; build it (tacpat library build) "
+                          f"or pass --library")
+    return path
+
+
 def require_library(path: str | Path | None, config: LineConfig):
     """Load the pattern library (the configured catalog by default) with a clear error."""
     from tacpat.library import load_library
 
-    path = Path(path) if path is not None else config.resolve(config.library.catalog)
-    if not Path(path).exists():
-        raise TacpatError(f"{path}: no pattern library there; build it (tacpat library build) or pass --library")
-    return load_library(path)
+    return load_library(library_path(path, config))
