@@ -160,3 +160,16 @@ def test_ranking_still_finds_the_pattern(index):
         mask = _imprint(index, row, rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-3, 3), rng)
         ranked = rank_candidates(index, mask, np.ones_like(mask), None, RankParams(shortlist=24))
         assert ranked[0].row == row and ranked[0].refined and ranked[1].loss - ranked[0].loss > 0.05
+
+
+def test_an_index_built_by_several_processes_is_the_one_built_by_one(index, monkeypatch):
+    """Large libraries are indexed by one process per core (100,000 patterns: ~25 min on one)."""
+    from tacpat.perception import classify
+
+    monkeypatch.setattr(classify, "_BUILD_CHUNK", 7)
+    done = []
+    two = build_index(load_library().patterns[:40], "table-test", MM_PER_PX, index.params, workers=2,
+                      progress=lambda d, n: done.append((d, n)))
+    assert done == [(7, 40), (14, 40), (21, 40), (28, 40), (35, 40), (40, 40)]
+    for name in ("pattern_ids", "area_px", "centroid_mm", "descriptors", "harmonics", "lut_pool", "lut_offset"):
+        assert np.array_equal(getattr(two, name), getattr(index, name)), name

@@ -173,6 +173,7 @@ def test_a_first_index_build_says_so_and_how_far_it_is(small, tmp_path):
     said = []
     get_index(lib, 0.0634, cfg.perception, tmp_path, echo=said.append)
     assert said[0].startswith(f"building the perception index of library {lib.version}")
+    assert any(m.startswith(f"index {len(lib.patterns)}/{len(lib.patterns)} patterns") for m in said)
     assert any(m.startswith(f"separability {len(lib.patterns)}/{len(lib.patterns)}") for m in said)
     assert said[-1].startswith("perception index ready")
     pipeline._INDEX_MEMORY.clear()

@@ -487,53 +487,101 @@ class LibraryIndex:
             self.nn_id[row] = self.pattern_ids[other_row] if other_row >= 0 else -1
 
 
+# Libraries above this many patterns have their index built by one process per core (~15 ms a
+# pattern: 100,000 take ~25 min on one core); smaller ones in this process (a pool costs ~1 s to start).
+PARALLEL_BUILD_MIN_PATTERNS = 4096
+_BUILD_CHUNK = 500  # patterns per task of a parallel build (the progress steps)
+
+
+def _describe_patterns(triangles: list[np.ndarray], mm_per_px: float, params: IndexParams, size: int) -> dict:
+    """What the index holds of each pattern (build_index's work, for a chunk of patterns)."""
+    kernel = structuring_element(params.dilate_px(mm_per_px))
+    model = ImprintModel.of(params)
+    n = len(triangles)
+    out = {"raw": np.empty((n, params.n_rings * (params.n_angles // 2 + 1)), np.float32),
+           "harm": np.empty((n, params.n_rings, N_PHASE_HARMONICS), np.complex64),
+           "area": np.empty(n, np.float32), "cent": np.empty((n, 2), np.float32), "packed": [],
+           "shapes": np.zeros((n, 2), np.int64), "origins": np.zeros((n, 2)), "sure_px": np.zeros(n)}
+    for i, tris in enumerate(triangles):
+        m = library_mask(tris, mm_per_px, (size, size), 0.0, 0.0, 0.0, kernel)
+        out["area"][i] = m.sum()
+        # The expected imprint: the sure part always shows, the rest of the pattern about half the
+        # time (narrow pieces the gel may not enter); its centroid and profile are what a frame gives.
+        if model.plain:
+            sure = m
+        else:
+            lut = ImprintLut.of(*model.polygons(tris), mm_per_px)
+            out["packed"].append(pack_cells(lut.cells))
+            out["shapes"][i], out["origins"][i], out["sure_px"][i] = lut.cells.shape, lut.origin_mm, lut.sure_px
+            sure = lut.place(mm_per_px, (size, size), 0.0, 0.0, 0.0)
+        expected = 0.5 * (m.astype(np.float32) + sure.astype(np.float32))
+        c_uv = mask_centroid_uv(expected)
+        out["cent"][i] = mm_from_px(c_uv, (size, size), mm_per_px)
+        prof = polar_profile(expected, c_uv, mm_per_px, params)
+        out["raw"][i] = _raw_descriptor(prof)
+        out["harm"][i] = np.fft.rfft(prof, axis=1)[:, 1:N_PHASE_HARMONICS + 1]
+    return out
+
+
+def _describe_chunk(args: tuple) -> dict:
+    return _describe_patterns(*args)
+
+
 def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
-                params: IndexParams = IndexParams()) -> LibraryIndex:
-    """Rasterise, dilate and describe every pattern (no separability yet)."""
+                params: IndexParams = IndexParams(), workers: int | None = None, progress=None) -> LibraryIndex:
+    """Rasterise, dilate and describe every pattern (no separability yet).
+
+    ``workers``: processes (default: one per core above :data:`PARALLEL_BUILD_MIN_PATTERNS`
+    patterns, else 1; a daemonic process, such as a pool's worker, builds alone). ``progress(done,
+    total)``: called as patterns are done.
+    """
+    import multiprocessing as mp
+    import os
+
     if not patterns:
         raise TacpatError("the pattern library is empty; build it first (tacpat library build)")
     radius_mm = max(float(np.linalg.norm(p.triangles_mm.reshape(-1, 2), axis=1).max()) for p in patterns)
     if params.n_rings * params.ring_mm < radius_mm + params.dilate_mm:
         raise TacpatError(f"perception descriptor covers {params.n_rings * params.ring_mm} mm but patterns "
                           f"reach {radius_mm:.2f} mm; raise perception.n_rings")
-    kernel = structuring_element(params.dilate_px(mm_per_px))
-    model = ImprintModel.of(params)
     size = int(np.ceil(2 * (radius_mm + params.dilate_mm + params.ring_mm) / mm_per_px)) + 6
     n = len(patterns)
-    raw = np.empty((n, params.n_rings * (params.n_angles // 2 + 1)), np.float32)
-    harm = np.empty((n, params.n_rings, N_PHASE_HARMONICS), np.complex64)
-    area = np.empty(n, np.float32)
-    cent = np.empty((n, 2), np.float32)
-    packed, shapes, origins, sure_px = [], np.zeros((n, 2), np.int64), np.zeros((n, 2)), np.zeros(n)
-    for i, p in enumerate(patterns):
-        m = library_mask(p.triangles_mm, mm_per_px, (size, size), 0.0, 0.0, 0.0, kernel)
-        area[i] = m.sum()
-        # The expected imprint: the sure part always shows, the rest of the pattern about half the
-        # time (narrow pieces the gel may not enter); its centroid and profile are what a frame gives.
-        if model.plain:
-            sure = m
-        else:
-            lut = ImprintLut.of(*model.polygons(p.triangles_mm), mm_per_px)
-            packed.append(pack_cells(lut.cells))
-            shapes[i], origins[i], sure_px[i] = lut.cells.shape, lut.origin_mm, lut.sure_px
-            sure = lut.place(mm_per_px, (size, size), 0.0, 0.0, 0.0)
-        expected = 0.5 * (m.astype(np.float32) + sure.astype(np.float32))
-        c_uv = mask_centroid_uv(expected)
-        cent[i] = mm_from_px(c_uv, (size, size), mm_per_px)
-        prof = polar_profile(expected, c_uv, mm_per_px, params)
-        raw[i] = _raw_descriptor(prof)
-        harm[i] = np.fft.rfft(prof, axis=1)[:, 1:N_PHASE_HARMONICS + 1]
+    triangles = [np.asarray(p.triangles_mm, float) for p in patterns]
+    if workers is None:
+        workers = (os.cpu_count() or 1) if n > PARALLEL_BUILD_MIN_PATTERNS else 1
+    if mp.current_process().daemon:
+        workers = 1
+    tasks = [(triangles[i:i + _BUILD_CHUNK], mm_per_px, params, size) for i in range(0, n, _BUILD_CHUNK)]
+    parts, done = [], 0
+    if workers > 1:
+        ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
+        with ctx.Pool(min(int(workers), len(tasks))) as pool:
+            for part in pool.imap(_describe_chunk, tasks):
+                parts.append(part)
+                done += len(part["area"])
+                if progress is not None:
+                    progress(done, n)
+    else:
+        for task in tasks:
+            parts.append(_describe_patterns(*task))
+            done += len(parts[-1]["area"])
+            if progress is not None:
+                progress(done, n)
+    raw = np.concatenate([q["raw"] for q in parts])
     mean = raw.mean(axis=0)
     k = min(params.n_components, n, raw.shape[1])
     # Principal axes of the library's descriptors: the projection keeps the distances that matter.
     _, _, vt = np.linalg.svd(raw - mean, full_matrices=False)
     basis = vt[:k].T.astype(np.float32)
-    index = LibraryIndex(np.array([p.pattern_id for p in patterns], np.int64),
-                         [np.asarray(p.triangles_mm, float) for p in patterns], area, cent, radius_mm,
-                         ((raw - mean) @ basis).astype(np.float32), mean, basis, harm, float(mm_per_px),
-                         params, version)
+    index = LibraryIndex(np.array([p.pattern_id for p in patterns], np.int64), triangles,
+                         np.concatenate([q["area"] for q in parts]), np.concatenate([q["cent"] for q in parts]),
+                         radius_mm, ((raw - mean) @ basis).astype(np.float32), mean, basis,
+                         np.concatenate([q["harm"] for q in parts]), float(mm_per_px), params, version)
+    packed = [t for q in parts for t in q["packed"]]
     if packed:
-        index._set_pool(np.concatenate(packed), shapes, origins, sure_px, mm_per_px / LUT_CELLS_PER_PX)
+        index._set_pool(np.concatenate(packed), np.concatenate([q["shapes"] for q in parts]),
+                        np.concatenate([q["origins"] for q in parts]),
+                        np.concatenate([q["sure_px"] for q in parts]), mm_per_px / LUT_CELLS_PER_PX)
     return index
 
 

@@ -153,7 +153,15 @@ def get_index(library, mm_per_px: float, cfg: PerceptionConfig, cache_dir: Path 
     if idx is None:
         say(f"building the perception index of library {library.version} at {mm_per_px} mm/px "
             f"({len(library.patterns)} patterns; once, then cached in {path or 'memory'})")
-        idx = build_index(list(library.patterns), str(library.version), mm_per_px, params)
+        next_say = max(len(library.patterns) // 10, 1)
+
+        def built(done, total):
+            nonlocal next_say
+            if done >= next_say:  # about every tenth
+                say(f"index {done}/{total} patterns ({time.perf_counter() - t0:.0f} s)")
+                next_say = done + max(total // 10, 1)
+
+        idx = build_index(list(library.patterns), str(library.version), mm_per_px, params, progress=built)
         if path is not None and not separability:
             save_index(idx, path)
     if separability and not idx.has_separability:
