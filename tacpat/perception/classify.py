@@ -447,6 +447,20 @@ class LibraryIndex:
     def describe(self, profile: np.ndarray) -> np.ndarray:
         return (_raw_descriptor(profile) - self.pca_mean) @ self.pca_basis
 
+    @cached_property
+    def _descriptor_sq(self) -> np.ndarray:
+        return np.einsum("ij,ij->i", self.descriptors.astype(np.float64), self.descriptors.astype(np.float64))
+
+    def descriptor_distances(self, d: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """Squared distances from descriptor ``d`` to those of ``rows`` (None: every pattern).
+
+        As |a|^2 - 2 a.d + |d|^2 with the |a|^2 kept: one pass over the descriptors, no (P, n)
+        difference array (at 100,000 patterns the difference took ~10 ms a frame)."""
+        a = self.descriptors if rows is None else self.descriptors[rows]
+        sq = self._descriptor_sq if rows is None else self._descriptor_sq[rows]
+        d = np.asarray(d, np.float64)
+        return sq - 2.0 * (a @ d.astype(np.float32)).astype(np.float64) + float(d @ d)
+
     @property
     def has_separability(self) -> bool:
         return bool(np.isfinite(self.nn_loss).all())
@@ -1028,8 +1042,7 @@ def rank_candidates(index: LibraryIndex, mask: np.ndarray, window: np.ndarray, r
     if pool.size == 0:
         return []
     if pool.size > max(params.shortlist, params.full_search_below) and not incomplete:
-        d = index.describe(profile)
-        dist = ((index.descriptors[pool] - d) ** 2).sum(axis=1)
+        dist = index.descriptor_distances(index.describe(profile), None if rows is None and exclude_row is None else pool)
         keep = np.argpartition(dist, params.shortlist)[:params.shortlist]
         short = pool[keep[np.argsort(dist[keep])]]
     else:
