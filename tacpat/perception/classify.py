@@ -197,11 +197,12 @@ class ImprintLut:
     @cached_property
     def sure_box_mm(self) -> np.ndarray:
         """(4, 2) corners, pattern-frame mm, of the box around the sure cells."""
-        i, j = np.nonzero(self.cells & 1)
+        sure = (self.cells & 1).astype(bool)
+        i, j = np.flatnonzero(sure.any(axis=1)), np.flatnonzero(sure.any(axis=0))  # rows, columns with sure cells
         if i.size == 0:
             return np.zeros((4, 2))
-        x0, x1 = self.origin_mm[0] + (j.min() - 0.5) * self.step_mm, self.origin_mm[0] + (j.max() + 0.5) * self.step_mm
-        y0, y1 = self.origin_mm[1] + (i.min() - 0.5) * self.step_mm, self.origin_mm[1] + (i.max() + 0.5) * self.step_mm
+        x0, x1 = self.origin_mm[0] + (j[0] - 0.5) * self.step_mm, self.origin_mm[0] + (j[-1] + 0.5) * self.step_mm
+        y0, y1 = self.origin_mm[1] + (i[0] - 0.5) * self.step_mm, self.origin_mm[1] + (i[-1] + 0.5) * self.step_mm
         return np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
 
     @property

@@ -193,25 +193,29 @@ def pattern_outline(triangles_mm: np.ndarray, step_mm: float = 0.04) -> PatternO
     key = np.where(swap[:, None], np.hstack([b, a]), np.hstack([a, b]))  # endpoint order fixed
     _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
     outer = counts[inv.ravel()] == 1
-    pts, normals = [], []
-    directions: dict[tuple, list] = {}
-    for (a, b), c in zip(edges[outer], third[outer]):
-        length = float(np.linalg.norm(b - a))
-        d = (b - a) / length
-        n = np.array([d[1], -d[0]])
-        if np.dot(n, c - a) > 0:  # the triangle lies on the other side
-            n = -n
-        k = max(2, int(np.ceil(length / step_mm)) + 1)
-        t = np.linspace(0.0, 1.0, k)[:-1, None]
-        pts.append(a + t * (b - a))
-        normals.append(np.repeat(n[None], k - 1, axis=0))
-        directions.setdefault(tuple(np.round(a, 6)), []).append(d)
-        directions.setdefault(tuple(np.round(b, 6)), []).append(-d)
+    # every outline edge at once (one triangle's edge each; ~2 ms a pattern as a Python loop)
+    start, vec, third = edges[outer, 0], edges[outer, 1] - edges[outer, 0], third[outer]
+    length = np.linalg.norm(vec, axis=1)
+    d = vec / length[:, None]
+    n = np.column_stack([d[:, 1], -d[:, 0]])
+    n[np.einsum("ij,ij->i", n, third - start) > 0] *= -1  # the triangle lies on the other side
+    per_edge = np.maximum(1, np.ceil(length / step_mm).astype(int))  # points a + j / per_edge (b - a), j < per_edge
+    edge = np.repeat(np.arange(len(start)), per_edge)
+    j = np.arange(edge.size) - np.repeat(np.cumsum(per_edge) - per_edge, per_edge)
+    points = start[edge] + (j / per_edge[edge])[:, None] * vec[edge]
     # A vertex where the outline goes straight on (two collinear outline edges) is no corner.
-    corners = [v for v, ds in directions.items() if not (len(ds) == 2 and float(np.dot(ds[0], ds[1])) < -0.9999)]
-    points = np.concatenate(pts)
-    corner_d = (cKDTree(np.array(corners)).query(points)[0] if corners else np.full(len(points), np.inf))
-    return PatternOutline(points, np.concatenate(normals), corner_d)
+    ends = np.concatenate([np.round(start, 6), np.round(start + vec, 6)]) + 0.0  # + 0.0: no -0.0 keys
+    away = np.concatenate([d, -d])  # the outline's directions leaving each end
+    verts, which, n_dirs = np.unique(ends, axis=0, return_inverse=True, return_counts=True)
+    which = which.ravel()
+    order = np.argsort(which, kind="stable")
+    first = np.cumsum(n_dirs) - n_dirs
+    pair = n_dirs == 2
+    straight = np.zeros(len(verts), bool)
+    straight[pair] = np.einsum("ij,ij->i", away[order[first[pair]]], away[order[first[pair] + 1]]) < -0.9999
+    corners = verts[~straight]
+    corner_d = cKDTree(corners).query(points)[0] if len(corners) else np.full(len(points), np.inf)
+    return PatternOutline(points, n[edge], corner_d)
 
 
 def pattern_outline_mm(triangles_mm: np.ndarray, step_mm: float = 0.04) -> np.ndarray:
