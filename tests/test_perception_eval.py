@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -28,6 +29,14 @@ def test_grasps_are_reproducible_and_cover_the_library():
     assert a == b
     assert len({g.pattern_id for g in a}) == 50  # no pattern repeats before all were used
     assert all(abs(g.x_mm) <= 3 and abs(g.theta_deg) <= 3 for g in a)
+
+
+def test_tilt_force_grasps_are_the_tilt_campaigns():
+    lib = load_library()
+    tilt = make_grasps("tilt", lib, 20, seed=3, shape_hw=(240, 320), mm_per_px=0.0634)
+    force = make_grasps("tilt_force", lib, 20, seed=3, shape_hw=(240, 320), mm_per_px=0.0634)
+    assert [replace(g, campaign="tilt") for g in force] == tilt
+    assert all(1.0 <= np.hypot(g.tilt_x_deg, g.tilt_y_deg) <= 2.0 for g in force)
 
 
 def test_campaigns_change_the_simulator_as_named():

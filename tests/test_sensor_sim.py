@@ -189,6 +189,25 @@ def test_tilt_gives_partial_contact():
     assert f2.true_depth_mm[:30].max() > 0.3 and (f2.true_depth_mm[-30:] == 0).all()
 
 
+def test_a_tilted_face_closed_to_a_flat_faces_force_is_pressed_that_deep_at_the_views_centre():
+    from tacpat.sensor.sim import render_pattern_press
+
+    kw = {"params": PARAMS, "seed": 0, "tilt_x_deg": 0.8, "tilt_y_deg": 1.2, "press_depth_mm": PRESS_MM}
+    h, w = PARAMS.shape_hw
+    centre = (slice(h // 2 - 2, h // 2 + 3), slice(w // 2 - 2, w // 2 + 3))
+    # the pattern away from the centre, so the centre is plain face
+    deepest = render_pattern_press(L, 6.0, 4.0, 0.0, **kw)
+    force = render_pattern_press(L, 6.0, 4.0, 0.0, press_reference="centre", **kw)
+    assert deepest.true_depth_mm.max() == pytest.approx(PRESS_MM, abs=1e-3)
+    assert deepest.true_depth_mm[centre].mean() < PRESS_MM - 0.2       # the leading corner took the press
+    assert force.true_depth_mm[centre].mean() == pytest.approx(PRESS_MM, abs=0.01)
+    assert (force.true_depth_mm > 0).mean() > (deepest.true_depth_mm > 0).mean()
+    flat = {"params": PARAMS, "seed": 0, "press_depth_mm": PRESS_MM}
+    assert np.array_equal(render_pattern_press(L, **flat).rgb, render_pattern_press(L, press_reference="centre", **flat).rgb)
+    with pytest.raises(TacpatError, match="press_reference"):
+        render_pattern_press(L, press_reference="middle", **flat)
+
+
 def test_pattern_partly_outside_the_view_still_renders():
     f = _frame(x=9.5, y=0.0)
     truth = rasterize_mask(L.triangles_mm, PARAMS.mm_per_px, PARAMS.shape_hw, 9.5, 0.0, 0.0)

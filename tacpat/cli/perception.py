@@ -12,7 +12,7 @@ from tacpat.errors import TacpatError
 
 DEFAULT_CAMPAIGNS = ("paper30,default,outside10,outside20,outside30,tilt,noise2x,noise4x,blur000,blur003,"
                      "blur006,blur010,blur015,fill03,fill05,fill07,fill09,press02,press10,drift10,drift20,"
-                     "edge,edge_stairs,edge_cylinder,edge_vane,gelsight")
+                     "edge,edge_stairs,edge_cylinder,edge_vane,gelsight,tilt_force")
 evaluate_app = typer.Typer(help="Reproducible evaluations on simulated frames.", no_args_is_help=True)
 
 

@@ -12,7 +12,10 @@ paper30        the paper's test: 30 random patterns, one grasp each at the nomin
 default        N grasps over the whole library, offsets uniform in +-3 mm, rotation in +-3 deg
 outside10/20/30  as default, but placed so that 10 / 20 / 30 % of the pattern's area is outside
                the sensing area (towards a random image edge)
-tilt           as default, with the part tilted 1-2 deg about a random in-plane axis
+tilt           as default, with the part tilted 1-2 deg about a random in-plane axis, its deepest
+               point in view pressed the configured depth (the simulator's convention)
+tilt_force     the tilt campaign's grasps, the face pressed the configured depth at the view's
+               centre (a close to the force that presses an untilted face that deep)
 noise2x        as default, with twice the simulator's default sensor noise
 edge           as default, but rendered from the sample cube carved with the pattern by the
                augmentation (the paper's placement, 1 mm below the top edge): the part's top edge
@@ -46,7 +49,11 @@ from tacpat.pattern import rasterize_mask
 CAMPAIGNS = ("paper30", "default", "outside10", "outside20", "outside30", "tilt", "noise2x", "edge",
              "noise4x", "blur000", "blur003", "blur006", "blur010", "blur015",
              "fill03", "fill05", "fill07", "fill09", "press02", "press10", "drift10", "drift20",
-             "edge_stairs", "edge_cylinder", "edge_vane", "gelsight")
+             "edge_stairs", "edge_cylinder", "edge_vane", "gelsight", "tilt_force")
+# Campaigns drawing another campaign's grasps (same seeds), rendered under another assumption.
+SAME_GRASPS_AS = {"tilt_force": "tilt"}
+# Where a campaign's face is pressed the configured depth (render_pattern_press's press_reference).
+PRESS_REFERENCE = {"tilt_force": "centre"}
 # What a campaign changes in the simulator (SimParams fields), on top of the configured sensor.
 # Lighting drift is relative brightness: the taxim Mini background averages 98 levels, so 0.10 and
 # 0.20 are ~10 and ~20 levels against the stale background.
@@ -124,7 +131,8 @@ def make_grasps(campaign: str, library, n: int, seed: int, shape_hw: tuple[int, 
     """The grasps of one campaign (deterministic for a seed)."""
     if campaign not in CAMPAIGNS:
         raise TacpatError(f"unknown campaign {campaign!r}; choose from {list(CAMPAIGNS)}")
-    rng = np.random.default_rng([seed, CAMPAIGNS.index(campaign)])
+    drawn_as = SAME_GRASPS_AS.get(campaign, campaign)
+    rng = np.random.default_rng([seed, CAMPAIGNS.index(drawn_as)])
     ids = np.asarray(library.ids)
     if campaign == "paper30":
         chosen = rng.choice(ids, size=min(30, len(ids)), replace=False)
@@ -144,7 +152,7 @@ def make_grasps(campaign: str, library, n: int, seed: int, shape_hw: tuple[int, 
             x, y = _place_outside(library.by_id(int(pid)).triangles_mm, theta, frac, direction, along,
                                   shape_hw, mm_per_px)
             g.update(x_mm=float(x), y_mm=float(y), outside_target=frac)
-        elif campaign == "tilt":
+        elif drawn_as == "tilt":
             mag, axis = rng.uniform(1.0, 2.0), rng.uniform(0, 2 * np.pi)
             g.update(tilt_x_deg=float(mag * np.cos(axis)), tilt_y_deg=float(mag * np.sin(axis)))
         elif campaign in NOISE_SCALE:
@@ -203,7 +211,8 @@ def render_grasp(g: Grasp, library, params):
     if g.campaign not in EDGE_PARTS:
         return render_pattern_press(pattern, g.x_mm, g.y_mm, g.theta_deg, params=params, seed=int(g.seed),
                                     tilt_x_deg=g.tilt_x_deg, tilt_y_deg=g.tilt_y_deg,
-                                    noise_scale=g.noise_scale)
+                                    noise_scale=g.noise_scale,
+                                    press_reference=PRESS_REFERENCE.get(g.campaign, "deepest"))
     from tacpat.augment.part import CarveSettings, carve, find_placement
 
     base = _sample_part(EDGE_PARTS[g.campaign])

@@ -760,7 +760,8 @@ def render_pattern_press(pattern: Pattern, x_mm: float = 0.0, y_mm: float = 0.0,
                          *, params: SimParams | None = None, seed: int | np.random.Generator | None = 0,
                          tilt_x_deg: float = 0.0, tilt_y_deg: float = 0.0,
                          press_depth_mm: float | None = None, noise_scale: float = 1.0,
-                         lighting_drift: float | None = None, timestamp_s: float = 0.0) -> TactileFrame:
+                         lighting_drift: float | None = None, timestamp_s: float = 0.0,
+                         press_reference: str = "deepest") -> TactileFrame:
     """A frame of a flat part face with ``pattern`` engraved, pressed into the gel.
 
     Parameters
@@ -784,6 +785,12 @@ def render_pattern_press(pattern: Pattern, x_mm: float = 0.0, y_mm: float = 0.0,
         Multiplier of the sensor noise (0: none).
     lighting_drift : float or None
         Brightness change against the background frame (None: ``params.lighting_drift``).
+    press_reference : "deepest" or "centre"
+        Where the face is indented ``press_depth_mm``: at its deepest point in view (a close that
+        stops when the leading edge has gone that deep), or at the view's centre (a close to the
+        force that presses an untilted face that deep: a plane tilted about the view's centre and
+        touching all of it keeps the mean indentation, so the same force puts the centre at the
+        same depth). The same for an untilted face.
 
     Returns
     -------
@@ -793,6 +800,11 @@ def render_pattern_press(pattern: Pattern, x_mm: float = 0.0, y_mm: float = 0.0,
     params = params or default_params()
     grid = render_grid(params)
     depth = params.press_depth_mm if press_depth_mm is None else float(press_depth_mm)
+    if press_reference not in ("deepest", "centre"):
+        raise TacpatError(f"press_reference must be 'deepest' or 'centre', got {press_reference!r}")
+    if press_reference == "centre":
+        face = grid.crop(_face_z_mm(grid, x_mm, y_mm, tilt_x_deg, tilt_y_deg))
+        depth += float(face[face.shape[0] // 2, face.shape[1] // 2] - face.min())
     face_z, cover = surface_from_pattern(pattern, x_mm, y_mm, theta_deg, grid, params.supersample,
                                          tilt_x_deg, tilt_y_deg)
     truth = GroundTruth(int(pattern.pattern_id), float(x_mm), float(y_mm), float(theta_deg))
