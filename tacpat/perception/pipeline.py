@@ -157,7 +157,7 @@ def get_index(library, mm_per_px: float, cfg: PerceptionConfig, cache_dir: Path 
 
         def built(done, total):
             nonlocal next_say
-            if done >= next_say:  # about every tenth
+            if done >= next_say or done == total:  # about every tenth, and the end
                 say(f"index {done}/{total} patterns ({time.perf_counter() - t0:.0f} s)")
                 next_say = done + max(total // 10, 1)
 
