@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 from pathlib import Path
@@ -568,18 +569,11 @@ def build_index(patterns: list[Pattern], version: str, mm_per_px: float,
         workers = 1
     tasks = [(triangles[i:i + _BUILD_CHUNK], mm_per_px, params, size) for i in range(0, n, _BUILD_CHUNK)]
     parts, done = [], 0
-    if workers > 1:
-        ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
-        with ctx.Pool(min(int(workers), len(tasks))) as pool:
-            for part in pool.imap(_describe_chunk, tasks):
-                parts.append(part)
-                done += len(part["area"])
-                if progress is not None:
-                    progress(done, n)
-    else:
-        for task in tasks:
-            parts.append(_describe_patterns(*task))
-            done += len(parts[-1]["area"])
+    ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
+    with ctx.Pool(min(int(workers), len(tasks))) if workers > 1 else nullcontext() as pool:
+        for part in (pool.imap if pool is not None else map)(_describe_chunk, tasks):
+            parts.append(part)
+            done += len(part["area"])
             if progress is not None:
                 progress(done, n)
     raw = np.concatenate([q["raw"] for q in parts])

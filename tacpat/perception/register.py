@@ -204,7 +204,7 @@ def pattern_outline(triangles_mm: np.ndarray, step_mm: float = 0.04) -> PatternO
     j = np.arange(edge.size) - np.repeat(np.cumsum(per_edge) - per_edge, per_edge)
     points = start[edge] + (j / per_edge[edge])[:, None] * vec[edge]
     # A vertex where the outline goes straight on (two collinear outline edges) is no corner.
-    ends = np.concatenate([np.round(start, 6), np.round(start + vec, 6)]) + 0.0  # + 0.0: no -0.0 keys
+    ends = np.concatenate([a[outer], b[outer]]) + 0.0  # the rounded endpoints; + 0.0: no -0.0 keys
     away = np.concatenate([d, -d])  # the outline's directions leaving each end
     verts, which, n_dirs = np.unique(ends, axis=0, return_inverse=True, return_counts=True)
     which = which.ravel()
