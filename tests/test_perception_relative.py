@@ -127,3 +127,23 @@ def test_a_far_piece_at_the_edge_of_the_window_is_not_a_second_imprint():
     outside[:10, :] = True                          # ... unless it touches where the part is absent
     mask, far_mm2 = _clean(low, mpp, 0.05, 7.5, outside)
     assert far_mm2 == 0.0 and mask[120, 120] and not mask[15, 255]
+
+
+@pytest.mark.parametrize("pattern_id, theta_deg, direction", [(1000321, 3.0, 2), (1000599, 2.0, 0)])
+def test_a_pattern_running_off_the_view_keeps_its_floor_up_to_the_views_edge(pattern_id, theta_deg, direction):
+    # The recess's flat floor shows no colour change and no local contrast; inside the view it is a
+    # hole of the outline that the floor test fills. Where the pattern runs off the view, that hole
+    # ran into the view's outermost pixel ring and was left out: a crease of 130-180 px along the
+    # edge (outside20 campaign, seed 0), the true pattern fitting at IoU loss 0.09-0.11.
+    from tacpat.pattern import rasterize_mask
+    from tacpat.perception.evaluate import _place_outside
+
+    pat = load_library().by_id(pattern_id)
+    params = SimParams()
+    x, y = _place_outside(pat.triangles_mm, theta_deg, 0.2, direction, 0.3, params.shape_hw, params.mm_per_px)
+    f = render_pattern_press(pat, x, y, theta_deg, params=params, seed=5)
+    seg = ClassicalSegmenter().segment(f)
+    truth = rasterize_mask(pat.triangles_mm, f.mm_per_px, f.shape_hw, x, y, theta_deg) & seg.window
+    assert seg.reason is None and seg.incomplete
+    missed = (truth & ~seg.mask).sum() / truth.sum()
+    assert missed < 0.06, missed  # measured 0.036 and 0.028 (0.117 and 0.119 before)

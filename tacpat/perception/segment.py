@@ -237,7 +237,8 @@ class ClassicalSegmenter:
         candidate &= window
         # Inside a wide recess the gel floor is flat again (no colour change): such a hole of the
         # outline lies below its rim; an island of face inside the pattern does not.
-        candidate = _fill_recess_holes(candidate, rel, bottom, window, mpp, self.min_island_mm2)
+        candidate = _fill_recess_holes(candidate, rel, bottom, window, mpp, self.min_island_mm2,
+                                       np.pi / 4 * self.pattern_diameter_mm ** 2)
         mask, far_mm2 = _clean(candidate, mpp, self.min_component_mm2, self.pattern_diameter_mm, ~window)
         if far_mm2 >= self.second_imprint_mm2:
             return Segmentation(np.zeros_like(mask), window,
@@ -309,7 +310,7 @@ def _touching(region: np.ndarray, seed: np.ndarray) -> np.ndarray:
 
 
 def _fill_recess_holes(mask: np.ndarray, rel: np.ndarray, bottom: np.ndarray, window: np.ndarray,
-                       mm_per_px: float, min_island_mm2: float) -> np.ndarray:
+                       mm_per_px: float, min_island_mm2: float, max_hole_mm2: float = np.inf) -> np.ndarray:
     """``mask`` with its holes filled where the hole is tiny or lies nearer the recess floor than the face.
 
     A hole in the middle of a wide recess is its flat floor (no slope, so no colour change and no
@@ -317,20 +318,36 @@ def _fill_recess_holes(mask: np.ndarray, rel: np.ndarray, bottom: np.ndarray, wi
     pattern lies near the face (relief ~0), however shallow the recess rim around it; comparing it
     with the rim instead (the gel rises to the face there) filled islands of face and read a
     pattern with an island as its twin without one.
+
+    A hole may run into the view's outermost pixel ring (never window: the reconstruction has no
+    neighbours there): a pattern that runs off the view has its flat floor cut by the view's edge,
+    bounded by the mask and that ring. Holes are therefore taken inside the ring, and one touching
+    it is judged like any other. Measured on the outside20 campaign (exact indentation, so not the
+    reconstruction): the floor along the view's edge was left out as a crease of 130-180 px, and
+    the true pattern fitted at IoU loss 0.09-0.11. Pieces larger than any pattern
+    (``max_hole_mm2``) are the face around it, and pieces reaching unseen pixels other than the
+    ring (the part's edge) are left alone; a tiny one at the ring may be a sliver of face between
+    the pattern and the view's edge, so it is judged by its depth too.
     """
-    n, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).view(np.uint8), connectivity=4)
+    h, w = mask.shape
+    inner = np.zeros((h, w), bool)
+    inner[1:-1, 1:-1] = True
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((~mask & inner).view(np.uint8), connectivity=4)
     if n <= 2:
         return mask
     out = mask.copy()
     ring_k = np.ones((5, 5), np.uint8)
-    border_labels = set(np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])))
+    area_mm2 = stats[:, cv2.CC_STAT_AREA] * mm_per_px ** 2
+    x0, y0 = stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP]
+    at_ring = ((x0 == 1) | (y0 == 1) | (x0 + stats[:, cv2.CC_STAT_WIDTH] == w - 1)
+               | (y0 + stats[:, cv2.CC_STAT_HEIGHT] == h - 1))
     for k in range(1, n):
-        if k in border_labels:
+        if area_mm2[k] > max_hole_mm2:
             continue
         hole = labels == k
         if not window[hole].all():
             continue
-        if stats[k, cv2.CC_STAT_AREA] * mm_per_px ** 2 < min_island_mm2:
+        if area_mm2[k] < min_island_mm2 and not at_ring[k]:
             out |= hole  # smaller than any island of face a pattern can hold
             continue
         ring = cv2.dilate(hole.view(np.uint8), ring_k).view(bool) & mask
