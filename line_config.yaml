@@ -44,6 +44,7 @@ sensor:
     noise_scale: 1.0          # multiplies the measured colour noise (the calibration sees it too)
     sensor_model: mini        # mini (GelSight Mini) | gelsight (taxim's other GelSight, domed gel)
     calibration_source: simulated  # simulated: ball presses of the simulated sensor | real: taxim's presses
+    noise_model: measured     # measured: the real frames' noise with its spatial correlation | white: i.i.d. per pixel
   gelsight_mini:              # the real sensor (backend: gelsight_mini); docs/sensor_real.md
     device_name: GelSight Mini  # matched in /sys/class/video4linux/*/name
     device_path: null           # or a fixed /dev/v4l/by-id/... path

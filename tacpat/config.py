@@ -65,6 +65,7 @@ class SimSensorConfig(_Section):
     noise_scale: float = Field(1.0, ge=0)         # multiplies the measured colour noise
     sensor_model: Literal["mini", "gelsight"] = "mini"   # which real taxim calibration
     calibration_source: Literal["simulated", "real"] = "simulated"  # presses the LUT is made from
+    noise_model: Literal["white", "measured"] = "measured"  # white: i.i.d. per pixel (the old model)
 
 
 class GelSightMiniConfig(_Section):

@@ -264,6 +264,14 @@ def test_fast_path_matches_the_plain_implementation():
 # --- nuisances -------------------------------------------------------------------------------
 
 
+def _per_pixel_noise_std(params):
+    from tacpat.sensor.sim import noise_model
+
+    m = noise_model(params)  # white plus correlated, independent: their variances add; a noisy
+    # frame minus a clean one, both rounded to grey levels, adds 2 x 1/12 (uniform rounding)
+    return np.sqrt(np.square(m.white_std_rgb) + np.square(m.correlated_std_rgb) + 1 / 6)
+
+
 def test_noise_is_seeded_and_has_the_configured_level():
     a = render_pattern_press(L, params=PARAMS, seed=3)
     b = render_pattern_press(L, params=PARAMS, seed=3)
@@ -271,7 +279,7 @@ def test_noise_is_seeded_and_has_the_configured_level():
     assert np.array_equal(a.rgb, b.rgb) and not np.array_equal(a.rgb, c.rgb)
     clean = render_pattern_press(L, params=PARAMS, noise_scale=0.0)
     noise = (a.rgb.astype(float) - clean.rgb)[:60, :60].reshape(-1, 3)
-    assert np.allclose(noise.std(axis=0), PARAMS.noise_std_rgb, rtol=0.15)
+    assert np.allclose(noise.std(axis=0), _per_pixel_noise_std(PARAMS), rtol=0.15)
     loud = render_pattern_press(L, params=PARAMS, seed=3, noise_scale=4.0)
     assert (loud.rgb.astype(float) - clean.rgb)[:60, :60].std() > 3 * noise.std()
 

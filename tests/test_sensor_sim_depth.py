@@ -9,7 +9,7 @@ from test_sensor_sim import PRESS_MM, L
 from tacpat.pattern import rasterize_mask
 from tacpat.sensor import sim_calibration
 from tacpat.sensor.calibration import ColourCalibration
-from tacpat.sensor.sim import SimParams, render_pattern_press
+from tacpat.sensor.sim import SimParams, noise_model, render_pattern_press
 from tacpat.sensor.sim_calibration import calibration_key, sensor_calibration
 
 PARAMS = SimParams()
@@ -120,7 +120,10 @@ def test_noise_scale_multiplies_the_measured_colour_noise():
     for k in (1.0, 3.0):
         f = render_pattern_press(L, params=SimParams(noise_scale=k), seed=4)
         noise = (f.rgb.astype(float) - clean.rgb)[:60, :60].reshape(-1, 3)
-        assert np.allclose(noise.std(axis=0), k * np.asarray(PARAMS.noise_std_rgb), rtol=0.15)
+        m = noise_model(PARAMS)
+        # white plus correlated variances, and 2 x 1/12 for rounding the noisy and the clean frame
+        expected = np.sqrt(k * k * (np.square(m.white_std_rgb) + np.square(m.correlated_std_rgb)) + 1 / 6)
+        assert np.allclose(noise.std(axis=0), expected, rtol=0.15)
 
 
 def test_lighting_drift_acts_against_a_stale_background():
@@ -178,7 +181,7 @@ def test_second_sensor_renders_with_its_own_calibration_and_reconstructs():
     assert f.sensor_id == "sim:gelsight" and f.usable and f.depth_kind == "reconstructed"
     # its own background, lookup table and noise, not the Mini's
     assert np.abs(f.background_rgb.astype(int) - mini.background_rgb).mean() > 10
-    assert p.noise_std_rgb != PARAMS.noise_std_rgb
+    assert noise_model(p) != noise_model(PARAMS)
     cal = sensor_calibration(p)
     assert calibration_key(p)["sensor_model"] == "gelsight" and cal is not sensor_calibration(PARAMS)
     assert np.array_equal(f.depth_mm, cal.depth_mm(f.rgb, f.background_rgb))

@@ -134,3 +134,33 @@ def test_cli_frame_modes_and_the_second_sensor(tmp_path):
     res = runner.invoke(app, ["sim", "frame", "--pattern-id", "1000003", "--out", str(out), "--json"])
     g = load_frame(out)
     assert res.exit_code == 0 and g.depth_kind == "reconstructed" and (g.depth_mm < 0).any()
+
+
+@pytest.mark.parametrize("sensor_model", ["mini", "gelsight"])
+def test_measured_noise_model_has_the_real_noise_where_perception_smooths(sensor_model):
+    # Real frame-to-frame noise is spatially correlated: after the 1 px blur perception applies, and
+    # at the scales the reconstruction integrates over, it is well above i.i.d. noise of the same
+    # per-pixel std (the "white" model). The measured model must give what the real frames give.
+    from tacpat.sensor.validate_sim import noise_realism
+
+    r = noise_realism(sensor_model)
+    real, white, measured = (np.asarray(r[k]) for k in ("real", "white", "measured"))
+    for i in range(1, len(r["blurs_px"])):  # blurs of 1, 2, 4 px
+        assert np.all(np.abs(measured[i] / real[i] - 1) < 0.12), (r["blurs_px"][i], measured[i], real[i])
+        if r["blurs_px"][i] >= 2:  # measured: white / real 0.60-0.63 (Mini), 0.23-0.53 (gelsight)
+            assert np.all(white[i] < 0.8 * real[i]), (r["blurs_px"][i], white[i], real[i])
+
+
+def test_noise_model_is_checked():
+    from tacpat.errors import TacpatError
+
+    from tacpat.config import SensorConfig
+
+    with pytest.raises(TacpatError, match="noise_model"):
+        SimParams(noise_model="pink")
+    # a per-pixel std is the white model's: with the measured one it would be silently ignored
+    sensor = SensorConfig(sim={"noise_std_rgb": [1.0, 1.0, 1.0]})
+    with pytest.raises(TacpatError, match="noise_model: white"):
+        SimParams.from_config(sensor)
+    white = SimParams.from_config(SensorConfig(sim={"noise_std_rgb": [1.0, 1.0, 1.0], "noise_model": "white"}))
+    assert white.noise_std_rgb == (1.0, 1.0, 1.0) and white.noise_model == "white"

@@ -131,6 +131,10 @@ def validate_cmd(
         "--taxim-reference/--no-taxim-reference",
         help="also render the presses with Taxim's own renderer (numpy transcription; mini, full "
              "resolution only)")] = False,
+    noise: Annotated[bool, typer.Option(
+        "--noise/--no-noise",
+        help="also the colour noise after 0-4 px blurs at 320x240: real frames against the simulator's "
+             "white and measured noise models")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="print the full result as JSON on stdout")] = False,
 ) -> None:
     """Render the real ball presses of a GelSight and compare with the real images.
@@ -168,6 +172,10 @@ def validate_cmd(
         with progress_bar("reconstructing presses", 2, enabled=not as_json) as advance:
             result["reconstruction"] = reconstruction_agreement(SimParams(sensor_model=sensor_model),
                                                                 progress=advance)
+    if noise:
+        from tacpat.sensor.validate_sim import noise_realism
+
+        result["noise"] = noise_realism(sensor_model)
     if as_json:
         typer.echo(json.dumps(result, indent=2))
         return
@@ -206,6 +214,14 @@ def format_validation(result: dict) -> str:
             lines.append(f"{name:18s} {r['n']:3d} {r['press_depth_mm_mean']:9.3f} "
                          f"{r['peak_depth_error_mm_mean']:+12.3f} {r['cap_depth_mae_mm']:11.3f} "
                          f"{r['sphere_radius_mm_mean']:8.3f}+-{r['sphere_radius_mm_std']:.2f}")
+    nz = result.get("noise")
+    if nz:
+        lines += ["", (f"colour noise, frame to frame, std R,G,B after a Gaussian blur ({nz['mm_per_px']} "
+                       f"mm/px; sensor.sim.noise_model):"),
+                  f"{'blur px':>8s} {'real':>20s} {'sim white':>20s} {'sim measured':>20s}"]
+        for i, b in enumerate(nz["blurs_px"]):
+            lines.append(f"{b:8.0f} {_rgb(nz['real'][i]):>20s} {_rgb(nz['white'][i]):>20s} "
+                         f"{_rgb(nz['measured'][i]):>20s}")
     return "\n".join(lines)
 
 

@@ -43,6 +43,7 @@ import numpy as np
 from tacpat.coordinates import T_from_pose_2d, pose_points_mm, px_from_mm
 from tacpat.errors import TacpatError
 from tacpat.frame import GroundTruth, TactileFrame
+from tacpat.sensor.sim_noise import NoiseModel, measure_noise_model, sample_noise
 from tacpat.sensor.taxim_data import (
     GelSightMiniCalibration,
     load_taxim_calibration,
@@ -82,9 +83,9 @@ class SimParams:
     press_depth_mm : float
         Default indentation of the deepest point of the part into the gel.
     noise_std_rgb : (3,) tuple of float
-        Per-pixel Gaussian sensor noise, 0..255 units, per channel (R, G, B). Default: measured on
-        the real frames of taxim's dataPack of ``sensor_model``
-        (:func:`tacpat.sensor.taxim_data.measure_noise_std_rgb`).
+        The white noise model's per-pixel std, 0..255 units, per channel (R, G, B); used only with
+        ``noise_model`` "white". Default: measured on the real frames of taxim's dataPack of
+        ``sensor_model`` (:func:`tacpat.sensor.taxim_data.measure_noise_std_rgb`).
     lighting_drift : float
         Relative brightness change of the LEDs since the background frame was taken (0.05 = 5 %
         brighter). Applied to the frame, not to its ``background_rgb``.
@@ -117,8 +118,13 @@ class SimParams:
         elastic model's own (about 0.3 over wide recess areas at 0.5 mm press, less in narrow
         ones).
     noise_scale : float
-        Multiplier of the measured colour noise ``noise_std_rgb`` (the sensor's own noise: its
-        calibration is made with it too, as a user calibrates the sensor they have).
+        Multiplier of the colour noise (the sensor's own noise: its calibration is made with it
+        too, as a user calibrates the sensor they have).
+    noise_model : "measured" (default) or "white"
+        "white": i.i.d. per pixel and channel with std ``noise_std_rgb``. "measured": white plus
+        Gaussian-correlated noise fitted at the output's pitch to pairs of the real sensor's frames
+        (:mod:`tacpat.sensor.sim_noise`); what the real noise is at the scales perception smooths
+        over (the white model of the same per-pixel std has 1/1.6 of it there on the Mini).
     sensor_model : "mini" or "gelsight"
         Which real calibration the optics use (:data:`tacpat.sensor.taxim_data.SENSOR_MODELS`):
         the GelSight Mini (flat gel) or taxim's other GelSight (domed gel, its own lookup table,
@@ -148,6 +154,7 @@ class SimParams:
     noise_scale: float = 1.0
     sensor_model: Literal["mini", "gelsight"] = "mini"
     calibration_source: Literal["simulated", "real"] = "simulated"
+    noise_model: Literal["white", "measured"] = "measured"
 
     def __post_init__(self) -> None:
         if self.sensor_model not in SENSOR_IDS:
@@ -178,6 +185,7 @@ class SimParams:
             (np.isfinite(self.noise_scale) and self.noise_scale >= 0, "noise_scale must be >= 0"),
             (self.calibration_source in ("simulated", "real"),
              "calibration_source must be 'simulated' or 'real'"),
+            (self.noise_model in ("white", "measured"), "noise_model must be 'white' or 'measured'"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -198,8 +206,13 @@ class SimParams:
                   "supersample": sim.supersample, "lookup_reference": sim.lookup_reference,
                   "depth_mode": sim.depth_mode, "blur_sigma_mm": sim.blur_sigma_mm,
                   "recess_fill": sim.recess_fill, "noise_scale": sim.noise_scale,
-                  "sensor_model": sim.sensor_model, "calibration_source": sim.calibration_source}
+                  "sensor_model": sim.sensor_model, "calibration_source": sim.calibration_source,
+                  "noise_model": sim.noise_model}
         if sim.noise_std_rgb is not None:
+            if sim.noise_model != "white":
+                raise TacpatError("sensor.sim.noise_std_rgb sets i.i.d. per-pixel noise: set "
+                                  "sensor.sim.noise_model: white with it, or remove it to use the "
+                                  "measured noise model (line_config.yaml)")
             kwargs["noise_std_rgb"] = tuple(sim.noise_std_rgb)
         return cls(**kwargs)
 
@@ -720,7 +733,10 @@ def render_colour(surface_z_mm: np.ndarray, *, params: SimParams,
     if noise_scale < 0:
         raise TacpatError(f"noise_scale must be >= 0, got {noise_scale}")
     scale = float(noise_scale) * params.noise_scale
-    if scale > 0 and max(params.noise_std_rgb) > 0:
+    if scale > 0 and params.noise_model == "measured":
+        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        colour += sample_noise(params.shape_hw, noise_model(params).scaled(scale), params.mm_per_px, rng)
+    elif scale > 0 and max(params.noise_std_rgb) > 0:
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         std = np.asarray(params.noise_std_rgb, np.float32) * np.float32(scale)
         noise = rng.standard_normal(colour.shape, dtype=np.float32)
@@ -729,6 +745,11 @@ def render_colour(surface_z_mm: np.ndarray, *, params: SimParams,
     depth = np.array(grid.crop(indentation), dtype=np.float32)
     depth[depth < _MIN_INDENTATION_MM] = 0.0  # the Gaussian tails far from any contact
     return RenderedColour(rgb=_to_uint8(colour), background_rgb=optics.background_rgb, true_depth_mm=depth)
+
+
+def noise_model(params: SimParams) -> NoiseModel:
+    """The measured noise model of ``params``' sensor at its output pitch (unscaled)."""
+    return measure_noise_model(params.sensor_model, float(params.mm_per_px))
 
 
 @lru_cache(maxsize=8)

@@ -69,7 +69,7 @@ PRESS_DEPTH_RANGE_MM = (0.3, 1.0)
 CENTRE_SPAN = {"mini": 0.9, "gelsight": 0.6}
 _FAR_Z_MM = 5.0
 _SEED = 20260101  # fixed: the calibration is part of the sensor, not of any one experiment
-_CODE_FILES = ("sim.py", "sim_calibration.py", "calibration.py", "reconstruct.py", "taxim_data.py")
+_CODE_FILES = ("sim.py", "sim_calibration.py", "sim_noise.py", "calibration.py", "reconstruct.py", "taxim_data.py")
 
 _memory: dict[str, ColourCalibration] = {}
 
@@ -171,8 +171,12 @@ def calibration_key(params: SimParams) -> dict:
            "shape_hw": list(params.shape_hw), "mm_per_px": params.mm_per_px,
            "data": _data_digest(params.sensor_model), "code": _code_digest()}
     if params.calibration_source == "simulated":
-        key.update(lookup_reference=params.lookup_reference,
-                   noise_std_rgb=[round(s * params.noise_scale, 6) for s in params.noise_std_rgb],
+        from tacpat.sensor.sim import noise_model
+
+        noise = ({"noise_std_rgb": [round(s * params.noise_scale, 6) for s in params.noise_std_rgb]}
+                 if params.noise_model == "white" else
+                 {"noise_model": noise_model(params).scaled(params.noise_scale).key()})
+        key.update(lookup_reference=params.lookup_reference, **noise,
                    blur_sigma_mm=params.blur_sigma_mm, marker_pitch_mm=params.marker_pitch_mm,
                    marker_radius_mm=params.marker_radius_mm, n_presses=N_PRESSES, seed=_SEED,
                    centre_span=CENTRE_SPAN[params.sensor_model],

@@ -341,3 +341,29 @@ def validate_taxim_reference(presses: list[BallPress] | None = None, with_shadow
             "mae_contact_rgb": np.mean([s.mae_contact_rgb for s in scores], axis=0).round(3).tolist(),
             "ssim": round(float(np.mean([s.ssim for s in scores])), 4),
             "ssim_contact": round(float(np.mean([s.ssim_contact for s in scores])), 4)}
+
+
+def noise_realism(sensor_model: str = "mini", mm_per_px: float = 0.0634, shape_hw=(240, 320)) -> dict:
+    """The colour noise after blurs of ``FIT_BLURS_PX``: real frames, and the simulator's two models.
+
+    Each figure is the frame-to-frame std per channel (R, G, B), 0..255: the difference of two
+    frames after the blur, / sqrt 2 (real: pairs of taxim's ball presses far from both contacts,
+    resampled to ``mm_per_px``; simulated: two noise draws on an untouched gel at that pitch).
+    """
+    from dataclasses import replace
+
+    from tacpat.sensor.sim_noise import FIT_BLURS_PX, _blur, measured_noise_std_after_blurs
+
+    h, w = shape_hw
+    base = SimParams(width_px=w, height_px=h, mm_per_px=mm_per_px, sensor_model=sensor_model)
+    far_z = np.full(render_grid(base).padded_hw, _FAR_Z_MM, np.float32)
+    out = {"sensor_model": sensor_model, "mm_per_px": mm_per_px, "blurs_px": list(FIT_BLURS_PX),
+           "real": measured_noise_std_after_blurs(sensor_model, mm_per_px).round(3).tolist()}
+    for model in ("white", "measured"):
+        params = replace(base, noise_model=model)
+        a, b = (render_colour(far_z, params=params, seed=s).rgb.astype(np.float32) for s in (11, 12))
+        diff = a - b
+        m = int(np.ceil(3 * max(FIT_BLURS_PX)))
+        out[model] = [(_blur(diff, blur)[m:-m, m:-m].reshape(-1, 3).std(axis=0) / np.sqrt(2.0)).round(3).tolist()
+                      for blur in FIT_BLURS_PX]
+    return out
