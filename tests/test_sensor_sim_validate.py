@@ -152,9 +152,8 @@ def test_measured_noise_model_has_the_real_noise_where_perception_smooths(sensor
 
 
 def test_noise_model_is_checked():
-    from tacpat.errors import TacpatError
-
     from tacpat.config import SensorConfig
+    from tacpat.errors import TacpatError
 
     with pytest.raises(TacpatError, match="noise_model"):
         SimParams(noise_model="pink")
