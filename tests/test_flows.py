@@ -221,6 +221,13 @@ def test_a_killed_run_resumes_and_skips_what_it_packed(packable, tmp_path):
 
     cfg = load_line_config(packable)
     outcomes = cfg.resolve(cfg.flows.outcomes_dir)
+    # The library index is built here, before the run: a first build takes minutes (more on a busy
+    # machine) and the wait below is for the flow's first part, not for the index.
+    from tacpat.library import load_library
+    from tacpat.perception.pipeline import get_index
+
+    get_index(load_library(cfg.resolve(cfg.library.catalog)), cfg.sensor.mm_per_px, cfg.perception,
+              cache_dir=cfg.resolve(cfg.perception.cache_dir), show_progress=False)
     script = textwrap.dedent(f"""
         from tasks.settings import quick_runs
         from flows.sort_and_pack import sort_and_pack
