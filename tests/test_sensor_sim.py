@@ -267,9 +267,8 @@ def test_fast_path_matches_the_plain_implementation():
 def _per_pixel_noise_std(params):
     from tacpat.sensor.sim import noise_model
 
-    m = noise_model(params)  # white plus correlated, independent: their variances add; a noisy
-    # frame minus a clean one, both rounded to grey levels, adds 2 x 1/12 (uniform rounding)
-    return np.sqrt(np.square(m.white_std_rgb) + np.square(m.correlated_std_rgb) + 1 / 6)
+    # a noisy frame minus a clean one, both rounded to grey levels, adds 2 x 1/12 (uniform rounding)
+    return np.sqrt(np.square(noise_model(params).per_pixel_std_rgb) + 1 / 6)
 
 
 def test_noise_is_seeded_and_has_the_configured_level():

@@ -120,9 +120,8 @@ def test_noise_scale_multiplies_the_measured_colour_noise():
     for k in (1.0, 3.0):
         f = render_pattern_press(L, params=SimParams(noise_scale=k), seed=4)
         noise = (f.rgb.astype(float) - clean.rgb)[:60, :60].reshape(-1, 3)
-        m = noise_model(PARAMS)
-        # white plus correlated variances, and 2 x 1/12 for rounding the noisy and the clean frame
-        expected = np.sqrt(k * k * (np.square(m.white_std_rgb) + np.square(m.correlated_std_rgb)) + 1 / 6)
+        # the model's per-pixel variance, and 2 x 1/12 for rounding the noisy and the clean frame
+        expected = np.sqrt(np.square(k * noise_model(PARAMS).per_pixel_std_rgb) + 1 / 6)
         assert np.allclose(noise.std(axis=0), expected, rtol=0.15)
 
 

@@ -733,11 +733,10 @@ def render_colour(surface_z_mm: np.ndarray, *, params: SimParams,
     if noise_scale < 0:
         raise TacpatError(f"noise_scale must be >= 0, got {noise_scale}")
     scale = float(noise_scale) * params.noise_scale
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     if scale > 0 and params.noise_model == "measured":
-        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         colour += sample_noise(params.shape_hw, noise_model(params).scaled(scale), params.mm_per_px, rng)
     elif scale > 0 and max(params.noise_std_rgb) > 0:
-        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         std = np.asarray(params.noise_std_rgb, np.float32) * np.float32(scale)
         noise = rng.standard_normal(colour.shape, dtype=np.float32)
         noise *= std

@@ -46,7 +46,11 @@ class NoiseModel:
     correlated_std_rgb: tuple[float, float, float]
     correlation_mm: float
     measured_std_rgb: tuple[tuple[float, float, float], ...] = ()   # real, per FIT_BLURS_PX
-    model_std_rgb: tuple[tuple[float, float, float], ...] = ()      # the model's, per FIT_BLURS_PX
+
+    @property
+    def per_pixel_std_rgb(self) -> np.ndarray:
+        """(3,) std of one pixel's noise: the two parts are independent, their variances add."""
+        return np.hypot(self.white_std_rgb, self.correlated_std_rgb)
 
     def scaled(self, factor: float) -> NoiseModel:
         return NoiseModel(tuple(float(s) * factor for s in self.white_std_rgb),
@@ -132,12 +136,10 @@ def measure_noise_model(model: str = "mini", mm_per_px: float = 0.0634) -> Noise
         if best is None or err < best[0]:
             best = (err, ell, np.asarray(sol))
     _, ell, sol = best
-    fitted = np.sqrt(np.column_stack([white, _variance_after_blurs(ell)]) @ sol.T)
     return NoiseModel(white_std_rgb=tuple(float(np.sqrt(s)) for s in sol[:, 0]),
                       correlated_std_rgb=tuple(float(np.sqrt(s)) for s in sol[:, 1]),
                       correlation_mm=float(ell * mm_per_px),
-                      measured_std_rgb=tuple(tuple(float(x) for x in r) for r in measured),
-                      model_std_rgb=tuple(tuple(float(x) for x in r) for r in fitted))
+                      measured_std_rgb=tuple(tuple(float(x) for x in r) for r in measured))
 
 
 def sample_noise(shape_hw: tuple[int, int], noise: NoiseModel, mm_per_px: float,

@@ -352,13 +352,13 @@ def noise_realism(sensor_model: str = "mini", mm_per_px: float = 0.0634, shape_h
     """
     from dataclasses import replace
 
-    from tacpat.sensor.sim_noise import FIT_BLURS_PX, _blur, measured_noise_std_after_blurs
+    from tacpat.sensor.sim_noise import FIT_BLURS_PX, _blur, measure_noise_model
 
     h, w = shape_hw
     base = SimParams(width_px=w, height_px=h, mm_per_px=mm_per_px, sensor_model=sensor_model)
     far_z = np.full(render_grid(base).padded_hw, _FAR_Z_MM, np.float32)
     out = {"sensor_model": sensor_model, "mm_per_px": mm_per_px, "blurs_px": list(FIT_BLURS_PX),
-           "real": measured_noise_std_after_blurs(sensor_model, mm_per_px).round(3).tolist()}
+           "real": np.round(measure_noise_model(sensor_model, mm_per_px).measured_std_rgb, 3).tolist()}
     for model in ("white", "measured"):
         params = replace(base, noise_model=model)
         a, b = (render_colour(far_z, params=params, seed=s).rgb.astype(np.float32) for s in (11, 12))
