@@ -31,3 +31,39 @@ def test_a_pattern_next_to_the_parts_edge_is_segmented_whole_and_the_gel_beyond_
     assert (seg.mask & truth).sum() / (seg.mask | truth).sum() > 0.85
     assert not (truth & ~seg.window).any()       # the whole pattern lies in the sensing window
     assert seg.window.mean() < 0.95              # and the gel beyond the part's edge does not
+
+
+def test_the_search_aligns_a_thin_pattern_next_to_the_parts_edge_whatever_its_place():
+    """Table I's pattern 1,000,002 (one long triangle) carved 0.7 mm from the cube's edge.
+
+    The reconstruction grows its imprint along one edge by a pixel or two, which puts the centroid
+    pose up to 3 px off, on a staircase of plateaus of the loss; a search starting at 0.5 px steps
+    stalled there (refused in 13 of 100 Table I grasps at the acceptance 0.049 of its separation).
+    """
+    import dataclasses
+
+    from tacpat.perception.classify import Scorer, build_index, rank_candidates
+    from tacpat.perception.pipeline import index_params, rank_params
+
+    cfg = load_line_config()
+    lib = load_library()
+    index = build_index(lib.patterns[:40], "edge-search-test", 0.0634, index_params(cfg.perception))
+    row = index.rows([1_000_002])[0]
+    base = make_grasps("edge", lib, 1, seed=0, shape_hw=(240, 320), mm_per_px=0.0634)[0]
+    params = SimParams.from_config(cfg.sensor)
+    found, at_truth = [], []
+    for k in range(16):
+        g = dataclasses.replace(base, pattern_id=1_000_002, x_mm=-2.5 + 5 * k / 15, y_mm=-1.0, theta_deg=0.0,
+                                seed=100 + k)
+        frame = render_grasp(g, lib, params)
+        seg = _segmenter(cfg.perception).segment(frame)
+        assert seg.reason is None and not seg.incomplete
+        scorer = Scorer(index, seg.mask, seg.window)
+        ranked = rank_candidates(index, seg.mask, seg.window, None, rank_params(cfg.perception), scorer=scorer)
+        assert ranked[0].row == row
+        found.append(ranked[0].loss)
+        at_truth.append(scorer.loss(row, g.x_mm, g.y_mm, g.theta_deg))
+    # the search reaches the true pose's loss or better, and every grasp is within the acceptance
+    # (the old search: 0.085 and 0.077 where the truth scored 0.095 and 0.075, 0.029 against 0.000)
+    assert max(f - t for f, t in zip(found, at_truth)) < 0.01, (found, at_truth)
+    assert max(found) < 0.049, found

@@ -36,7 +36,7 @@ from tacpat.coordinates import mm_from_px, rotation_2d
 from tacpat.errors import TacpatError
 from tacpat.pattern import Pattern, rasterize_mask
 
-CACHE_FORMAT = 9  # bump when the cached arrays change meaning
+CACHE_FORMAT = 10  # bump when the cached arrays change meaning (10: separability by the wider refinement)
 # Sub-pixel offsets (px) at which the library's separability is measured, the minimum kept.
 SEPARABILITY_PHASES_PX = ((0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5))
 N_PHASE_HARMONICS = 16  # angular harmonics kept with their phase, to estimate the rotation
@@ -895,12 +895,19 @@ class Scorer:
         xs, ys, ts = (np.array(c, float) for c in zip(*poses))
         return self.losses(row, xs, ys, ts, exact=exact).tolist()
 
-    def refine(self, cand: Candidate, step_px: float = 0.5, step_deg: float = 0.5,
-               levels: int = 2) -> Candidate:
+    def refine(self, cand: Candidate, step_px: float = 2.0, step_deg: float = 1.0,
+               levels: int = 4) -> Candidate:
         """Pattern search on the IoU loss in (x, y, theta), halving the steps each level.
 
         With the imprint model the search runs on the loss with the sure polygon's expected pixel
         count (a quarter of the work) and the loss at the pose found is counted exactly.
+
+        The search starts with steps of 2 px and 1 deg and ends at 0.25 px and 0.125 deg. On an
+        imprint grown along one edge the centroid pose can be 3 px off, and the loss is a staircase
+        of plateaus there (the imprint model's tolerance bands): steps of 0.5 px stalled on one.
+        Measured on Table I's pattern 1,000,002 (the carved cube, its edge in view): 13 of 52 frames
+        stalled at 0.05-0.10 where the true pose scored 0.01-0.07; starting at 2 px, 3 stayed above
+        the acceptance 0.049 (docs/perception.md).
         """
         search = not self.index.model.plain
         x, y, t = cand.x_mm, cand.y_mm, cand.theta_deg
