@@ -822,11 +822,11 @@ def render_pattern_press(pattern: Pattern, x_mm: float = 0.0, y_mm: float = 0.0,
     depth = params.press_depth_mm if press_depth_mm is None else float(press_depth_mm)
     if press_reference not in ("deepest", "centre"):
         raise TacpatError(f"press_reference must be 'deepest' or 'centre', got {press_reference!r}")
-    if press_reference == "centre":
-        face = grid.crop(_face_z_mm(grid, x_mm, y_mm, tilt_x_deg, tilt_y_deg))
-        depth += float(face[face.shape[0] // 2, face.shape[1] // 2] - face.min())
     face_z, cover = surface_from_pattern(pattern, x_mm, y_mm, theta_deg, grid, params.supersample,
                                          tilt_x_deg, tilt_y_deg)
+    if press_reference == "centre":
+        face = grid.crop(face_z)
+        depth += float(face[face.shape[0] // 2, face.shape[1] // 2] - face.min())
     truth = GroundTruth(int(pattern.pattern_id), float(x_mm), float(y_mm), float(theta_deg))
     return render_surface(face_z, params=params, seed=seed, press_depth_mm=depth, noise_scale=noise_scale,
                           lighting_drift=lighting_drift, timestamp_s=timestamp_s, truth=truth,

@@ -63,7 +63,8 @@ class NoiseModel:
                 "correlation_mm": round(self.correlation_mm, 6)}
 
 
-def _blur(a: np.ndarray, sigma_px: float) -> np.ndarray:
+def blur(a: np.ndarray, sigma_px: float) -> np.ndarray:
+    """``a`` blurred by a Gaussian of ``sigma_px`` (reflected at the border), as the noise is measured."""
     return a if sigma_px <= 0 else cv2.GaussianBlur(a, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
 
 
@@ -71,7 +72,7 @@ def _blur(a: np.ndarray, sigma_px: float) -> np.ndarray:
 def _unit_field_std(correlation_px: float) -> float:
     """Std of unit white noise blurred by ``correlation_px`` (what the correlated field is divided by)."""
     field = np.random.default_rng(12345).standard_normal((512, 512)).astype(np.float32)
-    return float(_blur(field, correlation_px)[32:-32, 32:-32].std())
+    return float(blur(field, correlation_px)[32:-32, 32:-32].std())
 
 
 @lru_cache(maxsize=64)
@@ -79,8 +80,8 @@ def _variance_after_blurs(correlation_px: float) -> np.ndarray:
     """Variance of a unit-std field (white: ``correlation_px`` 0) after each of FIT_BLURS_PX."""
     field = np.random.default_rng(54321).standard_normal((512, 512)).astype(np.float32)
     if correlation_px > 0:
-        field = _blur(field, correlation_px) / np.float32(_unit_field_std(correlation_px))
-    return np.array([float(_blur(field, b)[32:-32, 32:-32].var()) for b in FIT_BLURS_PX])
+        field = blur(field, correlation_px) / np.float32(_unit_field_std(correlation_px))
+    return np.array([float(blur(field, b)[32:-32, 32:-32].var()) for b in FIT_BLURS_PX])
 
 
 def measured_noise_std_after_blurs(model: str, mm_per_px: float) -> np.ndarray:
@@ -108,8 +109,8 @@ def measured_noise_std_after_blurs(model: str, mm_per_px: float) -> np.ndarray:
             continue
         diff = ia - ib
         row = []
-        for blur in FIT_BLURS_PX:
-            d = _blur(diff, blur)[far]
+        for blur_px in FIT_BLURS_PX:
+            d = blur(diff, blur_px)[far]
             row.append((d - np.median(d, axis=0)).std(axis=0) / np.sqrt(2.0))
         stds.append(row)
     if not stds:
@@ -150,7 +151,7 @@ def sample_noise(shape_hw: tuple[int, int], noise: NoiseModel, mm_per_px: float,
     out *= np.asarray(noise.white_std_rgb, np.float32)
     if max(noise.correlated_std_rgb) > 0 and noise.correlation_mm > 0:
         ell = noise.correlation_mm / mm_per_px
-        field = _blur(rng.standard_normal((h, w, 3), dtype=np.float32), ell)
+        field = blur(rng.standard_normal((h, w, 3), dtype=np.float32), ell)
         field *= np.asarray(noise.correlated_std_rgb, np.float32) / np.float32(_unit_field_std(ell))
         out += field
     return out

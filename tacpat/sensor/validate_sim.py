@@ -352,7 +352,7 @@ def noise_realism(sensor_model: str = "mini", mm_per_px: float = 0.0634, shape_h
     """
     from dataclasses import replace
 
-    from tacpat.sensor.sim_noise import FIT_BLURS_PX, _blur, measure_noise_model
+    from tacpat.sensor.sim_noise import FIT_BLURS_PX, blur, measure_noise_model
 
     h, w = shape_hw
     base = SimParams(width_px=w, height_px=h, mm_per_px=mm_per_px, sensor_model=sensor_model)
@@ -364,6 +364,6 @@ def noise_realism(sensor_model: str = "mini", mm_per_px: float = 0.0634, shape_h
         a, b = (render_colour(far_z, params=params, seed=s).rgb.astype(np.float32) for s in (11, 12))
         diff = a - b
         m = int(np.ceil(3 * max(FIT_BLURS_PX)))
-        out[model] = [(_blur(diff, blur)[m:-m, m:-m].reshape(-1, 3).std(axis=0) / np.sqrt(2.0)).round(3).tolist()
-                      for blur in FIT_BLURS_PX]
+        out[model] = [(blur(diff, blur_px)[m:-m, m:-m].reshape(-1, 3).std(axis=0) / np.sqrt(2.0)).round(3).tolist()
+                      for blur_px in FIT_BLURS_PX]
     return out
