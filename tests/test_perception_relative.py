@@ -147,3 +147,25 @@ def test_a_pattern_running_off_the_view_keeps_its_floor_up_to_the_views_edge(pat
     assert seg.reason is None and seg.incomplete
     missed = (truth & ~seg.mask).sum() / truth.sum()
     assert missed < 0.06, missed  # measured 0.036 and 0.028 (0.117 and 0.119 before)
+
+
+@pytest.mark.parametrize("index", [0, 8, 13])
+def test_a_weak_press_keeps_the_floor_crease_along_each_arm(index):
+    # At a 0.2 mm press the gel sags into each arm of the pattern; along the arm's middle it lies
+    # flat (no colour change), an open crease that the colour gate dropped and no hole filling
+    # closed: 32-37 % of these patterns were missed (press02 campaign, seed 0; 9 of 25 refused).
+    from tacpat.config import load_line_config
+    from tacpat.pattern import rasterize_mask
+    from tacpat.perception.evaluate import make_grasps, render_grasp
+    from tacpat.perception.pipeline import _segmenter
+
+    cfg = load_line_config()
+    lib = load_library()
+    g = make_grasps("press02", lib, 25, seed=0, shape_hw=(240, 320), mm_per_px=0.0634)[index]
+    f = render_grasp(g, lib, SimParams.from_config(cfg.sensor))
+    seg = _segmenter(cfg.perception).segment(f)
+    truth = rasterize_mask(lib.by_id(g.pattern_id).triangles_mm, f.mm_per_px, f.shape_hw, g.x_mm, g.y_mm, g.theta_deg)
+    assert seg.reason is None
+    missed = (truth & ~seg.mask).sum() / truth.sum()
+    assert missed < 0.2, missed   # measured 0.118-0.132 (0.32-0.37 before)
+    assert _iou(seg.mask, truth) > 0.8

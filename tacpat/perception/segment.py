@@ -191,6 +191,7 @@ class ClassicalSegmenter:
         strong = float(np.percentile(contrast[low], 99)) if low.any() else thr
         relief = low & (contrast > max(thr, self.min_step_fraction * strong))
         contact = None
+        relief_candidate = None
         if colour is not None:
             mag, colour_noise = colour
             contact = mag > self.contact_sigmas * colour_noise
@@ -205,6 +206,7 @@ class ClassicalSegmenter:
             # A recess bends the gel, so its piece shows in colour too; a dip of the
             # reconstruction alone (ripple, halo) does not.
             near = cv2.dilate(contact.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+            relief_candidate = candidate
             candidate = _confirmed(candidate & near, contact, self.min_colour_share)
             # A small recess the gel hardly enters bends it enough to show in colour, but its relief
             # is lost in the reconstruction: such a closed piece of contact joins the mask, filled.
@@ -235,6 +237,18 @@ class ClassicalSegmenter:
             return Segmentation(empty, window, "no contact: the part covers too little of the view",
                                 face_depth_mm=face_level, face_plane=plane, contact=contact)
         candidate &= window
+        if relief_candidate is not None:
+            # The colour gate drops the recess floor where the gel lies flat in it (no slope, so no
+            # colour change): in a weak press the gel sags into each arm of the pattern and its
+            # lowest line runs along the arm, an open crease that no hole filling closes (measured
+            # at 0.2 mm: 28-37 % of the pattern missed, 9 of 25 refused). Relief the gate dropped
+            # comes back where it lies between confirmed walls (in their closing over the local
+            # radius), at least half a pattern's step deep, nearer the local floor than the face; a
+            # face sagging beside the pattern (a stair's lower face) lies outside that closing.
+            between = cv2.morphologyEx(candidate.view(np.uint8), cv2.MORPH_CLOSE, _disc(radius_px)).view(bool)
+            floor = (relief_candidate & window & between & ~candidate & (rel < 0.5 * bottom)
+                     & (rel < -0.5 * step))
+            candidate |= _touching(floor, candidate)
         # Inside a wide recess the gel floor is flat again (no colour change): such a hole of the
         # outline lies below its rim; an island of face inside the pattern does not.
         candidate = _fill_recess_holes(candidate, rel, bottom, window, mpp, self.min_island_mm2,
