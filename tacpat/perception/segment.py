@@ -28,7 +28,10 @@ Nothing here compares with an absolute press depth. The segmenter works locally:
    image border and is larger than any pattern (``pattern_diameter_mm``) is where the part is
    absent (its edge in view, or the free gel beyond the contact of a tilted face); it, the pieces
    touching it and a band around it are outside the sensing window;
-6. cleaning: small holes filled, specks removed, pieces far from the main piece dropped.
+6. the floor: relief that step 4's colour rule dropped comes back where it lies between the
+   confirmed walls and as deep as a floor (the gel flat along a weak press's arm: no slope, no
+   colour); holes of the outline that lie nearer the floor than the face are filled;
+7. cleaning: small holes filled, specks removed, pieces far from the main piece dropped.
 
 Any segmenter implements :class:`Segmenter` (``segment(frame) -> Segmentation``); a learned one
 (FastSAM, the paper's SAM family) plugs in behind the same interface, see :class:`FastSamSegmenter`.
