@@ -113,6 +113,25 @@ def test_second_gelsight_frame_segments_against_the_truth(pattern, pose):
     assert seg.window[truth].mean() > 0.95  # the pattern lies in the sensing window
 
 
+@pytest.mark.parametrize("index", [14, 18])
+def test_a_pattern_running_into_the_end_of_a_domed_gels_contact_is_read(index):
+    # The second GelSight's grasps 14 and 18 of the evaluation (seed 0): patterns 3.5 mm from the
+    # view's centre reach the rim of the dome's contact, where the free gel lies as low as their
+    # recess floor. Floor and free gel were one low region larger than a pattern, taken for where
+    # the part is absent: "no pattern in the contact".
+    from tacpat.config import load_line_config
+    from tacpat.perception.evaluate import make_grasps, render_grasp
+    from tacpat.perception.pipeline import identify_frame
+
+    cfg = load_line_config()
+    lib = load_library()
+    g = make_grasps("gelsight", lib, 25, seed=0, shape_hw=(240, 320), mm_per_px=0.0634)[index]
+    r = identify_frame(render_grasp(g, lib, SimParams.from_config(cfg.sensor)), lib, config=cfg)
+    assert r.identified and r.pattern_id == g.pattern_id, r.reason
+    assert np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.05      # measured 0.006 and 0.002 mm
+    assert abs(r.theta_deg - g.theta_deg) < 0.3                    # measured 0.07 and 0.003 deg
+
+
 def test_a_far_piece_at_the_edge_of_the_window_is_not_a_second_imprint():
     # The cell's grasps of the cylinder: the gel bending at the corner of its flat left a 0.58 mm2
     # piece far from the pattern, and the whole grasp was refused as "two imprints in view".

@@ -27,7 +27,9 @@ Nothing here compares with an absolute press depth. The segmenter works locally:
 5. the part's edge: a deep low region, or a piece of relief the outline rule took, that touches the
    image border and is larger than any pattern (``pattern_diameter_mm``) is where the part is
    absent (its edge in view, or the free gel beyond the contact of a tilted face); it, the pieces
-   touching it and a band around it are outside the sensing window;
+   touching it and a band around it are outside the sensing window. A recess floor it took where a
+   pattern runs into the end of the contact (a domed gel's rim) is given back: inside the convex
+   hull of the face around the pattern's walls, ringed by those walls;
 6. the floor: relief that step 4's colour rule dropped comes back where it lies between the
    confirmed walls and as deep as a floor (the gel flat along a weak press's arm: no slope, no
    colour); holes of the outline that lie nearer the floor than the face are filled;
@@ -229,8 +231,11 @@ class ClassicalSegmenter:
                   | _absent(candidate, mpp, self.pattern_diameter_mm))
         window = np.ones((h, w), bool)
         if absent.any():
+            # A pattern running into the end of the contact is pressed, not absent.
+            pressed = _swallowed_recesses(absent, low, candidate, mpp, self.pattern_diameter_mm)
+            absent &= ~pressed
             # The slope of the gel at the part's edge joins the absent region: not the pattern.
-            absent |= _touching(candidate | deep, absent)
+            absent |= _touching(candidate | deep, absent) & ~pressed
             r = max(1, round(self.absent_band_mm / mpp))
             window = ~cv2.dilate(absent.view(np.uint8), _disc(r)).view(bool)
         # At the very border of the view the reconstruction has no neighbours: not window.
@@ -528,6 +533,53 @@ def _absent(low: np.ndarray, mm_per_px: float, pattern_diameter_mm: float) -> np
     keep = np.zeros(n, bool)
     keep[big] = True
     return keep[labels]
+
+
+def _swallowed_recesses(absent: np.ndarray, low: np.ndarray, candidate: np.ndarray, mm_per_px: float,
+                        pattern_diameter_mm: float) -> np.ndarray:
+    """(H, W) bool: recess floors the absent region took, with the walls around them.
+
+    A flat face touches the gel over a convex region: the whole view on a flat gel, a disc on a
+    domed one, cut straight by a tilt. A pattern near the end of that contact can run into it; its
+    recess floor and the free gel beyond are then one low region, larger than a pattern, and the
+    whole pattern read as absent (the second GelSight's domed gel, patterns 3.5 mm from the view's
+    centre: 2 of 25 grasps "no pattern in the contact"). Inside the convex hull of the face around
+    the pattern's walls (candidate pieces no larger than a pattern, outside the absent region) the
+    gel is pressed, and a piece of the absent region there that is no larger than a pattern and
+    ringed mostly by those walls is a recess floor (measured: 77-83 % of its ring; the slope along
+    a curved part's edge, which bulges into the hull, 0-1 %).
+    """
+    h, w = low.shape
+    none = np.zeros((h, w), bool)
+    _, lab_c, st_c, _ = cv2.connectedComponentsWithStats(candidate.view(np.uint8), connectivity=8)
+    small = np.hypot(st_c[:, cv2.CC_STAT_WIDTH], st_c[:, cv2.CC_STAT_HEIGHT]) * mm_per_px <= pattern_diameter_mm
+    small[0] = False
+    walls = small[lab_c] & ~absent
+    n, labels = cv2.connectedComponents((~low).view(np.uint8), connectivity=4)
+    near = cv2.dilate(walls.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+    borders = np.bincount(labels[near & ~low], minlength=n)
+    borders[0] = 0
+    if borders.max() == 0:
+        return none
+    hull = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(hull, [cv2.convexHull(cv2.findNonZero((borders > 0)[labels].view(np.uint8)))], 1)
+    inside = absent & hull.view(bool)
+    n_in, lab_in, st_in, _ = cv2.connectedComponentsWithStats(inside.view(np.uint8), connectivity=4)
+    if n_in <= 1:
+        return none
+    # each piece's ring: the pixels next to it (the piece a ring pixel touches, by a dilation of the labels)
+    ring_of = cv2.dilate(lab_in.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int64)
+    ring = (ring_of > 0) & ~inside
+    ring_px = np.bincount(ring_of[ring], minlength=n_in)
+    walled_px = np.bincount(ring_of[ring & walls], minlength=n_in)
+    extent_mm = np.hypot(st_in[:, cv2.CC_STAT_WIDTH], st_in[:, cv2.CC_STAT_HEIGHT]) * mm_per_px
+    floor = (extent_mm <= pattern_diameter_mm) & (walled_px >= 0.5 * np.maximum(ring_px, 1))
+    floor[0] = False
+    if not floor.any():
+        return none
+    floors = floor[lab_in]
+    touched = np.unique(lab_c[cv2.dilate(floors.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool) & walls])
+    return floors | (np.isin(lab_c, touched[touched > 0]) & walls)
 
 
 def _local_range(rel: np.ndarray, low: np.ndarray, radius_px: int) -> tuple[np.ndarray, np.ndarray]:
