@@ -188,3 +188,25 @@ def test_a_weak_press_keeps_the_floor_crease_along_each_arm(index):
     missed = (truth & ~seg.mask).sum() / truth.sum()
     assert missed < 0.2, missed   # measured 0.118-0.132 (0.32-0.37 before)
     assert _iou(seg.mask, truth) > 0.8
+
+
+@pytest.mark.parametrize("index", [14, 21])
+def test_a_tilted_face_keeps_the_wide_floor_of_its_lightly_pressed_side(index):
+    # A face tilted by 1-2 deg presses one side of the pattern less: the walls there show too
+    # little colour, and the wide floor they bound is not between confirmed walls. 64 / 40 % of
+    # these patterns were missed (tilt campaign, seed 0), both refused; now both are identified.
+    from tacpat.config import load_line_config
+    from tacpat.pattern import rasterize_mask
+    from tacpat.perception.evaluate import make_grasps, render_grasp
+    from tacpat.perception.pipeline import _segmenter
+
+    cfg = load_line_config()
+    lib = load_library()
+    g = make_grasps("tilt", lib, 25, seed=0, shape_hw=(240, 320), mm_per_px=0.0634)[index]
+    f = render_grasp(g, lib, SimParams.from_config(cfg.sensor))
+    seg = _segmenter(cfg.perception).segment(f)
+    truth = rasterize_mask(lib.by_id(g.pattern_id).triangles_mm, f.mm_per_px, f.shape_hw, g.x_mm, g.y_mm, g.theta_deg)
+    assert seg.reason is None
+    missed = (truth & ~seg.mask).sum() / truth.sum()
+    assert missed < 0.2, missed   # measured 0.125 / 0.105
+    assert (seg.mask & ~truth).sum() / truth.sum() < 0.05   # and no face taken: measured 0.03

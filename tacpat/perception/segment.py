@@ -30,9 +30,11 @@ Nothing here compares with an absolute press depth. The segmenter works locally:
    touching it and a band around it are outside the sensing window. A recess floor it took where a
    pattern runs into the end of the contact (a domed gel's rim) is given back: inside the convex
    hull of the face around the pattern's walls, ringed by those walls;
-6. the floor: relief that step 4's colour rule dropped comes back where it lies between the
-   confirmed walls and as deep as a floor (the gel flat along a weak press's arm: no slope, no
-   colour); holes of the outline that lie nearer the floor than the face are filled;
+6. the floor: relief that step 4's colour rule dropped comes back where it is as deep as a floor
+   and lies between the confirmed walls (the gel flat along a weak press's arm: no slope, no
+   colour), or, inside the confirmed mask's convex hull, forms a piece touching it and not the
+   window's edge (a wide floor whose far walls a tilted face pressed too lightly to show colour);
+   holes of the outline that lie nearer the floor than the face are filled;
 7. cleaning: small holes filled, specks removed, pieces far from the main piece dropped.
 
 Any segmenter implements :class:`Segmenter` (``segment(frame) -> Segmentation``); a learned one
@@ -254,9 +256,19 @@ class ClassicalSegmenter:
             # radius), at least half a pattern's step deep, nearer the local floor than the face; a
             # face sagging beside the pattern (a stair's lower face) lies outside that closing.
             between = cv2.morphologyEx(candidate.view(np.uint8), cv2.MORPH_CLOSE, _disc(radius_px)).view(bool)
-            floor = (relief_candidate & window & between & ~candidate & (rel < 0.5 * bottom)
-                     & (rel < -0.5 * step))
-            candidate |= _touching(floor, candidate)
+            dropped = relief_candidate & window & ~candidate & (rel < 0.5 * bottom) & (rel < -0.5 * step)
+            # A wide floor whose far walls show too little colour (a tilted face presses one side
+            # of the pattern less: 40-76 % of the pattern missed in the tilt campaign's refusals)
+            # is not between confirmed walls. Inside the confirmed mask's convex hull, a piece of
+            # such floor that touches the mask and not the window's edge (the face sagging beyond
+            # a stair's edge does) comes back; beyond the hull, the reconstruction's dips beside a
+            # strong wall (no slope, no colour) stay out (fill 0.9, 10 % outside the view: taking
+            # them cost a grasp each).
+            hull = np.zeros((h, w), np.uint8)
+            if candidate.any():
+                cv2.fillPoly(hull, [cv2.convexHull(cv2.findNonZero(candidate.view(np.uint8)))], 1)
+            candidate |= (_touching(dropped & between, candidate)
+                          | _inner_pieces(dropped & hull.view(bool), candidate, ~window))
         # Inside a wide recess the gel floor is flat again (no colour change): such a hole of the
         # outline lies below its rim; an island of face inside the pattern does not.
         candidate = _fill_recess_holes(candidate, rel, bottom, window, mpp, self.min_island_mm2,
@@ -274,6 +286,16 @@ class ClassicalSegmenter:
         outside = ~window
         touching = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool) & outside
         return Segmentation(mask, window, None, bool(touching.any()), face_level, plane, boundary, recess, contact)
+
+
+def _inner_pieces(region: np.ndarray, seed: np.ndarray, outside: np.ndarray) -> np.ndarray:
+    """The 8-connected pieces of ``region`` that touch ``seed`` and not ``outside`` (each dilated by a pixel)."""
+    _, labels = cv2.connectedComponents(region.view(np.uint8), connectivity=8)
+    k3 = np.ones((3, 3), np.uint8)
+    at_seed = np.unique(labels[cv2.dilate(seed.view(np.uint8), k3).view(bool)])
+    at_outside = np.unique(labels[cv2.dilate(outside.view(np.uint8), k3).view(bool)])
+    keep = np.setdiff1d(at_seed, at_outside)
+    return np.isin(labels, keep[keep > 0])
 
 
 def _confirmed(candidate: np.ndarray, contact: np.ndarray, min_share: float) -> np.ndarray:
