@@ -25,6 +25,27 @@ def _iou(a, b):
     return (a & b).sum() / max((a | b).sum(), 1)
 
 
+def _campaign_grasp(campaign, index):
+    """(config, library, grasp, frame): grasp ``index`` of an evaluation campaign (seed 0, 25 grasps)."""
+    from tacpat.config import load_line_config
+    from tacpat.perception.evaluate import make_grasps, render_grasp
+
+    cfg = load_line_config()
+    lib = load_library()
+    g = make_grasps(campaign, lib, 25, seed=0, shape_hw=(240, 320), mm_per_px=0.0634)[index]
+    return cfg, lib, g, render_grasp(g, lib, SimParams.from_config(cfg.sensor))
+
+
+def _campaign_segmentation(campaign, index):
+    """(segmentation, true pattern raster) of a campaign's grasp, segmented as the line does."""
+    from tacpat.pattern import rasterize_mask
+    from tacpat.perception.pipeline import _segmenter
+
+    cfg, lib, g, f = _campaign_grasp(campaign, index)
+    truth = rasterize_mask(lib.by_id(g.pattern_id).triangles_mm, f.mm_per_px, f.shape_hw, g.x_mm, g.y_mm, g.theta_deg)
+    return _segmenter(cfg.perception).segment(f), truth
+
+
 def test_frame_depth_is_relative_and_signed_and_the_pattern_is_found(pattern):
     f = render_pattern_press(pattern, 0.4, -0.3, 1.5, seed=3)
     assert f.depth_kind == "reconstructed"
@@ -119,14 +140,10 @@ def test_a_pattern_running_into_the_end_of_a_domed_gels_contact_is_read(index):
     # view's centre reach the rim of the dome's contact, where the free gel lies as low as their
     # recess floor. Floor and free gel were one low region larger than a pattern, taken for where
     # the part is absent: "no pattern in the contact".
-    from tacpat.config import load_line_config
-    from tacpat.perception.evaluate import make_grasps, render_grasp
     from tacpat.perception.pipeline import identify_frame
 
-    cfg = load_line_config()
-    lib = load_library()
-    g = make_grasps("gelsight", lib, 25, seed=0, shape_hw=(240, 320), mm_per_px=0.0634)[index]
-    r = identify_frame(render_grasp(g, lib, SimParams.from_config(cfg.sensor)), lib, config=cfg)
+    cfg, lib, g, frame = _campaign_grasp("gelsight", index)
+    r = identify_frame(frame, lib, config=cfg)
     assert r.identified and r.pattern_id == g.pattern_id, r.reason
     assert np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.05      # measured 0.006 and 0.002 mm
     assert abs(r.theta_deg - g.theta_deg) < 0.3                    # measured 0.07 and 0.003 deg
@@ -173,17 +190,7 @@ def test_a_weak_press_keeps_the_floor_crease_along_each_arm(index):
     # At a 0.2 mm press the gel sags into each arm of the pattern; along the arm's middle it lies
     # flat (no colour change), an open crease that the colour gate dropped and no hole filling
     # closed: 32-37 % of these patterns were missed (press02 campaign, seed 0; 9 of 25 refused).
-    from tacpat.config import load_line_config
-    from tacpat.pattern import rasterize_mask
-    from tacpat.perception.evaluate import make_grasps, render_grasp
-    from tacpat.perception.pipeline import _segmenter
-
-    cfg = load_line_config()
-    lib = load_library()
-    g = make_grasps("press02", lib, 25, seed=0, shape_hw=(240, 320), mm_per_px=0.0634)[index]
-    f = render_grasp(g, lib, SimParams.from_config(cfg.sensor))
-    seg = _segmenter(cfg.perception).segment(f)
-    truth = rasterize_mask(lib.by_id(g.pattern_id).triangles_mm, f.mm_per_px, f.shape_hw, g.x_mm, g.y_mm, g.theta_deg)
+    seg, truth = _campaign_segmentation("press02", index)
     assert seg.reason is None
     missed = (truth & ~seg.mask).sum() / truth.sum()
     assert missed < 0.2, missed   # measured 0.118-0.132 (0.32-0.37 before)
@@ -195,17 +202,7 @@ def test_a_tilted_face_keeps_the_wide_floor_of_its_lightly_pressed_side(index):
     # A face tilted by 1-2 deg presses one side of the pattern less: the walls there show too
     # little colour, and the wide floor they bound is not between confirmed walls. 64 / 40 % of
     # these patterns were missed (tilt campaign, seed 0), both refused; now both are identified.
-    from tacpat.config import load_line_config
-    from tacpat.pattern import rasterize_mask
-    from tacpat.perception.evaluate import make_grasps, render_grasp
-    from tacpat.perception.pipeline import _segmenter
-
-    cfg = load_line_config()
-    lib = load_library()
-    g = make_grasps("tilt", lib, 25, seed=0, shape_hw=(240, 320), mm_per_px=0.0634)[index]
-    f = render_grasp(g, lib, SimParams.from_config(cfg.sensor))
-    seg = _segmenter(cfg.perception).segment(f)
-    truth = rasterize_mask(lib.by_id(g.pattern_id).triangles_mm, f.mm_per_px, f.shape_hw, g.x_mm, g.y_mm, g.theta_deg)
+    seg, truth = _campaign_segmentation("tilt", index)
     assert seg.reason is None
     missed = (truth & ~seg.mask).sum() / truth.sum()
     assert missed < 0.2, missed   # measured 0.125 / 0.105

@@ -264,11 +264,8 @@ class ClassicalSegmenter:
             # a stair's edge does) comes back; beyond the hull, the reconstruction's dips beside a
             # strong wall (no slope, no colour) stay out (fill 0.9, 10 % outside the view: taking
             # them cost a grasp each).
-            hull = np.zeros((h, w), np.uint8)
-            if candidate.any():
-                cv2.fillPoly(hull, [cv2.convexHull(cv2.findNonZero(candidate.view(np.uint8)))], 1)
             candidate |= (_touching(dropped & between, candidate)
-                          | _inner_pieces(dropped & hull.view(bool), candidate, ~window))
+                          | _touching(dropped & _filled_hull(candidate), candidate, avoid=~window, connectivity=8))
         # Inside a wide recess the gel floor is flat again (no colour change): such a hole of the
         # outline lies below its rim; an island of face inside the pattern does not.
         candidate = _fill_recess_holes(candidate, rel, bottom, window, mpp, self.min_island_mm2,
@@ -286,16 +283,6 @@ class ClassicalSegmenter:
         outside = ~window
         touching = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool) & outside
         return Segmentation(mask, window, None, bool(touching.any()), face_level, plane, boundary, recess, contact)
-
-
-def _inner_pieces(region: np.ndarray, seed: np.ndarray, outside: np.ndarray) -> np.ndarray:
-    """The 8-connected pieces of ``region`` that touch ``seed`` and not ``outside`` (each dilated by a pixel)."""
-    _, labels = cv2.connectedComponents(region.view(np.uint8), connectivity=8)
-    k3 = np.ones((3, 3), np.uint8)
-    at_seed = np.unique(labels[cv2.dilate(seed.view(np.uint8), k3).view(bool)])
-    at_outside = np.unique(labels[cv2.dilate(outside.view(np.uint8), k3).view(bool)])
-    keep = np.setdiff1d(at_seed, at_outside)
-    return np.isin(labels, keep[keep > 0])
 
 
 def _confirmed(candidate: np.ndarray, contact: np.ndarray, min_share: float) -> np.ndarray:
@@ -344,13 +331,23 @@ def _colour_only_pieces(contact: np.ndarray, candidate: np.ndarray, mm_per_px: f
     return keep[labels]
 
 
-def _touching(region: np.ndarray, seed: np.ndarray) -> np.ndarray:
-    """The 4-connected pieces of ``region`` that touch ``seed`` (dilated by a pixel)."""
-    _, labels = cv2.connectedComponents(region.view(np.uint8), connectivity=4)
-    near = cv2.dilate(seed.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
-    hit = np.unique(labels[near & region])
-    hit = hit[hit > 0]
-    return np.isin(labels, hit)
+def _touching(region: np.ndarray, seed: np.ndarray, avoid: np.ndarray | None = None,
+              connectivity: int = 4) -> np.ndarray:
+    """The pieces of ``region`` that touch ``seed`` and, if given, not ``avoid`` (each dilated by a pixel)."""
+    _, labels = cv2.connectedComponents(region.view(np.uint8), connectivity=connectivity)
+    k3 = np.ones((3, 3), np.uint8)
+    hit = np.unique(labels[cv2.dilate(seed.view(np.uint8), k3).view(bool) & region])
+    if avoid is not None:
+        hit = np.setdiff1d(hit, labels[cv2.dilate(avoid.view(np.uint8), k3).view(bool) & region])
+    return np.isin(labels, hit[hit > 0])
+
+
+def _filled_hull(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the convex hull of ``mask``'s pixels, filled (all False for an empty mask)."""
+    hull = np.zeros(mask.shape, np.uint8)
+    if mask.any():
+        cv2.fillPoly(hull, [cv2.convexHull(cv2.findNonZero(mask.view(np.uint8)))], 1)
+    return hull.view(bool)
 
 
 def _fill_recess_holes(mask: np.ndarray, rel: np.ndarray, bottom: np.ndarray, window: np.ndarray,
@@ -583,9 +580,7 @@ def _swallowed_recesses(absent: np.ndarray, low: np.ndarray, candidate: np.ndarr
     borders[0] = 0
     if borders.max() == 0:
         return none
-    hull = np.zeros((h, w), np.uint8)
-    cv2.fillPoly(hull, [cv2.convexHull(cv2.findNonZero((borders > 0)[labels].view(np.uint8)))], 1)
-    inside = absent & hull.view(bool)
+    inside = absent & _filled_hull((borders > 0)[labels])
     n_in, lab_in, st_in, _ = cv2.connectedComponentsWithStats(inside.view(np.uint8), connectivity=4)
     if n_in <= 1:
         return none
