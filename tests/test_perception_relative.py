@@ -26,13 +26,15 @@ def _iou(a, b):
 
 
 def _campaign_grasp(campaign, index):
-    """(config, library, grasp, frame): grasp ``index`` of an evaluation campaign (seed 0, 25 grasps)."""
+    """(config, library, grasp, frame): grasp ``index`` of an evaluation campaign (seed 0).
+
+    A campaign's first grasps do not depend on how many it draws (up to the library's size)."""
     from tacpat.config import load_line_config
     from tacpat.perception.evaluate import make_grasps, render_grasp
 
     cfg = load_line_config()
     lib = load_library()
-    g = make_grasps(campaign, lib, 25, seed=0, shape_hw=(240, 320), mm_per_px=0.0634)[index]
+    g = make_grasps(campaign, lib, max(25, index + 1), seed=0, shape_hw=(240, 320), mm_per_px=0.0634)[index]
     return cfg, lib, g, render_grasp(g, lib, SimParams.from_config(cfg.sensor))
 
 
@@ -147,6 +149,39 @@ def test_a_pattern_running_into_the_end_of_a_domed_gels_contact_is_read(index):
     assert r.identified and r.pattern_id == g.pattern_id, r.reason
     assert np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.05      # measured 0.006 and 0.002 mm
     assert abs(r.theta_deg - g.theta_deg) < 0.3                    # measured 0.07 and 0.003 deg
+
+
+@pytest.mark.parametrize("index", [25, 32])
+def test_a_pattern_whose_far_walls_meet_the_end_of_a_domed_gels_contact_is_read(index):
+    # The second GelSight's grasps 25 and 32 (seed 0): the pattern notches the end of the dome's
+    # contact. The face's hull stopped at the chord across the notch, and the floor beyond it stayed
+    # "absent": 24 % of grasp 25's pattern was in the window. Grasp 32's whole pattern lies in the
+    # window but its far walls touch the window's edge, and it was refused as "would lie inside the
+    # view, the imprint runs off it".
+    from tacpat.pattern import rasterize_mask
+    from tacpat.perception.pipeline import identify_frame
+
+    cfg, lib, g, frame = _campaign_grasp("gelsight", index)
+    r = identify_frame(frame, lib, config=cfg)
+    assert r.identified and r.pattern_id == g.pattern_id, r.reason
+    assert np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.05      # measured 0.023 and 0.022 mm
+    assert abs(r.theta_deg - g.theta_deg) < 0.3                    # measured 0.06 and 0.03 deg
+    truth = rasterize_mask(lib.by_id(g.pattern_id).triangles_mm, frame.mm_per_px, frame.shape_hw,
+                           g.x_mm, g.y_mm, g.theta_deg)
+    assert r.segmentation.window[truth].mean() > 0.9                # measured 0.93 and 1.0 (0.26, 1.0 before)
+
+
+def test_a_winner_slid_inside_the_view_from_an_imprint_running_off_its_border_is_not_trusted():
+    # 10 % outside the view, grasp 16 (seed 0): the imprint runs off the image's border, and the
+    # best alignment slid the right pattern inwards until it lay inside the view, 0.39 mm off. The
+    # face goes on beyond the border, so a winner lying inside is refused there (but not where the
+    # imprint meets only the part's absence, above).
+    from tacpat.perception.pipeline import identify_frame
+
+    cfg, lib, g, frame = _campaign_grasp("outside10", 16)
+    r = identify_frame(frame, lib, config=cfg)
+    assert not r.identified or np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.1, (r.x_mm, r.y_mm)
+    assert not r.identified and "would lie inside the view" in r.reason
 
 
 def test_a_far_piece_at_the_edge_of_the_window_is_not_a_second_imprint():

@@ -293,13 +293,19 @@ def identify_segmented(frame: TactileFrame, seg: Segmentation, library, candidat
         truth_rank = short.index(r) if r in short else -1
     nn = float(index.nn_loss[best.row])
     if seg.incomplete:
-        # The imprint runs off the view: the winner must run off it too (else the imprint may be
-        # the visible part of a larger pattern), and enough of it must be seen.
+        # The imprint runs off the view: enough of the winner must be seen, and where the imprint
+        # reaches the image's border the winner must run off it too: the face goes on beyond the
+        # border, and a winner lying inside was slid inwards onto the visible part (10 % outside
+        # the view, grasp 16: the right pattern, 0.39 mm off). Where the imprint meets only where
+        # the part is absent (its edge, the end of a domed gel's contact), a winner lying inside
+        # is what a pattern engraved on the face looks like (second GelSight, part's edge in
+        # view: 11 of 600 grasps refused so, none wrong once read).
         ideal = library_mask(index.triangles_mm[best.row], index.mm_per_px, frame.shape_hw, best.x_mm,
                              best.y_mm, best.theta_deg, index.kernel)
         seen = float((ideal & seg.window).sum() / max(float(index.area_px[best.row]), 1.0))
-        if seen > 0.97 or seen < cfg.min_visible_fraction:
-            why = (f"pattern {best_id} would lie inside the view, the imprint runs off it" if seen > 0.97
+        inside = seen > 0.97 and _reaches_image_border(seg.mask)
+        if inside or seen < cfg.min_visible_fraction:
+            why = (f"pattern {best_id} would lie inside the view, the imprint runs off it" if inside
                    else f"only {seen:.0%} of pattern {best_id} is in view")
             return _rejected(f"pattern incomplete: {why}", timings, t_start, iou_loss=l1, margin=l2 - l1,
                              best_id=best_id, second_id=second_id, incomplete=True, full_search=True,
@@ -339,6 +345,11 @@ def identify_segmented(frame: TactileFrame, seg: Segmentation, library, candidat
                           shortlist_rank=truth_rank,
                           iou_pose=(best.x_mm, best.y_mm, best.theta_deg),
                           timings_ms={k: round(v, 3) for k, v in timings.items()}, segmentation=seg)
+
+
+def _reaches_image_border(mask: np.ndarray) -> bool:
+    """The imprint reaches the image's border (its outermost pixels but one: the window never holds the outermost)."""
+    return bool(mask[1].any() or mask[-2].any() or mask[:, 1].any() or mask[:, -2].any())
 
 
 def _visible_separation(index: LibraryIndex, frame: TactileFrame, seg: Segmentation, best, ranked,

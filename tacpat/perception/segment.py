@@ -29,7 +29,7 @@ Nothing here compares with an absolute press depth. The segmenter works locally:
    absent (its edge in view, or the free gel beyond the contact of a tilted face); it, the pieces
    touching it and a band around it are outside the sensing window. A recess floor it took where a
    pattern runs into the end of the contact (a domed gel's rim) is given back: inside the convex
-   hull of the face around the pattern's walls, ringed by those walls;
+   hull of the pattern's walls and the face around them, ringed by those walls;
 6. the floor: relief that step 4's colour rule dropped comes back where it is as deep as a floor
    and lies between the confirmed walls (the gel flat along a weak press's arm: no slope, no
    colour), or, inside the confirmed mask's convex hull, forms a piece touching it and not the
@@ -562,11 +562,14 @@ def _swallowed_recesses(absent: np.ndarray, low: np.ndarray, candidate: np.ndarr
     domed one, cut straight by a tilt. A pattern near the end of that contact can run into it; its
     recess floor and the free gel beyond are then one low region, larger than a pattern, and the
     whole pattern read as absent (the second GelSight's domed gel, patterns 3.5 mm from the view's
-    centre: 2 of 25 grasps "no pattern in the contact"). Inside the convex hull of the face around
-    the pattern's walls (candidate pieces no larger than a pattern, outside the absent region) the
-    gel is pressed, and a piece of the absent region there that is no larger than a pattern and
-    ringed mostly by those walls is a recess floor (measured: 77-83 % of its ring; the slope along
-    a curved part's edge, which bulges into the hull, 0-1 %).
+    centre: 2 of 25 grasps "no pattern in the contact"). Inside the convex hull of the pattern's
+    walls (candidate pieces no larger than a pattern, outside the absent region) and the face
+    around them the gel is pressed, and a piece of the absent region there that is no larger than a
+    pattern and ringed mostly by those walls is a recess floor (measured: 77-83 % of its ring; the
+    slope along a curved part's edge, which bulges into the hull, 0-1 %). The walls belong in the
+    hull: where the pattern notches the end of the contact, the face's hull alone stops at the
+    chord across the notch and left the floor beyond it absent (second GelSight, 200 grasps: 6
+    refused with 24-58 % of the pattern in the window).
     """
     h, w = low.shape
     none = np.zeros((h, w), bool)
@@ -580,7 +583,7 @@ def _swallowed_recesses(absent: np.ndarray, low: np.ndarray, candidate: np.ndarr
     borders[0] = 0
     if borders.max() == 0:
         return none
-    inside = absent & _filled_hull((borders > 0)[labels])
+    inside = absent & _filled_hull((borders > 0)[labels] | walls)
     n_in, lab_in, st_in, _ = cv2.connectedComponentsWithStats(inside.view(np.uint8), connectivity=4)
     if n_in <= 1:
         return none
