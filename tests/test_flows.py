@@ -245,6 +245,8 @@ def test_a_killed_run_resumes_and_skips_what_it_packed(packable, tmp_path):
             time.sleep(0.05)
         proc.send_signal(signal.SIGKILL)
     finally:
+        if proc.poll() is None:  # an assertion above failed: stop the run, and let that failure show
+            proc.kill()
         proc.wait(timeout=60)
     first = read_outcomes(outcomes, "SMALL-1")
     assert 1 <= len(first) < 3, "killed after the first part, before the last"
