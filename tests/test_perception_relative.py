@@ -38,14 +38,35 @@ def _campaign_grasp(campaign, index):
     return cfg, lib, g, render_grasp(g, lib, SimParams.from_config(cfg.sensor))
 
 
+def _true_raster(lib, g, frame):
+    """The grasped pattern's raster at its true pose (for scoring only)."""
+    from tacpat.pattern import rasterize_mask
+
+    return rasterize_mask(lib.by_id(g.pattern_id).triangles_mm, frame.mm_per_px, frame.shape_hw,
+                          g.x_mm, g.y_mm, g.theta_deg)
+
+
 def _campaign_segmentation(campaign, index):
     """(segmentation, true pattern raster) of a campaign's grasp, segmented as the line does."""
-    from tacpat.pattern import rasterize_mask
     from tacpat.perception.pipeline import _segmenter
 
     cfg, lib, g, f = _campaign_grasp(campaign, index)
-    truth = rasterize_mask(lib.by_id(g.pattern_id).triangles_mm, f.mm_per_px, f.shape_hw, g.x_mm, g.y_mm, g.theta_deg)
-    return _segmenter(cfg.perception).segment(f), truth
+    return _segmenter(cfg.perception).segment(f), _true_raster(lib, g, f)
+
+
+def _campaign_identification(campaign, index):
+    """(library, grasp, frame, identification) of a campaign's grasp, identified as the line does."""
+    from tacpat.perception.pipeline import identify_frame
+
+    cfg, lib, g, f = _campaign_grasp(campaign, index)
+    return lib, g, f, identify_frame(f, lib, config=cfg)
+
+
+def _assert_read_at_grasp(r, g):
+    """The grasped pattern, within 0.05 mm and 0.3 deg of its true pose."""
+    assert r.identified and r.pattern_id == g.pattern_id, r.reason
+    assert np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.05
+    assert abs(r.theta_deg - g.theta_deg) < 0.3
 
 
 def test_frame_depth_is_relative_and_signed_and_the_pattern_is_found(pattern):
@@ -141,14 +162,9 @@ def test_a_pattern_running_into_the_end_of_a_domed_gels_contact_is_read(index):
     # The second GelSight's grasps 14 and 18 of the evaluation (seed 0): patterns 3.5 mm from the
     # view's centre reach the rim of the dome's contact, where the free gel lies as low as their
     # recess floor. Floor and free gel were one low region larger than a pattern, taken for where
-    # the part is absent: "no pattern in the contact".
-    from tacpat.perception.pipeline import identify_frame
-
-    cfg, lib, g, frame = _campaign_grasp("gelsight", index)
-    r = identify_frame(frame, lib, config=cfg)
-    assert r.identified and r.pattern_id == g.pattern_id, r.reason
-    assert np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.05      # measured 0.006 and 0.002 mm
-    assert abs(r.theta_deg - g.theta_deg) < 0.3                    # measured 0.07 and 0.003 deg
+    # the part is absent: "no pattern in the contact". Measured 0.006 / 0.002 mm, 0.07 / 0.003 deg off.
+    _, g, _, r = _campaign_identification("gelsight", index)
+    _assert_read_at_grasp(r, g)
 
 
 @pytest.mark.parametrize("index", [25, 32])
@@ -157,17 +173,10 @@ def test_a_pattern_whose_far_walls_meet_the_end_of_a_domed_gels_contact_is_read(
     # contact. The face's hull stopped at the chord across the notch, and the floor beyond it stayed
     # "absent": 24 % of grasp 25's pattern was in the window. Grasp 32's whole pattern lies in the
     # window but its far walls touch the window's edge, and it was refused as "would lie inside the
-    # view, the imprint runs off it".
-    from tacpat.pattern import rasterize_mask
-    from tacpat.perception.pipeline import identify_frame
-
-    cfg, lib, g, frame = _campaign_grasp("gelsight", index)
-    r = identify_frame(frame, lib, config=cfg)
-    assert r.identified and r.pattern_id == g.pattern_id, r.reason
-    assert np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.05      # measured 0.023 and 0.022 mm
-    assert abs(r.theta_deg - g.theta_deg) < 0.3                    # measured 0.06 and 0.03 deg
-    truth = rasterize_mask(lib.by_id(g.pattern_id).triangles_mm, frame.mm_per_px, frame.shape_hw,
-                           g.x_mm, g.y_mm, g.theta_deg)
+    # view, the imprint runs off it". Measured 0.023 / 0.022 mm, 0.06 / 0.03 deg off.
+    lib, g, frame, r = _campaign_identification("gelsight", index)
+    _assert_read_at_grasp(r, g)
+    truth = _true_raster(lib, g, frame)
     assert r.segmentation.window[truth].mean() > 0.9                # measured 0.93 and 1.0 (0.26, 1.0 before)
 
 
@@ -176,10 +185,7 @@ def test_a_winner_slid_inside_the_view_from_an_imprint_running_off_its_border_is
     # best alignment slid the right pattern inwards until it lay inside the view, 0.39 mm off. The
     # face goes on beyond the border, so a winner lying inside is refused there (but not where the
     # imprint meets only the part's absence, above).
-    from tacpat.perception.pipeline import identify_frame
-
-    cfg, lib, g, frame = _campaign_grasp("outside10", 16)
-    r = identify_frame(frame, lib, config=cfg)
+    _, g, _, r = _campaign_identification("outside10", 16)
     assert not r.identified or np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.1, (r.x_mm, r.y_mm)
     assert not r.identified and "would lie inside the view" in r.reason
 
