@@ -14,6 +14,14 @@ def prefect():
 
 
 @pytest.fixture(scope="session")
-def perception_cache(tmp_path_factory):
-    """One perception index cache for the flow tests (it takes a while to build)."""
-    return tmp_path_factory.mktemp("perception-cache")
+def perception_cache():
+    """The project's own perception cache (line_config.yaml's ``perception.cache_dir``) for the flow tests.
+
+    The tests on the default config use it too, so the default library's index (minutes to build)
+    is built once per checkout, not once per test process: ``get_index`` holds a lock while it
+    builds, and the other xdist worker waits for it and loads the file.
+    """
+    from tacpat.config import load_line_config
+
+    cfg = load_line_config()
+    return cfg.resolve(cfg.perception.cache_dir)

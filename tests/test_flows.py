@@ -235,13 +235,15 @@ def test_a_killed_run_resumes_and_skips_what_it_packed(packable, tmp_path):
             sort_and_pack("SMALL-1", seed=5, config={packable!r})
     """)
     env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(), "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-c", script], env=env, cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    run_log = tmp_path / "killed_run.log"  # the run's own log, shown if the wait below fails
+    with open(run_log, "w") as log:
+        proc = subprocess.Popen([sys.executable, "-c", script], env=env, cwd=ROOT, stdout=log,
+                                stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 600
         while not list(outcomes.glob("*/*/*-a00001.parquet")):
-            assert proc.poll() is None, "the run ended before its first part"
-            assert time.monotonic() < deadline, "no part packed in 10 minutes"
+            assert proc.poll() is None, "the run ended before its first part:\n" + run_log.read_text()[-3000:]
+            assert time.monotonic() < deadline, "no part packed in 10 minutes:\n" + run_log.read_text()[-3000:]
             time.sleep(0.05)
         proc.send_signal(signal.SIGKILL)
     finally:

@@ -182,6 +182,32 @@ def test_a_first_index_build_says_so_and_how_far_it_is(small, tmp_path):
     assert again == []
 
 
+_BUILD_INDEX = """
+import json, sys
+from tacpat.config import load_line_config
+from tacpat.library import load_library
+from tacpat.perception.pipeline import get_index
+said = []
+idx = get_index(load_library(sys.argv[1]), 0.0634, load_line_config().perception, sys.argv[2],
+                show_progress=False, echo=said.append)
+print(json.dumps({"said": said, "nn_loss": idx.nn_loss.tolist()}))
+"""
+
+
+def test_two_processes_needing_the_same_index_build_it_once(small, tmp_path):
+    # Two flows (or test workers) starting on a new library: the second waits for the first's build
+    # and loads its file; without the lock both spent the same minutes.
+    _, catalog, _, _ = small
+    procs = [subprocess.Popen([sys.executable, "-c", _BUILD_INDEX, str(catalog), str(tmp_path)],
+                              stdout=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [json.loads(p.communicate(timeout=600)[0]) for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    built = [o for o in outs if any(m.startswith("building the perception index") for m in o["said"])]
+    assert len(built) == 1, [o["said"][:2] for o in outs]
+    assert outs[0]["nn_loss"] == outs[1]["nn_loss"]
+    assert len(list(tmp_path.glob("perception-*.npz"))) == 1
+
+
 def test_library_separability_is_the_closest_other_pattern(small):
     lib, _, cfg, _ = small
     idx = get_index(lib, 0.0634, cfg.perception, cfg.resolve(cfg.perception.cache_dir))

@@ -324,13 +324,20 @@ def test_captured_frame_is_read_by_identify(tree, presses, calibration, tmp_path
     from typer.testing import CliRunner
 
     from tacpat.cli import app
-    from tacpat.config import load_line_config
+    from tacpat.library import PatternLibrary, load_library, save_library
 
     stream = RecordedCapture(noisy_backgrounds(presses, 7) + [presses.rgb[20][..., ::-1]])
     with open_sensor(tree, stream, calibration) as sensor:
         path = save_frame(sensor.capture(), tmp_path / "ball.npz")
-    catalog = load_line_config().resolve(load_line_config().library.catalog)
-    res = CliRunner().invoke(app, ["identify", str(path), "--library", str(catalog), "--json"])
+    # 12 patterns of the default library, indexed in a temporary cache: the frame's format and the
+    # identify path are under test, and a whole library's first index at the capture's 0.0295 mm/px
+    # took 18 minutes of the suite.
+    base = load_library()
+    catalog = save_library(PatternLibrary(base.table.iloc[:12].reset_index(drop=True), base.spec),
+                           tmp_path / "lib.parquet")
+    config = tmp_path / "line_config.yaml"
+    config.write_text(f"library:\n  catalog: {catalog}\nperception:\n  cache_dir: {tmp_path / 'cache'}\n")
+    res = CliRunner().invoke(app, ["identify", str(path), "--config", str(config), "--json"])
     assert res.exit_code == 0, res.output + str(res.exception)
     out = json.loads(res.stdout)
     assert out["status"] != "identified"  # a ball press is no library pattern

@@ -18,19 +18,16 @@ refuses files of a newer version. Columns are listed in ``SCHEMA`` and documente
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import re
-from collections.abc import Iterator
-from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tacpat.atomic import atomic_output
+from tacpat.atomic import atomic_output, exclusive_lock
 from tacpat.errors import TacpatError
 
 SCHEMA_VERSION = 1
@@ -137,7 +134,7 @@ def compact_run(folder: str | Path, run_id: str) -> Path | None:
     """
     folder = Path(folder)
     target = folder / f"{run_id}.parquet"
-    with _folder_lock(folder):
+    with exclusive_lock(folder / ".compact.lock"):
         smalls = sorted(folder.glob(f"{run_id}-a*.parquet"))
         if not smalls:
             return target if target.is_file() else None
@@ -224,14 +221,3 @@ def _fsync_dir(folder: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
-
-
-@contextmanager
-def _folder_lock(folder: Path) -> Iterator[None]:
-    folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / ".compact.lock", "a+") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)

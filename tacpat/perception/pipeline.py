@@ -23,6 +23,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from tacpat.atomic import exclusive_lock
 from tacpat.config import LineConfig, PerceptionConfig, load_line_config
 from tacpat.coordinates import px_from_mm
 from tacpat.errors import TacpatError
@@ -145,10 +146,24 @@ def get_index(library, mm_per_px: float, cfg: PerceptionConfig, cache_dir: Path 
     params = index_params(cfg)
     key = cache_key(str(library.version), mm_per_px, params)
     idx = _INDEX_MEMORY.get(key)
+    if idx is not None and (idx.has_separability or not separability):
+        return idx
     path = Path(cache_dir) / f"perception-{key}.npz" if cache_dir is not None else None
-    if idx is None and path is not None and path.is_file():
-        idx = load_index(path, str(library.version), mm_per_px, params)
     say = echo or (lambda _msg: None)
+    if path is None:
+        return _build_index(library, mm_per_px, cfg, params, key, idx, None, separability, show_progress, say)
+    # One build per cache: a second process (another flow, a test worker) waits for the first and
+    # loads its file instead of spending the same minutes again.
+    with exclusive_lock(path.with_name(f".{path.name}.lock"),
+                        on_wait=lambda: say(f"waiting for another process building {path.name}")):
+        if idx is None and path.is_file():
+            idx = load_index(path, str(library.version), mm_per_px, params)
+        return _build_index(library, mm_per_px, cfg, params, key, idx, path, separability, show_progress, say)
+
+
+def _build_index(library, mm_per_px: float, cfg: PerceptionConfig, params, key: str, idx: LibraryIndex | None,
+                 path: Path | None, separability: bool, show_progress: bool, say) -> LibraryIndex:
+    """What :func:`get_index` does not find: the index built and its separability measured, then cached."""
     t0 = time.perf_counter()
     if idx is None:
         say(f"building the perception index of library {library.version} at {mm_per_px} mm/px "
