@@ -146,8 +146,10 @@ def packable(prefect, tmp_path, perception_cache):
     from flows.augment import augment_build_job
 
     cfg = _config(tmp_path, perception_cache)
-    # The flow is under test, not perception: the simulator's exact-depth diagnosis mode, because
-    # on reconstructed depth most edge-in-view imprints are not read yet (issue 8, docs/perception.md).
+    # The flow is under test, not perception: the simulator's exact-depth diagnosis mode, so that
+    # what the flow does with three parts does not hang on perception's rate on reconstructed depth
+    # (29 of 30 parts in `tacpat experiment pack`, docs/experiments.md; tests/test_cell_e2e.py runs
+    # the default sensor path).
     raw = yaml.safe_load(Path(cfg).read_text())
     raw["sensor"]["sim"]["depth_mode"] = "exact"
     Path(cfg).write_text(yaml.safe_dump(raw, sort_keys=False))

@@ -36,8 +36,8 @@ def setup(tmp_path_factory):
     # Part poses from the world + error (the camera is not what these faults are about; faster).
     cfg = cfg.model_copy(update={"cell": cfg.cell.model_copy(update={
         "detector": cfg.cell.detector.model_copy(update={"source": "truth"})})})
-    # These tests are about faults, not perception: the simulator's exact-depth diagnosis mode,
-    # because on reconstructed depth most edge-in-view imprints are not read yet (issue 8).
+    # These tests are about faults, not perception: the simulator's exact-depth diagnosis mode, so
+    # that they do not hang on perception's rate on reconstructed depth (docs/experiments.md).
     sim = cfg.sensor.sim.model_copy(update={"depth_mode": "exact"})
     cfg = cfg.model_copy(update={"sensor": cfg.sensor.model_copy(update={"sim": sim})})
     lib = load_library(cfg.resolve(cfg.library.catalog))
