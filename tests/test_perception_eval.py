@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -81,3 +84,30 @@ def test_tiny_evaluation_writes_results_summary_and_plots(tmp_path):
     assert d["pose_error"]["xy_mm"]["max"] < 0.2
     assert set(d["registration_comparison"]) == {"filterreg", "icp_point", "icp_generalized", "contour"}
     assert np.isfinite(d["registration_comparison"]["contour"]["xy_mm"]["median"])
+
+
+def test_a_job_sized_evaluation_identifies_among_the_grasps_own_candidates(tmp_path):
+    # What the pack flow does: the job's leased patterns are the candidates, not the whole library.
+    from tacpat.perception.evaluate import job_candidates
+
+    base = load_library()
+    lib = PatternLibrary(base.table.iloc[:40].reset_index(drop=True), base.spec)
+    catalog = save_library(lib, tmp_path / "lib.parquet")
+    cfg_path = tmp_path / "line_config.yaml"
+    cfg_path.write_text(f"library:\n  catalog: {catalog}\nperception:\n  cache_dir: {tmp_path / 'cache'}\n")
+    ids = [int(p) for p in lib.ids]
+    a, b = job_candidates(ids, ids[3], 6, seed=11), job_candidates(ids, ids[3], 6, seed=12)
+    assert len(a) == len(set(a)) == 6 and ids[3] in a and set(a) <= set(ids)
+    assert a == job_candidates(ids, ids[3], 6, seed=11) and a != b   # seeded by the grasp
+    summary = run_campaigns(catalog, load_line_config(cfg_path), tmp_path / "eval", ["default"], grasps=3,
+                            seed=0, workers=1, progress=False, compare_exact=False, job_size=6)
+    assert summary["job_size"] == 6
+    df = pd.read_csv(tmp_path / "eval" / "default" / "results.csv")
+    assert (df["job_size"] == 6).all() and (df["status"] == "identified").sum() >= 2
+    for g in df.itertuples():
+        allowed = set(job_candidates(ids, g.pattern_id, 6, g.seed))
+        assert {int(g.best_id), int(g.second_id)} <= allowed
+    res = subprocess.run([str(Path(sys.executable).parent / "tacpat"), "evaluate", "perception", "--job-size", "41",
+                          "--campaigns", "default", "--config", str(cfg_path), "--out", str(tmp_path / "bad")],
+                         capture_output=True, text=True, check=False)
+    assert res.returncode == 2 and "--job-size 41" in res.stderr and not (tmp_path / "bad").exists()

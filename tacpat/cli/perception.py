@@ -72,6 +72,9 @@ def evaluate_perception(
     exact: Annotated[bool, typer.Option("--exact/--no-exact",
                                         help="also identify each frame on the simulator's exact indentation "
                                              "(diagnosis: the old figures beside)")] = True,
+    job_size: Annotated[int, typer.Option(
+        "--job-size", help="identify each grasp among its pattern and N-1 others drawn at random (a build "
+                           "job's candidates, as the pack flow passes them); 0: the whole library")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON on stdout")] = False,
     config: Annotated[str | None, typer.Option("--config", help="path to line_config.yaml")] = None,
 ) -> None:
@@ -88,10 +91,12 @@ def evaluate_perception(
     lib_path = library_path(library, cfg)
     summary = run_campaigns(lib_path, cfg, out, names, grasps=grasps, hard_grasps=hard_grasps, seed=seed,
                             workers=workers, resolution=resolution, compare_registration=compare_registration,
-                            compare_exact=exact)
+                            compare_exact=exact, job_size=job_size)
     if as_json:
         typer.echo(json.dumps(summary))
         return
+    typer.echo(f"library {summary['library_version']}: {summary['job_size']} candidates per grasp"
+               + (" (a job's, --job-size)" if job_size else " (the whole library)"))
     typer.echo(format_summary_table(summary))
     typer.echo(f"-> {out}/summary.json (per campaign: results.csv, summary.json, errors.png, worst.png)")
 

@@ -22,6 +22,10 @@ edge           as default, but rendered from the sample cube carved with the pat
                and the empty space beyond it are in view, as on a real part
 =============  =================================================================================
 
+With ``job_size`` K > 0 each grasp is identified among its pattern and K - 1 others drawn at random
+from the library (seeded by the grasp): a build job's leased patterns, which is what the pack flow
+passes. The default, 0, is the whole library (the harder test, the issue's figures).
+
 Outputs per campaign in ``out_dir/<campaign>/``: ``results.csv`` (one row per grasp),
 ``summary.json`` (shares, pose error statistics, confusion summary), ``errors.png`` (error
 histograms), ``worst.png`` (the worst frames with their masks). ``out_dir/summary.json`` holds all
@@ -161,12 +165,21 @@ def make_grasps(campaign: str, library, n: int, seed: int, shape_hw: tuple[int, 
     return grasps
 
 
+def job_candidates(ids, pattern_id: int, job_size: int, seed: int) -> list[int] | None:
+    """The grasped pattern and ``job_size - 1`` others from ``ids`` (seeded); None for the whole library."""
+    if job_size <= 0:
+        return None
+    others = np.setdiff1d(np.asarray(ids, np.int64), [int(pattern_id)])
+    drawn = np.random.default_rng([int(seed), int(job_size)]).choice(others, size=job_size - 1, replace=False)
+    return sorted([int(pattern_id), *(int(p) for p in drawn)])
+
+
 # ---------------------------------------------------------------------------- worker processes
 _W: dict = {}
 
 
 def _init_worker(catalog: str, config: LineConfig, resolution: str, compare: int,
-                 compare_exact: bool = True) -> None:
+                 compare_exact: bool = True, job_size: int = 0) -> None:
     from tacpat.library import load_library
     from tacpat.perception.pipeline import get_index
     from tacpat.sensor.sim import SimParams
@@ -175,7 +188,7 @@ def _init_worker(catalog: str, config: LineConfig, resolution: str, compare: int
     lib = load_library(catalog)
     params = SimParams.from_config(config.sensor.model_copy(update={"width_px": w, "height_px": h,
                                                                      "mm_per_px": mpp}))
-    _W.update(lib=lib, config=config, params=params, compare=compare, compare_exact=compare_exact,
+    _W.update(lib=lib, config=config, params=params, compare=compare, compare_exact=compare_exact, job_size=job_size,
               index=get_index(lib, params.mm_per_px, config.perception,
                               config.resolve(config.perception.cache_dir), show_progress=False))
 
@@ -245,8 +258,10 @@ def _run_grasp(g: Grasp) -> dict:
 
     lib, cfg = _W["lib"], _W["config"]
     frame = render_grasp(g, lib, _W["params"])
-    r = identify_frame(frame, lib, config=cfg, index=_W["index"])
+    candidates = job_candidates(lib.ids, g.pattern_id, _W["job_size"], g.seed)
+    r = identify_frame(frame, lib, candidates=candidates, config=cfg, index=_W["index"])
     row = asdict(g)
+    row["job_size"] = _W["job_size"] or len(lib.ids)
     row.update(status=r.status, reason=(r.reason or "").split(":")[0], reason_detail=r.reason or "",
                predicted_id=r.pattern_id, best_id=r.best_id, second_id=r.second_id, iou_loss=r.iou_loss,
                margin=r.margin, incomplete=r.incomplete, full_search=r.full_search,
@@ -258,7 +273,7 @@ def _run_grasp(g: Grasp) -> dict:
         row[f"ms_{k}"] = v
     exact = exact_depth_frame(frame) if _W.get("compare_exact") else None
     if exact is not None:
-        e = identify_frame(exact, lib, config=cfg, index=_W["index"])
+        e = identify_frame(exact, lib, candidates=candidates, config=cfg, index=_W["index"])
         row.update(exact_status=e.status, exact_reason=(e.reason or "").split(":")[0], exact_predicted_id=e.pattern_id)
         if e.identified:
             row.update(exact_err_x_mm=e.x_mm - g.x_mm, exact_err_y_mm=e.y_mm - g.y_mm,
@@ -284,7 +299,7 @@ def _run_grasp(g: Grasp) -> dict:
 def run_campaigns(library_path: Path, config: LineConfig, out_dir: Path, campaigns=CAMPAIGNS,
                   grasps: int = 10000, hard_grasps: int | None = None, seed: int = 0, workers: int = 2,
                   resolution: str = "320x240", compare_registration: int = 0, progress: bool = True,
-                  compare_exact: bool = True) -> dict:
+                  compare_exact: bool = True, job_size: int = 0) -> dict:
     """Run the campaigns, write their results and plots, return the summary.
 
     Parameters
@@ -293,6 +308,8 @@ def run_campaigns(library_path: Path, config: LineConfig, out_dir: Path, campaig
     hard_grasps : grasps of each harder campaign (default: ``grasps``)
     compare_exact : also identify each frame with the simulator's exact indentation in place of the
         reconstructed depth (diagnosis: the old figures, printed beside)
+    job_size : identify each grasp among its pattern and this many - 1 others (a build job's
+        candidates, seeded by the grasp); 0: the whole library
     compare_registration : for the first this many grasps of ``default`` (when identified
         correctly) also run every registration method (FilterReg, Open3D ICPs, contour) from the
         same initial pose and record their errors and times
@@ -307,11 +324,14 @@ def run_campaigns(library_path: Path, config: LineConfig, out_dir: Path, campaig
         raise TacpatError("--grasps and --workers must be >= 1")
     w, h, mpp = RESOLUTIONS[resolution]
     lib = load_library(library_path)
+    if job_size < 0 or job_size == 1 or job_size > len(lib.ids):
+        raise TacpatError(f"--job-size {job_size}: give 0 (the whole library) or 2..{len(lib.ids)} candidates "
+                          f"(the grasped pattern and that many - 1 others of library {lib.version})")
     # Build (or load) the library index and its separability once, before the workers start.
     get_index(lib, mpp, config.perception, config.resolve(config.perception.cache_dir), show_progress=progress)
     out_dir = Path(out_dir)
     summary = {"library": str(library_path), "library_version": lib.version, "resolution": resolution,
-               "seed": seed, "campaigns": {}}
+               "seed": seed, "job_size": job_size or len(lib.ids), "campaigns": {}}
     for name in campaigns:
         n = grasps if name == "default" else (hard_grasps or grasps)
         todo = make_grasps(name, lib, n, seed, (h, w), mpp)
@@ -319,14 +339,14 @@ def run_campaigns(library_path: Path, config: LineConfig, out_dir: Path, campaig
         rows = []
         with progress_bar(f"evaluate {name}", len(todo), progress) as advance:
             if workers == 1:
-                _init_worker(str(library_path), config, resolution, compare, compare_exact)
+                _init_worker(str(library_path), config, resolution, compare, compare_exact, job_size)
                 for g in todo:
                     rows.append(_run_grasp(g))
                     advance()
             else:
                 ctx = get_context("fork" if os.name == "posix" else "spawn")
                 with ctx.Pool(workers, _init_worker, (str(library_path), config, resolution, compare,
-                                                             compare_exact)) as pool:
+                                                      compare_exact, job_size)) as pool:
                     for row in pool.imap(_run_grasp, todo, chunksize=8):
                         rows.append(row)
                         advance()
