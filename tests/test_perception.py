@@ -180,6 +180,15 @@ def test_a_first_index_build_says_so_and_how_far_it_is(small, tmp_path):
     again = []
     get_index(lib, 0.0634, cfg.perception, tmp_path, echo=again.append)   # from the disk cache
     assert again == []
+    # Reading a built index takes no lock (a read-only cache stays usable): nothing is written.
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    for f in tmp_path.glob("perception-*.npz"):
+        (shipped / f.name).write_bytes(f.read_bytes())
+    pipeline._INDEX_MEMORY.clear()
+    get_index(lib, 0.0634, cfg.perception, shipped, echo=again.append)
+    assert again == [] and sorted(p.name for p in shipped.iterdir()) == sorted(
+        f.name for f in tmp_path.glob("perception-*.npz"))
 
 
 _BUILD_INDEX = """

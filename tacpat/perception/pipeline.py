@@ -145,23 +145,31 @@ def get_index(library, mm_per_px: float, cfg: PerceptionConfig, cache_dir: Path 
     """
     params = index_params(cfg)
     key = cache_key(str(library.version), mm_per_px, params)
-    idx = _INDEX_MEMORY.get(key)
-    if idx is not None and (idx.has_separability or not separability):
-        return idx
     path = Path(cache_dir) / f"perception-{key}.npz" if cache_dir is not None else None
     say = echo or (lambda _msg: None)
-    if path is None:
-        return _build_index(library, mm_per_px, cfg, params, key, idx, None, separability, show_progress, say)
-    # One build per cache: a second process (another flow, a test worker) waits for the first and
-    # loads its file instead of spending the same minutes again.
-    with exclusive_lock(path.with_name(f".{path.name}.lock"),
-                        on_wait=lambda: say(f"waiting for another process building {path.name}")):
-        if idx is None and path.is_file():
+
+    def ready():  # the index from memory or the cache, and whether it is all that is asked for
+        idx = _INDEX_MEMORY.get(key)
+        if idx is None and path is not None and path.is_file():  # written atomically: never half a file
             idx = load_index(path, str(library.version), mm_per_px, params)
-        return _build_index(library, mm_per_px, cfg, params, key, idx, path, separability, show_progress, say)
+        return idx, idx is not None and (idx.has_separability or not separability)
+
+    idx, ok = ready()   # reading takes no lock: a read-only cache of a built index stays usable
+    if not ok and path is None:
+        idx = _build_index(library, mm_per_px, cfg, params, idx, None, separability, show_progress, say)
+    elif not ok:
+        # One build per cache: a second process (another flow, a test worker) waits for the first and
+        # loads its file instead of spending the same minutes again.
+        with exclusive_lock(path.with_name(f".{path.name}.lock"),
+                            on_wait=lambda: say(f"waiting for another process building {path.name}")):
+            idx, ok = ready()
+            if not ok:
+                idx = _build_index(library, mm_per_px, cfg, params, idx, path, separability, show_progress, say)
+    _INDEX_MEMORY[key] = idx
+    return idx
 
 
-def _build_index(library, mm_per_px: float, cfg: PerceptionConfig, params, key: str, idx: LibraryIndex | None,
+def _build_index(library, mm_per_px: float, cfg: PerceptionConfig, params, idx: LibraryIndex | None,
                  path: Path | None, separability: bool, show_progress: bool, say) -> LibraryIndex:
     """What :func:`get_index` does not find: the index built and its separability measured, then cached."""
     t0 = time.perf_counter()
@@ -197,7 +205,6 @@ def _build_index(library, mm_per_px: float, cfg: PerceptionConfig, params, key: 
         if path is not None:
             save_index(idx, path)
         say(f"perception index ready in {time.perf_counter() - t0:.0f} s")
-    _INDEX_MEMORY[key] = idx
     return idx
 
 
