@@ -48,8 +48,9 @@ def atomic_output(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
 def exclusive_lock(lock_path: str | Path, on_wait: Callable[[], None] | None = None) -> Iterator[None]:
     """Hold an exclusive ``flock`` on ``lock_path`` (created if missing), waiting for its holder.
 
-    ``on_wait()`` is called once if another process holds it, before waiting (to say why nothing
-    happens). The lock goes with the process: a killed holder frees it.
+    ``on_wait()`` is called once if another process holds it, before waiting: to say why nothing
+    happens, or to refuse by raising (then nothing waits). The lock goes with the process: a killed
+    holder frees it.
     """
     lock_path = Path(lock_path)
     lock_path.parent.mkdir(parents=True, exist_ok=True)

@@ -26,7 +26,6 @@ without it is refused as foreign. Writes are atomic (temp file in the same folde
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 from collections.abc import Iterator
@@ -39,7 +38,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tacpat.atomic import atomic_output
+from tacpat.atomic import atomic_output, exclusive_lock
 from tacpat.errors import TacpatError
 from tacpat.library.grid import GRID_KIND, TriangleGrid, staggered_grid
 from tacpat.pattern import Pattern
@@ -250,18 +249,14 @@ def catalog_lock(path: str | Path) -> Iterator[None]:
     Raises TacpatError at once if another process holds it.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     lock_path = path.parent / f".{path.name}.lock"
-    with open(lock_path, "a+") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise TacpatError(f"{path}: another process is writing this catalog (lock "
-                              f"{lock_path}); wait for it to finish and retry") from None
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+
+    def refuse():
+        raise TacpatError(f"{path}: another process is writing this catalog (lock "
+                          f"{lock_path}); wait for it to finish and retry") from None
+
+    with exclusive_lock(lock_path, on_wait=refuse):
+        yield
 
 
 def load_library(path: str | Path | None = None) -> PatternLibrary:
