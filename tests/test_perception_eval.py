@@ -56,12 +56,18 @@ def test_campaigns_change_the_simulator_as_named():
                              "edge")  # seeds follow the position: old campaigns keep their grasps
 
 
-def test_tiny_evaluation_writes_results_summary_and_plots(tmp_path):
+def _tiny(tmp_path):
+    """(library, catalog, config path): 40 patterns of the default library, cache in tmp_path."""
     base = load_library()
     lib = PatternLibrary(base.table.iloc[:40].reset_index(drop=True), base.spec)
     catalog = save_library(lib, tmp_path / "lib.parquet")
     cfg_path = tmp_path / "line_config.yaml"
     cfg_path.write_text(f"library:\n  catalog: {catalog}\nperception:\n  cache_dir: {tmp_path / 'cache'}\n")
+    return lib, catalog, cfg_path
+
+
+def test_tiny_evaluation_writes_results_summary_and_plots(tmp_path):
+    lib, catalog, cfg_path = _tiny(tmp_path)
     cfg = load_line_config(cfg_path)
     out = tmp_path / "eval"
     summary = run_campaigns(catalog, cfg, out, ["default", "outside20", "blur010"], grasps=4, hard_grasps=3,
@@ -90,11 +96,7 @@ def test_a_job_sized_evaluation_identifies_among_the_grasps_own_candidates(tmp_p
     # What the pack flow does: the job's leased patterns are the candidates, not the whole library.
     from tacpat.perception.evaluate import job_candidates
 
-    base = load_library()
-    lib = PatternLibrary(base.table.iloc[:40].reset_index(drop=True), base.spec)
-    catalog = save_library(lib, tmp_path / "lib.parquet")
-    cfg_path = tmp_path / "line_config.yaml"
-    cfg_path.write_text(f"library:\n  catalog: {catalog}\nperception:\n  cache_dir: {tmp_path / 'cache'}\n")
+    lib, catalog, cfg_path = _tiny(tmp_path)
     ids = [int(p) for p in lib.ids]
     a, b = job_candidates(ids, ids[3], 6, seed=11), job_candidates(ids, ids[3], 6, seed=12)
     assert len(a) == len(set(a)) == 6 and ids[3] in a and set(a) <= set(ids)
