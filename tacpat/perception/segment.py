@@ -23,7 +23,10 @@ Nothing here compares with an absolute press depth. The segmenter works locally:
    the Poisson solve) leaves such a relative level nearly in place, where a level near the face
    grows the mask by the blur's width. Only relief next to colour contact counts (the
    reconstruction's halo has height but no slope); solid pieces of colour contact the relief
-   missed (small recesses the gel hardly enters) join, filled;
+   missed (small recesses the gel hardly enters) join, filled. Where the view's border cuts the
+   imprint, the reconstruction bends the face down beside it, a halo the level would take: there
+   pixels nearer the face than the floor whose slope is below ``min_wall_slope_fraction`` of the
+   steepest nearby are not pattern;
 5. the part's edge: a deep low region, or a piece of relief the outline rule took, that touches the
    image border and is larger than any pattern (``pattern_diameter_mm``) is where the part is
    absent (its edge in view, or the free gel beyond the contact of a tilted face); it, the pieces
@@ -154,6 +157,11 @@ class ClassicalSegmenter:
     absent_step_fraction : float
         The absent region lies below the face by at least this share of the frame's strongest
         steps (99th percentile of the local contrast).
+    min_wall_slope_fraction : float
+        In a piece of the outline the view's border cuts, a pixel nearer the local face than the
+        floor whose slope is below this share of the steepest within ``floor_radius_mm`` is the
+        reconstruction's halo, not pattern (0: off). 0.3-0.4 fitted the true pattern best on seed
+        1's outside-the-view grasps, 0.5 worse (docs/perception.md, twelfth session).
     """
 
     contact_sigmas: float = 8.0
@@ -173,6 +181,7 @@ class ClassicalSegmenter:
     second_imprint_mm2: float = 0.5
     absent_band_mm: float = 0.3
     absent_step_fraction: float = 0.5
+    min_wall_slope_fraction: float = 0.35
     name: str = "classical"
 
     def segment(self, frame: TactileFrame) -> Segmentation:
@@ -247,6 +256,15 @@ class ClassicalSegmenter:
             return Segmentation(empty, window, "no contact: the part covers too little of the view",
                                 face_depth_mm=face_level, face_plane=plane, contact=contact)
         candidate &= window
+        if self.min_wall_slope_fraction > 0:
+            # Where the view cuts the imprint, the reconstruction bends the face down beside it
+            # (a halo 0.05 mm deep 0.1-0.2 mm out, against 0.00 in full view), which the level
+            # above takes as pattern: such pixels lie nearer the face than the floor and have
+            # little slope, where a wall's pixels are steep.
+            halo = _cut_imprint_halo(candidate, depth, rel, top, contrast, radius_px,
+                                     self.min_wall_slope_fraction)
+            candidate &= ~halo
+            boundary[halo] = np.float32(thr)  # the outline (registration contour) follows the mask
         if relief_candidate is not None:
             # The colour gate drops the recess floor where the gel lies flat in it (no slope, so no
             # colour change): in a weak press the gel sags into each arm of the pattern and its
@@ -283,6 +301,29 @@ class ClassicalSegmenter:
         outside = ~window
         touching = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool) & outside
         return Segmentation(mask, window, None, bool(touching.any()), face_level, plane, boundary, recess, contact)
+
+
+def _cut_imprint_halo(candidate: np.ndarray, depth: np.ndarray, rel: np.ndarray, top: np.ndarray,
+                      contrast: np.ndarray, radius_px: int, min_slope_fraction: float) -> np.ndarray:
+    """Pixels of the pieces of ``candidate`` the view's border cuts that are the reconstruction's halo.
+
+    A halo pixel lies in the upper half of the local range (nearer the face than the floor) and
+    its slope is below ``min_slope_fraction`` of the steepest slope within ``radius_px``: the
+    face bent down beside a wall, not the wall. Only pieces within 2 px of the image's border
+    count: in full view the halo is an order of magnitude smaller and the level is left alone.
+    """
+    h, w = candidate.shape
+    rim = np.zeros((h, w), bool)
+    rim[:2, :] = rim[-2:, :] = rim[:, :2] = rim[:, -2:] = True
+    if not (candidate & rim).any():
+        return np.zeros((h, w), bool)
+    _, labels = cv2.connectedComponents(candidate.view(np.uint8), connectivity=8)
+    cut = np.unique(labels[candidate & rim])
+    sy, sx = np.gradient(cv2.GaussianBlur(depth, (0, 0), 1.0))
+    slope = np.hypot(sx, sy)
+    steepest = cv2.dilate(slope, _disc(radius_px))
+    flat_shallow = ((top - rel) < np.float32(0.5) * contrast) & (slope < np.float32(min_slope_fraction) * steepest)
+    return flat_shallow & np.isin(labels, cut[cut > 0])
 
 
 def _confirmed(candidate: np.ndarray, contact: np.ndarray, min_share: float) -> np.ndarray:
@@ -706,7 +747,7 @@ def imprint_contour_mm(frame: TactileFrame, seg: Segmentation) -> np.ndarray:
     """(K, 2) sub-pixel outline of the imprint in the sensor frame, mm.
 
     Marching squares (skimage) on the segmentation's ``boundary`` field at 0 (the level that
-    defines the mask: halfway between face and floor), on a crop around the mask; only outline
+    defines the mask, ``boundary_fraction`` of the way from face to floor), on a crop around the mask; only outline
     points next to the mask and inside the sensing window are kept (the window's own edge is not
     the pattern's).
     """
