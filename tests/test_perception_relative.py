@@ -193,7 +193,8 @@ def test_a_winner_slid_inside_the_view_from_an_imprint_running_off_its_border_is
     r = identify_segmented(f, with_halo, lib, config=cfg)
     assert not r.identified and "would lie inside the view" in r.reason
     # With the halo taken out the winner no longer lies inside; what is left of the halo still
-    # pulls it inwards (read 0.19 mm off, 1.1 deg; the whole campaign's xy p95 is 0.045 mm).
+    # pulls it inwards: among a job's 100 candidates it is read 0.20 mm and 1.3 deg off (the
+    # campaign's xy p95 is 0.044 mm).
     r = identify_segmented(f, _segmenter(cfg.perception).segment(f), lib, config=cfg)
     assert not r.identified or np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.25, (r.x_mm, r.y_mm)
 
@@ -258,8 +259,10 @@ def test_a_tilted_face_keeps_the_wide_floor_of_its_lightly_pressed_side(index):
     assert (seg.mask & ~truth).sum() / truth.sum() < 0.05   # and no face taken: measured 0.03
 
 
-@pytest.mark.parametrize("campaign, index, most_extra", [("outside30", 85, 0.11), ("outside20", 72, 0.08)])
-def test_the_halo_beside_an_imprint_the_view_cuts_is_not_taken_as_pattern(campaign, index, most_extra):
+@pytest.mark.parametrize("campaign, index, most_extra", [("outside30", 85, 0.11),
+                                                        ("outside20", 72, 0.08)])
+def test_the_halo_beside_an_imprint_the_view_cuts_is_not_taken_as_pattern(campaign, index,
+                                                                           most_extra):
     # Where the view cuts an imprint, the reconstruction bends the face down beside the pattern
     # (0.05 mm deep 0.1-0.2 mm out; in full view 0.00) and the outline level took a band of it:
     # 15 / 9 % of the pattern's area beyond its raster, the grasp's pose pulled off (30 % outside,

@@ -304,8 +304,9 @@ class ClassicalSegmenter:
 
 
 def _cut_imprint_halo(candidate: np.ndarray, depth: np.ndarray, rel: np.ndarray, top: np.ndarray,
-                      contrast: np.ndarray, radius_px: int, min_slope_fraction: float) -> np.ndarray:
-    """Pixels of the pieces of ``candidate`` the view's border cuts that are the reconstruction's halo.
+                      contrast: np.ndarray, radius_px: int,
+                      min_slope_fraction: float) -> np.ndarray:
+    """The reconstruction's halo in the pieces of ``candidate`` that the view's border cuts.
 
     A halo pixel lies in the upper half of the local range (nearer the face than the floor) and
     its slope is below ``min_slope_fraction`` of the steepest slope within ``radius_px``: the
@@ -322,7 +323,8 @@ def _cut_imprint_halo(candidate: np.ndarray, depth: np.ndarray, rel: np.ndarray,
     sy, sx = np.gradient(cv2.GaussianBlur(depth, (0, 0), 1.0))
     slope = np.hypot(sx, sy)
     steepest = cv2.dilate(slope, _disc(radius_px))
-    flat_shallow = ((top - rel) < np.float32(0.5) * contrast) & (slope < np.float32(min_slope_fraction) * steepest)
+    shallow = (top - rel) < np.float32(0.5) * contrast
+    flat_shallow = shallow & (slope < np.float32(min_slope_fraction) * steepest)
     return flat_shallow & np.isin(labels, cut[cut > 0])
 
 
@@ -747,9 +749,9 @@ def imprint_contour_mm(frame: TactileFrame, seg: Segmentation) -> np.ndarray:
     """(K, 2) sub-pixel outline of the imprint in the sensor frame, mm.
 
     Marching squares (skimage) on the segmentation's ``boundary`` field at 0 (the level that
-    defines the mask, ``boundary_fraction`` of the way from face to floor), on a crop around the mask; only outline
-    points next to the mask and inside the sensing window are kept (the window's own edge is not
-    the pattern's).
+    defines the mask, ``boundary_fraction`` of the way from face to floor), on a crop around the
+    mask; only outline points next to the mask and inside the sensing window are kept (the
+    window's own edge is not the pattern's).
     """
     from skimage.measure import find_contours
 
