@@ -79,7 +79,8 @@ class Segmentation:
         The face's plane: depth_mm = a * u + b * v + c at pixel (u, v) (before the local correction).
     boundary : (H, W) float32 or None
         ``relief - (top - boundary_fraction * (top - bottom))``: negative inside the pattern; the
-        pattern's outline is its zero level (for sub-pixel contours).
+        pattern's outline is its zero level (for sub-pixel contours). Set positive where the halo
+        beside a cut imprint was left out (``min_wall_slope_fraction``).
     recess_depth_mm : float
         Median depth of the local floor below the face inside the mask, mm (as reconstructed).
     contact : (H, W) bool or None
