@@ -314,19 +314,17 @@ def _cut_imprint_halo(candidate: np.ndarray, depth: np.ndarray, rel: np.ndarray,
     face bent down beside a wall, not the wall. Only pieces within 2 px of the image's border
     count: in full view the halo is an order of magnitude smaller and the level is left alone.
     """
-    h, w = candidate.shape
-    rim = np.zeros((h, w), bool)
-    rim[:2, :] = rim[-2:, :] = rim[:, :2] = rim[:, -2:] = True
-    if not (candidate & rim).any():
-        return np.zeros((h, w), bool)
-    _, labels = cv2.connectedComponents(candidate.view(np.uint8), connectivity=8)
-    cut = np.unique(labels[candidate & rim])
+    border = np.zeros(candidate.shape, bool)
+    border[0, :] = border[-1, :] = border[:, 0] = border[:, -1] = True
+    cut = _touching(candidate, border, connectivity=8)  # within a pixel of the border's ring
+    if not cut.any():
+        return cut
     sy, sx = np.gradient(cv2.GaussianBlur(depth, (0, 0), 1.0))
     slope = np.hypot(sx, sy)
     steepest = cv2.dilate(slope, _disc(radius_px))
     shallow = (top - rel) < np.float32(0.5) * contrast
     flat_shallow = shallow & (slope < np.float32(min_slope_fraction) * steepest)
-    return flat_shallow & np.isin(labels, cut[cut > 0])
+    return flat_shallow & cut
 
 
 def _confirmed(candidate: np.ndarray, contact: np.ndarray, min_share: float) -> np.ndarray:
