@@ -229,6 +229,8 @@ def test_cli_calibrate_bad_inputs(tmp_path, presses):
     (tmp_path / "big" / "broken.png").unlink()
     res = _calibrate_cli(tmp_path / "big", out)
     assert res.returncode == 2 and "pass --mm-per-px" in res.stderr
+    res = _calibrate_cli(tmp_path / "big", out, "--mm-per-px", "0.0295", "--radius-reduction-mm", "-1")
+    assert res.returncode == 2 and "radius reduction (-1.0 mm) must be >= 0" in res.stderr
     assert not out.exists()
 
 
@@ -331,12 +333,14 @@ def test_a_gel_whose_light_turns_across_it_reads_a_ball_everywhere_with_anchored
     # Presses spread over the gel; a ball pressed between them (at a quarter of the width, where the
     # light comes from 30 degrees off the centre's direction) reads the ball's radius only with
     # the position-dependent tables: one table for every position mixes up the slope's direction.
+    # This gel follows the ball to the contact's edge, so the whole labelled circle is trusted.
     train = _presses_lit_from_a_turning_direction(
         [(u, v) for u in (20.0, 70.0, 120.0, 170.0, 205.0) for v in (30.0, 90.0)])
     probe = _presses_lit_from_a_turning_direction([(50.0, 60.0), (150.0, 55.0)])
     radius_mm = {}
     for anchors in ((3, 5), None):
-        cal = calibrate(train, 60.0 * 0.05, 0.05, bin_size=2.0, anchors=anchors).calibration
+        cal = calibrate(train, 60.0 * 0.05, 0.05, bin_size=2.0, anchors=anchors,
+                        radius_reduction_mm=0.0).calibration
         radius_mm[anchors] = [r.sphere_radius_mm for r in evaluate_on_presses(cal, probe)]
     assert radius_mm[(3, 5)] == pytest.approx([3.0, 3.0], rel=0.15)
     worst = {k: max(abs(r - 3.0) for r in radii) for k, radii in radius_mm.items()}
@@ -381,3 +385,45 @@ def test_a_frames_colour_change_asked_twice_is_the_same_and_editing_one_does_not
     assert np.array_equal(again, expected) and not np.array_equal(plain, again)
     other = colour_difference(presses.rgb[4], bg, 1.0, flat_field=True)   # another frame: recomputed
     assert not np.array_equal(other, again)
+
+
+def _presses_whose_gel_leaves_the_ball_before_the_edge(centres_px, shape_hw=(120, 160),
+                                                        ball_r_px=40.0, contact_r_px=20.0):
+    """Ball presses whose gel follows the ball to 0.75 of the contact radius, then flattens: at the
+    labelled edge its slope is 0.4 of the ball's. The colour is the gel's slope, one table for
+    every position."""
+    h, w = shape_hw
+    background = np.full((h, w, 3), [150.0, 140.0, 160.0])
+    v, u = np.mgrid[0:h, 0:w]
+    rgb = []
+    for c in centres_px:
+        gx, gy, _ = ball_gradients((h, w), c, contact_r_px, ball_r_px)
+        frac = np.hypot(u - c[0], v - c[1]) / contact_r_px
+        follows = np.clip(1.0 - 2.4 * (frac - 0.75), 0.4, 1.0)   # 1 inside 0.75, 0.4 at the edge
+        gx, gy = gx * follows, gy * follows
+        change = np.stack([80.0 * gx, 80.0 * gy, 40.0 * (gx + gy)], axis=-1)
+        rgb.append(np.clip(np.rint(background + change), 0, 255).astype(np.uint8))
+    return BallPresses(np.stack(rgb), np.rint(background).astype(np.uint8),
+                       np.asarray(centres_px, float), np.full(len(centres_px), contact_r_px))
+
+
+def test_the_labels_near_the_contact_edge_are_not_trusted_where_the_gel_leaves_the_ball():
+    # Taught with the ball's slope up to the labelled edge, the table learns that the gentle
+    # colours of the flattened rim mean steep slopes, and reads the gentle middle of the next
+    # press too steep. With GelSight's radius reduction (the default) it reads the ball there.
+    from tacpat.sensor.validate_sim import slope_ratios
+
+    train = _presses_whose_gel_leaves_the_ball_before_the_edge(
+        [(u, v) for u in (35.0, 80.0, 125.0) for v in (35.0, 85.0)])
+    probe = _presses_whose_gel_leaves_the_ball_before_the_edge([(60.0, 60.0), (100.0, 60.0)])
+    mm_per_px = 0.0634
+    ratios = {}
+    for reduction_mm in (0.0, 0.25):
+        cal = calibrate(train, 40.0 * mm_per_px, mm_per_px, anchors=None,
+                        radius_reduction_mm=reduction_mm).calibration
+        ratios[reduction_mm] = slope_ratios(cal, probe, 40.0 * mm_per_px)
+    inner, middle, _ = ratios[0.25]
+    assert inner == pytest.approx(1.0, abs=0.15) and middle == pytest.approx(1.0, abs=0.15)
+    assert ratios[0.0][0] > 1.5                   # the whole circle trusted: the middle reads steep
+    with pytest.raises(TacpatError, match="radius reduction"):
+        calibrate(train, 40.0 * mm_per_px, mm_per_px, radius_reduction_mm=-0.1)

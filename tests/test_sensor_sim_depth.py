@@ -150,8 +150,10 @@ def test_lighting_drift_costs_the_reconstruction_nothing(drift):
     assert f.usable
     diff = np.abs(f.depth_mm - g.depth_mm)
     assert diff.mean() < 0.003 and diff.max() < 0.05   # ... which the reconstruction no longer sees
-    recess, _ = _masks()
-    assert f.depth_mm[recess].mean() < -0.1
+    recess, face = _masks()
+    dip_mm = f.depth_mm[recess].mean() - f.depth_mm[face].mean()
+    true_dip_mm = f.true_depth_mm[recess].mean() - f.true_depth_mm[face].mean()
+    assert true_dip_mm < -0.05 and dip_mm == pytest.approx(true_dip_mm, rel=0.25)
     # without the correction, the same calibration reads mm of phantom relief
     cal = sensor_calibration(PARAMS)
     gx, gy = cal.gradients(f.rgb, f.background_rgb)

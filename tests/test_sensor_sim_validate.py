@@ -119,6 +119,12 @@ def test_cli_validate_produces_the_realism_and_reconstruction_figures():
     assert rec["simulated_presses"]["n"] == 24 and rec["real_presses"]["n"] == 24
     for row in (rec["simulated_presses"], rec["real_presses"]):
         assert 0 < row["cap_depth_mae_mm"] < 0.5 and 0.5 < row["sphere_radius_mm_mean"] < 4
+    # the same calibration method reads a ball press of either kind as the ball away from the
+    # contact's edge (labels trusted to the edge taught the simulated sensor's table 1.8x there)
+    slopes = r["slopes"]
+    for kind in ("simulated_presses", "real_presses"):
+        inner, middle, _ = slopes[kind]
+        assert 0.85 < inner < 1.25 and 0.85 < middle < 1.15, (kind, slopes[kind])
     res = runner.invoke(app, ["sim", "validate", "--sensor-model", "nope"])
     assert res.exit_code != 0 and "--sensor-model" in res.output + str(res.exception)
 

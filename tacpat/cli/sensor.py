@@ -75,13 +75,21 @@ def calibrate_cmd(
     bin_size: Annotated[
         float, typer.Option("--bin-size", help="lookup cell width, colour units")
     ] = 4.0,
+    radius_reduction_mm: Annotated[
+        float | None,
+        typer.Option(
+            "--radius-reduction-mm",
+            help="trust the ball's slope only this far inside each labelled contact circle "
+            "(default 0.25: GelSight's own 4 px at 0.0634 mm/px)",
+        ),
+    ] = None,
     config: Annotated[str | None, typer.Option("--config", help="path to line_config.yaml")] = None,
     as_json: Annotated[
         bool, typer.Option("--json", help="print the summary as JSON on stdout")
     ] = False,
 ) -> None:
     """Build the colour -> gradient calibration from ball presses of known radius."""
-    from tacpat.sensor.calibration import calibrate, save_calibration
+    from tacpat.sensor.calibration import RADIUS_REDUCTION_MM, calibrate, save_calibration
 
     presses = _load_presses(path, background, select)
     if mm_per_px is None:
@@ -95,7 +103,10 @@ def calibrate_cmd(
                 f"--mm-per-px for their pixel pitch"
             )
         mm_per_px = sensor.mm_per_px
-    report = calibrate(presses, ball_radius_mm, mm_per_px, bin_size=bin_size)
+    if radius_reduction_mm is None:
+        radius_reduction_mm = RADIUS_REDUCTION_MM
+    report = calibrate(presses, ball_radius_mm, mm_per_px, bin_size=bin_size,
+                       radius_reduction_mm=radius_reduction_mm)
     save_calibration(report.calibration, out)
     summary = {
         "out": str(out),
@@ -107,6 +118,7 @@ def calibrate_cmd(
         "image_size_px": [presses.shape_hw[1], presses.shape_hw[0]],
         "mm_per_px": mm_per_px,
         "ball_radius_mm": ball_radius_mm,
+        "radius_reduction_mm": radius_reduction_mm,
     }
     if as_json:
         typer.echo(json.dumps(summary))

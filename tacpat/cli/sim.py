@@ -140,13 +140,15 @@ def validate_cmd(
     """Render the real ball presses of a GelSight and compare with the real images.
 
     Then (default) reconstruct depth from colour with the simulated sensor's own calibration on
-    new simulated presses and on the real presses, at 320x240, and compare both with the balls.
+    new simulated presses and on the real presses, at 320x240, and compare both with the balls;
+    and read each kind's slopes with a calibration made from the others of its kind.
     """
     from tacpat.progress import progress_bar
     from tacpat.sensor.sim import SimParams
     from tacpat.sensor.taxim_data import SENSOR_MODELS, load_ball_presses
     from tacpat.sensor.validate_sim import (
         reconstruction_agreement,
+        slope_agreement,
         validate,
         validate_taxim_reference,
     )
@@ -172,6 +174,9 @@ def validate_cmd(
         with progress_bar("reconstructing presses", 2, enabled=not as_json) as advance:
             result["reconstruction"] = reconstruction_agreement(SimParams(sensor_model=sensor_model),
                                                                 progress=advance)
+        with progress_bar("slopes read, held out", 1, enabled=not as_json) as advance:
+            result["slopes"] = slope_agreement(SimParams(sensor_model=sensor_model))
+            advance()
     if noise:
         from tacpat.sensor.validate_sim import noise_realism
 
@@ -214,6 +219,14 @@ def format_validation(result: dict) -> str:
             lines.append(f"{name:18s} {r['n']:3d} {r['press_depth_mm_mean']:9.3f} "
                          f"{r['peak_depth_error_mm_mean']:+12.3f} {r['cap_depth_mae_mm']:11.3f} "
                          f"{r['sphere_radius_mm_mean']:8.3f}+-{r['sphere_radius_mm_std']:.2f}")
+    sl = result.get("slopes")
+    if sl:
+        bands = "  ".join(f"{lo:g}-{hi:g}" for lo, hi in sl["bands"])
+        lines += ["", ("slope read from colour / the ball's slope, by band of the contact radius "
+                       "(each kind read by calibrations from its others, 4 folds; 1 = reads the ball):"),
+                  f"{'':18s} {bands}"]
+        for key, name in (("simulated_presses", "simulated (new)"), ("real_presses", "real")):
+            lines.append(f"{name:18s} " + "  ".join(f"{x:7.2f}" for x in sl[key]))
     nz = result.get("noise")
     if nz:
         lines += ["", (f"colour noise, frame to frame, std R,G,B after a Gaussian blur ({nz['mm_per_px']} "

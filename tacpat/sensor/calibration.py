@@ -6,8 +6,9 @@ Method (Johnson & Adelson 2009; Yuan et al. 2017; the calibration Taxim and gsro
    background frame.
 2. For each press, find the contact circle (centre ``c``, radius ``a`` in px): from labels when the
    data has them, else :func:`locate_ball_contact` finds it from the colour change.
-3. Inside the contact the gel takes the ball's shape, so its gradient is known: at a pixel ``p``
-   at distance ``d = |p - c|`` (px), with ``R_px = R / mm_per_px``,
+3. Inside the contact the gel takes the ball's shape, so its gradient is known (trusted from
+   ``radius_reduction_mm`` inside the labelled edge, as GelSight's own calibration does): at a
+   pixel ``p`` at distance ``d = |p - c|`` (px), with ``R_px = R / mm_per_px``,
    ``grad(depth) = -(p - c) / sqrt(R_px^2 - d^2)`` (depth is largest at the centre). Far outside
    the contact the gel is flat: gradient 0.
 4. Each such pixel's colour *difference* to the background (RGB, signed) is binned in a 3-D lookup
@@ -53,6 +54,10 @@ from tacpat.errors import TacpatError
 from tacpat.sensor.reconstruct import depth_mm_from_gradients
 
 CALIBRATION_FORMAT = "tacpat.colour_lut.v1"
+#: A press's labelled contact circle is trusted only this far inside its edge (GelSight's own
+#: calibration, gs_sdk ``prepare_data.py``, reduces the labelled radius by 4 px at the Mini's
+#: 0.0634 mm/px). Near the edge the gel leaves the ball: the ball's slope there is not the gel's.
+RADIUS_REDUCTION_MM = 0.25
 #: Anchor positions of a new calibration's position-dependent tables, (rows, columns).
 ANCHORS = (7, 9)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -595,6 +600,7 @@ def calibrate(
     flat_field: bool = True,
     anchors: tuple[int, int] | None = ANCHORS,
     anchor_prior: float = 2.0,
+    radius_reduction_mm: float = RADIUS_REDUCTION_MM,
 ) -> CalibrationReport:
     """Build the colour -> gradient lookup table from ball presses of a known radius.
 
@@ -622,6 +628,12 @@ def calibrate(
         distance to the anchor (sigma: the anchors' spacing), plus ``anchor_prior`` samples' worth
         of the global table's value, which a cell the presses near the anchor did not reach keeps.
         Press all over the gel: where no press came near, the table is the global one.
+    radius_reduction_mm : only pixels at least this far inside the labelled contact circle are
+        taken as the ball's slope (the ring between them and ``flat_ring_factor`` radii is not
+        used). The gel leaves the ball before the contact's edge, so there the ball's slope is
+        steeper than the gel's, and those samples would teach the table that gentle-slope colours
+        mean steep slopes. Default: GelSight's own 4 px at 0.0634 mm/px. Measured in
+        docs/sensor_sim.md ("The calibration's labels near the contact edge").
 
     A press whose contact cannot be found or is implausible is skipped (and reported), the
     others go on; at least one usable press is needed.
@@ -631,7 +643,10 @@ def calibrate(
             f"ball radius ({ball_radius_mm} mm), mm per px ({mm_per_px}) and bin "
             f"size ({bin_size}) must be positive"
         )
+    if not radius_reduction_mm >= 0:
+        raise TacpatError(f"radius reduction ({radius_reduction_mm} mm) must be >= 0")
     ball_radius_px = ball_radius_mm / mm_per_px
+    radius_reduction_px = radius_reduction_mm / mm_per_px
     h, w = presses.shape_hw
     vv, uu = np.mgrid[0:h, 0:w]
     stride = (uu % flat_stride_px == 0) & (vv % flat_stride_px == 0)
@@ -645,6 +660,10 @@ def calibrate(
             else:
                 centre, radius = locate_ball_contact(rgb, presses.background_rgb)
             gx, gy, inside = ball_gradients((h, w), centre, radius, ball_radius_px)
+            if radius - radius_reduction_px < 2.0:
+                raise TacpatError(
+                    f"contact radius {radius:.1f} px leaves no trusted pixels after the "
+                    f"{radius_reduction_mm} mm radius reduction; press deeper")
         except TacpatError as exc:
             skipped.append((name, str(exc)))
             continue
@@ -652,7 +671,8 @@ def calibrate(
         d2 = (uu - centre[0]) ** 2 + (vv - centre[1]) ** 2
         flat = (d2 > (flat_ring_factor * radius) ** 2) & stride
         noises.append(noise_level(diff[d2 > (flat_ring_factor * radius) ** 2][:, None, :]))
-        take = inside | flat
+        trusted = d2 < (radius - radius_reduction_px) ** 2
+        take = (inside & trusted) | flat
         diffs.append(diff[take])
         grads.append(np.column_stack([gx[take], gy[take]]))
         where.append(np.column_stack([uu[take], vv[take]]).astype(np.float32))

@@ -278,6 +278,54 @@ def press_depth_errors(cal, presses, ball_radius_mm: float) -> dict:
             "sphere_radius_mm_std": round(float(np.std(spheres)), 3)}
 
 
+#: Bands of a ball press's contact (fractions of its labelled radius) for :func:`slope_ratios`.
+SLOPE_BANDS = ((0.2, 0.5), (0.5, 0.8), (0.8, 1.0))
+
+
+def slope_ratios(cal, presses, ball_radius_mm: float) -> list[float]:
+    """Slope read from colour over the ball's slope, per band of the contact (:data:`SLOPE_BANDS`).
+
+    Per press and band: the median slope magnitude the calibration reads there over the median of
+    the ball's slope the label implies; the medians over the presses are returned. 1 everywhere:
+    the lookup reads a ball press as the ball. A ratio above 1 inside and below 1 at the edge is
+    what labels steeper than the gel near the contact's edge teach the table (docs/sensor_sim.md).
+    """
+    from tacpat.sensor.calibration import ball_gradients
+
+    h, w = presses.shape_hw
+    v, u = np.mgrid[:h, :w]
+    rows = []
+    for i in range(len(presses)):
+        gx, gy = cal.gradients(presses.rgb[i], presses.background_rgb)
+        c, a_px = presses.centre_px[i], float(presses.radius_px[i])
+        lx, ly, inside = ball_gradients((h, w), c, a_px, ball_radius_mm / cal.mm_per_px)
+        read, ball = np.hypot(gx, gy), np.hypot(lx, ly)
+        frac = np.hypot(u - c[0], v - c[1]) / a_px
+        rows.append([float(np.median(read[band]) / np.median(ball[band]))
+                     for band in (inside & (frac >= lo) & (frac < hi) for lo, hi in SLOPE_BANDS)])
+    return [round(float(x), 3) for x in np.median(rows, axis=0)]
+
+
+def held_out_slope_ratios(presses, ball_radius_mm: float, mm_per_px: float,
+                          n_folds: int = 4) -> list[float]:
+    """:func:`slope_ratios` of presses read by calibrations made from the others (held out).
+
+    Press ``i`` is in fold ``i % n_folds`` and is read by the default
+    :func:`~tacpat.sensor.calibration.calibrate` of the other folds. Run on the real presses with
+    their own calibrations and on simulated presses with theirs, it compares how the same method
+    reads each kind: an honest simulator makes the two agree.
+    """
+    from tacpat.sensor.calibration import calibrate
+
+    rows = []
+    for fold in range(n_folds):
+        test = [i for i in range(len(presses)) if i % n_folds == fold]
+        train = [i for i in range(len(presses)) if i % n_folds != fold]
+        cal = calibrate(presses.subset(train), ball_radius_mm, mm_per_px).calibration
+        rows += [slope_ratios(cal, presses.subset([i]), ball_radius_mm) for i in test]
+    return [round(float(x), 3) for x in np.median(rows, axis=0)]
+
+
 def reconstruction_agreement(params: SimParams | None = None, n_sim_presses: int = 24,
                              progress=None) -> dict:
     """Depth errors of the simulated sensor's reconstruction on simulated vs real ball presses.
@@ -308,6 +356,26 @@ def reconstruction_agreement(params: SimParams | None = None, n_sim_presses: int
     return {"sensor_model": params.sensor_model, "calibration_source": params.calibration_source,
             "shape_hw": list(params.shape_hw), "mm_per_px": params.mm_per_px,
             "simulated_presses": sim, "real_presses": real}
+
+
+def slope_agreement(params: SimParams | None = None, n_sim_presses: int = 24) -> dict:
+    """:func:`held_out_slope_ratios` on simulated presses of ``params``' sensor and on its real ones.
+
+    Each kind is read by calibrations made from its own others (four folds).
+    """
+    from tacpat.sensor.sim_calibration import (
+        SIM_BALL_DIAMETER_MM,
+        ball_diameter_mm,
+        real_ball_presses_on_grid,
+        simulated_ball_presses,
+    )
+
+    params = params or SimParams()
+    sim = held_out_slope_ratios(simulated_ball_presses(params, n_sim_presses, seed=7),
+                                0.5 * SIM_BALL_DIAMETER_MM, params.mm_per_px)
+    real = held_out_slope_ratios(real_ball_presses_on_grid(params),
+                                 0.5 * ball_diameter_mm(params.sensor_model), params.mm_per_px)
+    return {"bands": [list(b) for b in SLOPE_BANDS], "simulated_presses": sim, "real_presses": real}
 
 
 # ---------------------------------------------------------------------------------------------
