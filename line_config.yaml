@@ -61,7 +61,7 @@ perception:                   # docs/perception.md
   segmenter: classical        # classical | fastsam (needs local weights: fastsam_weights)
   contact_sigmas: 8.0         # contact: colour change to the background > this x the frame's colour noise
   recess_sigmas: 6.0          # low: relative height below the local face by > this x the face's height noise
-  recess_min_mm: 0.015        # ... and by more than this (mm)
+  recess_min_mm: 0.010        # ... and by more than this (mm)
   boundary_fraction: 0.15     # pattern outline: this share of the way from the local face to the local floor
   floor_radius_mm: 0.5        # local floor: the lowest relief within this radius (mm)
   dilate_mm: 0.0              # elliptical dilation of library masks

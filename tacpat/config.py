@@ -101,7 +101,7 @@ class PerceptionConfig(_Section):
     fastsam_weights: Path | None = None          # local FastSAM .pt file (optional segmenter)
     contact_sigmas: float = Field(8.0, gt=0)      # contact: colour change > this x the frame's colour noise
     recess_sigmas: float = Field(6.0, gt=0)       # low: below the local face by > this x its height noise
-    recess_min_mm: float = Field(0.015, ge=0)     # ... and by more than this
+    recess_min_mm: float = Field(0.010, ge=0)     # ... and by more than this
     boundary_fraction: float = Field(0.15, gt=0, lt=1)  # outline: this share of the way to the local floor
     floor_radius_mm: float = Field(0.5, gt=0)     # local floor: lowest relief within this radius
     dilate_mm: float = Field(0.0, ge=0)          # elliptical dilation of library masks

@@ -169,7 +169,7 @@ class ClassicalSegmenter:
     contact_trend_mm: float = 2.5
     min_contact_mm2: float = 0.2
     recess_sigmas: float = 6.0
-    recess_min_mm: float = 0.015
+    recess_min_mm: float = 0.010
     boundary_fraction: float = 0.15
     floor_radius_mm: float = 0.5
     min_step_fraction: float = 0.05
@@ -497,7 +497,7 @@ def _robust_trend(a: np.ndarray, scale_px: float) -> np.ndarray:
 
 
 def face_surface(depth: np.ndarray, mm_per_px: float, ball_radius_mm: float = 100.0,
-                 min_mm: float = 0.015, reach_mm: float = 10.0) -> tuple[np.ndarray, tuple, float]:
+                 min_mm: float = 0.010, reach_mm: float = 10.0) -> tuple[np.ndarray, tuple, float]:
     """The face under the gel: (H, W) float32 height, the plane (a, b, c), and the height noise, mm.
 
     The face is the upper envelope of the height map (recesses and the free gel beyond the part are
