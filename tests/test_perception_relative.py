@@ -180,6 +180,16 @@ def test_a_pattern_whose_far_walls_meet_the_end_of_a_domed_gels_contact_is_read(
     assert r.segmentation.window[truth].mean() > 0.9                # measured 0.93 and 1.0 (0.26, 1.0 before)
 
 
+@pytest.mark.parametrize("index", [28, 64])
+def test_a_pattern_near_the_end_of_a_domed_gels_contact_is_read_on_the_corrected_reconstruction(index):
+    # The second GelSight's grasps 28 and 64 (seed 0), patterns 3.5-3.9 mm from the view's centre:
+    # refused as "pattern incomplete" at loss 0.146 / 0.166 while the calibration trusted its ball
+    # presses up to the contact's edge and read gentle slopes 1.8 x too steep. With the radius
+    # reduction (docs/sensor_sim.md) they are read: measured 0.013 / 0.017 mm, 0.17 / 0.19 deg off.
+    _, g, _, r = _campaign_identification("gelsight", index)
+    _assert_read_at_grasp(r, g)
+
+
 def test_a_winner_slid_inside_the_view_from_an_imprint_running_off_its_border_is_not_trusted():
     # 10 % outside the view, grasp 16 (seed 0): the imprint runs off the image's border, and the
     # best alignment slid the right pattern inwards until it lay inside the view, 0.39 mm off. The
