@@ -633,7 +633,7 @@ def calibrate(
         used). The gel leaves the ball before the contact's edge, so there the ball's slope is
         steeper than the gel's, and those samples would teach the table that gentle-slope colours
         mean steep slopes. Default: GelSight's own 4 px at 0.0634 mm/px. Measured in
-        docs/sensor_sim.md ("The calibration's labels near the contact edge").
+        docs/sensor_sim.md ("The labels near the contact's edge").
 
     A press whose contact cannot be found or is implausible is skipped (and reported), the
     others go on; at least one usable press is needed.
