@@ -659,7 +659,7 @@ def calibrate(
                 centre, radius = presses.centre_px[i], float(presses.radius_px[i])
             else:
                 centre, radius = locate_ball_contact(rgb, presses.background_rgb)
-            gx, gy, inside = ball_gradients((h, w), centre, radius, ball_radius_px)
+            gx, gy, _ = ball_gradients((h, w), centre, radius, ball_radius_px)
             if radius - radius_reduction_px < 2.0:
                 raise TacpatError(
                     f"contact radius {radius:.1f} px leaves no trusted pixels after the "
@@ -669,10 +669,11 @@ def calibrate(
             continue
         diff = colour_difference(rgb, presses.background_rgb, blur_sigma_px, flat_field=flat_field)
         d2 = (uu - centre[0]) ** 2 + (vv - centre[1]) ** 2
-        flat = (d2 > (flat_ring_factor * radius) ** 2) & stride
-        noises.append(noise_level(diff[d2 > (flat_ring_factor * radius) ** 2][:, None, :]))
-        trusted = d2 < (radius - radius_reduction_px) ** 2
-        take = (inside & trusted) | flat
+        far = d2 > (flat_ring_factor * radius) ** 2
+        flat = far & stride
+        noises.append(noise_level(diff[far][:, None, :]))
+        trusted = d2 < (radius - radius_reduction_px) ** 2   # inside the contact, off its edge
+        take = trusted | flat
         diffs.append(diff[take])
         grads.append(np.column_stack([gx[take], gy[take]]))
         where.append(np.column_stack([uu[take], vv[take]]).astype(np.float32))
