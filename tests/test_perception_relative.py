@@ -203,8 +203,8 @@ def test_a_winner_slid_inside_the_view_from_an_imprint_running_off_its_border_is
     r = identify_segmented(f, with_halo, lib, config=cfg)
     assert not r.identified and "would lie inside the view" in r.reason
     # With the halo taken out the winner no longer lies inside; what is left of the halo still
-    # pulls it inwards: among a job's 100 candidates it is read 0.20 mm and 1.3 deg off (the
-    # campaign's xy p95 is 0.044 mm).
+    # pulls it inwards: among a job's 100 candidates it is read 0.126 mm and 1.2 deg off (0.20 mm
+    # before the calibration's radius reduction; the campaign's xy p95 is 0.044 mm).
     r = identify_segmented(f, _segmenter(cfg.perception).segment(f), lib, config=cfg)
     assert not r.identified or np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.25, (r.x_mm, r.y_mm)
 
@@ -276,11 +276,13 @@ def test_the_halo_beside_an_imprint_the_view_cuts_is_not_taken_as_pattern(campai
     # Where the view cuts an imprint, the reconstruction bends the face down beside the pattern
     # (0.05 mm deep 0.1-0.2 mm out; in full view 0.00) and the outline level took a band of it:
     # 15 / 9 % of the pattern's area beyond its raster, the grasp's pose pulled off (30 % outside,
-    # grasp 85: 0.22 mm). That band has little slope; a wall is steep.
+    # grasp 85: 0.22 mm). That band has little slope; a wall is steep. (Figures of the twelfth
+    # session; the calibration's radius reduction roughly halved the halo, and with the rule off
+    # these grasps still take 0.144 / 0.088 extra.)
     seg, truth = _campaign_segmentation(campaign, index)
     truth &= seg.window
     assert seg.reason is None and seg.incomplete
     extra = (seg.mask & ~truth).sum() / truth.sum()
     missed = (truth & ~seg.mask).sum() / truth.sum()
-    assert extra < most_extra, extra   # measured 0.082 / 0.060 (0.153 / 0.093 before)
-    assert missed < 0.05, missed       # measured 0.021 / 0.026 (0.010 / 0.025 before)
+    assert extra < most_extra, extra   # measured 0.102 / 0.060 (0.153 / 0.093 without the rule)
+    assert missed < 0.05, missed       # measured 0.016 / 0.029 (0.010 / 0.025 without the rule)
