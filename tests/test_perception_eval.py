@@ -25,6 +25,20 @@ def test_outside_campaign_places_the_requested_share_outside():
         assert abs(share - 0.20) < 0.02
 
 
+def test_an_outside_grasp_names_the_edge_of_the_view_its_pattern_runs_off():
+    lib = load_library()
+    half_w, half_h = 160 * 0.0634, 120 * 0.0634
+    grasps = make_grasps("outside20", lib, 40, seed=1, shape_hw=(240, 320), mm_per_px=0.0634)
+    assert {g.outside_side for g in grasps} == {"right", "left", "bottom", "top"}
+    for g in grasps:
+        # the pattern's centre lies nearest the edge named (image axes: +y is down)
+        nearest = min((("right", half_w - g.x_mm), ("left", half_w + g.x_mm), ("bottom", half_h - g.y_mm),
+                       ("top", half_h + g.y_mm)), key=lambda kv: kv[1])[0]
+        assert g.outside_side == nearest
+    assert all(g.outside_side == "" for g in make_grasps("default", lib, 5, seed=1, shape_hw=(240, 320),
+                                                          mm_per_px=0.0634))
+
+
 def test_grasps_are_reproducible_and_cover_the_library():
     lib = load_library()
     a = make_grasps("default", lib, 50, seed=3, shape_hw=(240, 320), mm_per_px=0.0634)
@@ -81,6 +95,11 @@ def test_tiny_evaluation_writes_results_summary_and_plots(tmp_path):
         assert s["grasps"] == n
         assert s["identified_correct"] + s["rejected"] + s["identified_wrong"] == n
         assert s["identified_wrong"] == 0
+    by_side = summary["campaigns"]["outside20"]["by_outside_side"]
+    assert sum(v["grasps"] for v in by_side.values()) == 3
+    assert sum(v["identified_correct"] for v in by_side.values()) == summary["campaigns"]["outside20"][
+        "identified_correct"]
+    assert "by_outside_side" not in summary["campaigns"]["default"]
     d = summary["campaigns"]["default"]
     assert d["identified_correct"] >= 2
     # The diagnosis beside: the same frames with the simulator's exact indentation as depth.

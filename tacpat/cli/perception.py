@@ -120,6 +120,9 @@ def format_summary_table(summary: dict) -> str:
             f"{name:<14}{s['grasps']:>7}{s['share_correct']:>8.1%}{s['identified_wrong']:>6}"
             f"{xy.get('p95', nan):>8.3f}{xy.get('max', nan):>8.3f}{th.get('p95', nan):>7.2f}{th.get('max', nan):>7.2f} | "
             f"{exact}  {rej}")
+        if s.get("by_outside_side"):
+            lines.append(f"{'':<14}identified by the edge the pattern runs off: " + ", ".join(
+                f"{side} {v['identified_correct']}/{v['grasps']}" for side, v in s["by_outside_side"].items()))
     return "\n".join(lines)
 
 

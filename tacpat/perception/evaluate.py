@@ -89,6 +89,7 @@ class Grasp:
     tilt_y_deg: float = 0.0
     noise_scale: float = 1.0
     outside_target: float = 0.0
+    outside_side: str = ""   # the view's edge an outside campaign's grasp runs off (OUTSIDE_SIDES)
     seed: int = 0
 
 
@@ -101,6 +102,11 @@ def outside_fraction(triangles_mm: np.ndarray, pose: tuple[float, float, float],
     inside = big[pad:pad + h, pad:pad + w].sum()
     total = big.sum()
     return float(1.0 - inside / total) if total else 0.0
+
+
+#: The view's edges an outside campaign runs its patterns off, by :func:`_place_outside`'s direction
+#: (image axes: u to the right, v down).
+OUTSIDE_SIDES = ("right", "left", "bottom", "top")
 
 
 def _place_outside(triangles_mm, theta_deg: float, target: float, direction: int, along_mm: float,
@@ -155,7 +161,7 @@ def make_grasps(campaign: str, library, n: int, seed: int, shape_hw: tuple[int, 
             direction, along = int(rng.integers(4)), float(rng.uniform(-1.5, 1.5))
             x, y = _place_outside(library.by_id(int(pid)).triangles_mm, theta, frac, direction, along,
                                   shape_hw, mm_per_px)
-            g.update(x_mm=float(x), y_mm=float(y), outside_target=frac)
+            g.update(x_mm=float(x), y_mm=float(y), outside_target=frac, outside_side=OUTSIDE_SIDES[direction])
         elif drawn_as == "tilt":
             mag, axis = rng.uniform(1.0, 2.0), rng.uniform(0, 2 * np.pi)
             g.update(tilt_x_deg=float(mag * np.cos(axis)), tilt_y_deg=float(mag * np.sin(axis)))
@@ -414,6 +420,12 @@ def summarize(df: pd.DataFrame) -> dict:
     for k in ("ms_segment", "ms_classify", "ms_register", "ms_total"):
         if k in df:
             s.setdefault("timings_ms", {})[k[3:]] = _stats(df[k])
+    if "outside_side" in df and (df["outside_side"].fillna("") != "").any():
+        # Per edge of the view the pattern runs off: the simulated Mini's colour response is not the
+        # same at every edge (docs/perception.md, "The edges of the view"), so the shares differ.
+        s["by_outside_side"] = {str(side): {"grasps": len(g), "identified_correct": int(correct[g.index].sum()),
+                                            "share_correct": float(correct[g.index].mean())}
+                                for side, g in df.groupby("outside_side") if side}
     rej = df.loc[~ident]
     s["rejected_patterns"] = {int(p): str(r) for p, r in rej[["pattern_id", "reason"]].itertuples(index=False)}
     if "exact_status" in df:
