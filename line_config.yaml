@@ -38,6 +38,8 @@ sensor:
     marker_radius_mm: 0.2
     supersample: 8            # sub-pixels per axis when rasterising the engraving outline
     lookup_reference: flat    # flat | taxim (see docs)
+    lookup_position: taxim    # taxim: Taxim's fit of position over the whole view (extrapolated
+                              # beyond its presses) | presses: as at the presses, everywhere (docs)
     depth_mode: reconstructed # reconstructed: depth from colour, as a real sensor; exact: diagnosis only
     blur_sigma_mm: 0.0        # measurement blur (optics, coating) of what the camera sees, mm
     recess_fill: null         # how far the gel enters a recess, fraction of press depth; null: model's own

@@ -59,6 +59,7 @@ class SimSensorConfig(_Section):
     marker_radius_mm: float = Field(0.2, gt=0)
     supersample: int = Field(8, ge=1, le=32)
     lookup_reference: Literal["flat", "taxim"] = "flat"
+    lookup_position: Literal["taxim", "presses"] = "taxim"  # where the lookup is evaluated (docs)
     depth_mode: Literal["reconstructed", "exact"] = "reconstructed"  # exact: diagnosis only
     blur_sigma_mm: float = Field(0.0, ge=0)       # measurement blur of optics and coating
     recess_fill: float | None = Field(None, ge=0, le=1)  # None: the elastic model's own

@@ -88,10 +88,34 @@ def test_params_come_from_line_config_and_bad_values_are_refused():
         SimParams(press_depth_mm=-1.0)
     with pytest.raises(TacpatError, match="lookup_reference"):
         SimParams(lookup_reference="nope")
+    with pytest.raises(TacpatError, match="lookup_position"):
+        SimParams(lookup_position="nope")
     with pytest.raises(TacpatError, match="surface map shape"):
         render_surface(np.zeros((10, 10), np.float32), params=PARAMS)
     with pytest.raises(TacpatError, match="non-finite"):
         render_surface(np.full(render_grid(PARAMS).padded_hw, np.nan, np.float32), params=PARAMS)
+
+
+def _plane_colour_change(params: SimParams, slope: float) -> np.ndarray:
+    """|colour change| (H, W) of the gel pressed into a plane rising along +x by ``slope``."""
+    from tacpat.sensor.sim import _optics, shading_rgb
+
+    optics = _optics(params.shape_hw, params.mm_per_px, params.lookup_reference, params.marker_pitch_mm,
+                     params.marker_radius_mm, params.sensor_model, params.lookup_position)
+    u = np.arange(params.width_px, dtype=np.float32)[None, :].repeat(params.height_px, 0)
+    return np.linalg.norm(shading_rgb(slope * u * np.float32(params.mm_per_px), params.mm_per_px, optics), axis=2)
+
+
+def test_the_lookup_is_weak_at_the_right_edge_where_taxims_fit_extrapolates_and_even_at_the_presses_spot():
+    # Taxim's lookup is a quadratic in pixel position fitted on presses near the gel's centre: over
+    # the view's right edge it is extrapolated, and a slope there barely changes the colour.
+    taxim = _plane_colour_change(PARAMS, 0.2)
+    centre, right = taxim[60:180, 145:175].mean(), taxim[60:180, -30:].mean()
+    assert right < 0.5 * centre
+    # lookup_position "presses": the table as at the presses, at every pixel.
+    even = _plane_colour_change(SimParams(lookup_position="presses"), 0.2)[:, 1:-1]  # no neighbour at the ends
+    assert even.std() < 0.02 * even.mean()
+    assert abs(even.mean() - centre) < 0.5 * centre  # the presses lie near the view's centre
 
 
 def test_unknown_sim_config_key_is_an_error(tmp_path):

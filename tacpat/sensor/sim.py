@@ -100,6 +100,15 @@ class SimParams:
         "flat": colour change relative to the lookup at zero slope, so an untouched or evenly
         pressed flat gel shows the background exactly (measured closer to the real presses);
         "taxim": the table as Taxim applies it (its zero-slope bin adds a colour everywhere).
+    lookup_position : "taxim" or "presses"
+        Where on the gel the lookup is evaluated. "taxim": at each pixel's own position (Taxim's
+        quadratic in pixel position, over the whole view). The table was fitted on real presses
+        near the gel's centre (the Mini's 24 at two spots 15 px apart, their contacts covering
+        about a fifth of the image's width), so across most of the view this extrapolates the
+        fit; it makes the colour response weak at the view's right and bottom edges (a slope of
+        0.2 along x: 3.5-6 levels at the right edge against 17-20 at the centre). "presses": the table as at the presses' mean position, at every pixel (the same
+        response everywhere; no extrapolation). Neither is measured on a real sensor: a
+        sensitivity of the simulator, docs/sensor_sim.md.
     sensor_id : str
         Written into each frame ("" = "sim:gelsight_mini" or "sim:gelsight" by ``sensor_model``).
     depth_mode : "reconstructed" or "exact"
@@ -147,6 +156,7 @@ class SimParams:
     marker_radius_mm: float = 0.2
     supersample: int = 8
     lookup_reference: Literal["flat", "taxim"] = "flat"
+    lookup_position: Literal["taxim", "presses"] = "taxim"
     sensor_id: str = ""
     depth_mode: Literal["reconstructed", "exact"] = "reconstructed"
     blur_sigma_mm: float = 0.0
@@ -177,6 +187,7 @@ class SimParams:
              "marker_pitch_mm must exceed the marker diameter"),
             (1 <= self.supersample <= 32, "supersample must be 1..32"),
             (self.lookup_reference in ("flat", "taxim"), "lookup_reference must be 'flat' or 'taxim'"),
+            (self.lookup_position in ("taxim", "presses"), "lookup_position must be 'taxim' or 'presses'"),
             (self.depth_mode in ("reconstructed", "exact"),
              "depth_mode must be 'reconstructed' or 'exact'"),
             (np.isfinite(self.blur_sigma_mm) and self.blur_sigma_mm >= 0, "blur_sigma_mm must be >= 0"),
@@ -204,6 +215,7 @@ class SimParams:
                   "press_depth_mm": sim.press_depth_mm, "lighting_drift": sim.lighting_drift,
                   "marker_pitch_mm": sim.marker_pitch_mm, "marker_radius_mm": sim.marker_radius_mm,
                   "supersample": sim.supersample, "lookup_reference": sim.lookup_reference,
+                  "lookup_position": sim.lookup_position,
                   "depth_mode": sim.depth_mode, "blur_sigma_mm": sim.blur_sigma_mm,
                   "recess_fill": sim.recess_fill, "noise_scale": sim.noise_scale,
                   "sensor_model": sim.sensor_model, "calibration_source": sim.calibration_source,
@@ -546,7 +558,8 @@ class _Optics:
 
 @lru_cache(maxsize=8)
 def _optics(shape_hw: tuple[int, int], mm_per_px: float, lookup_reference: str,
-            marker_pitch_mm: float, marker_radius_mm: float, sensor_model: str = "mini") -> _Optics:
+            marker_pitch_mm: float, marker_radius_mm: float, sensor_model: str = "mini",
+            lookup_position: str = "taxim") -> _Optics:
     cal = load_taxim_calibration(sensor_model)
     h, w = shape_hw
     x_mm, y_mm = grid_xy_mm(shape_hw, mm_per_px)
@@ -561,6 +574,11 @@ def _optics(shape_hw: tuple[int, int], mm_per_px: float, lookup_reference: str,
     bg = cv2.remap(bg, u_cal, v_cal, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     # Taxim evaluates the quadratic at pixel positions 0..W-1 of the calibration grid (pixel index).
     xf, yf = u_cal.ravel().astype(np.float64), v_cal.ravel().astype(np.float64)
+    if lookup_position == "presses":  # the table as where it was fitted, everywhere (SimParams)
+        from tacpat.sensor.taxim_data import load_ball_presses
+
+        u0, v0 = np.mean([p.centre_px for p in load_ball_presses(sensor_model)], axis=0)
+        xf, yf = np.full_like(xf, u0), np.full_like(yf, v0)
     features = np.stack([xf * xf, yf * yf, xf * yf, xf, yf, np.ones_like(xf)], axis=1)
     n = cal.n_bins
     poly = cal.poly_rgb
@@ -716,7 +734,8 @@ def render_colour(surface_z_mm: np.ndarray, *, params: SimParams,
                                      recess_fraction=recess_fraction, recess_depth_mm=recess_depth_mm,
                                      recess_fill=params.recess_fill)
     optics = _optics(params.shape_hw, params.mm_per_px, params.lookup_reference,
-                     params.marker_pitch_mm, params.marker_radius_mm, params.sensor_model)
+                     params.marker_pitch_mm, params.marker_radius_mm, params.sensor_model,
+                     params.lookup_position)
     seen = indentation
     if params.blur_sigma_mm > 0:
         # measurement blur: what the camera sees of the gel is softened, the gel itself is not

@@ -176,7 +176,7 @@ def calibration_key(params: SimParams) -> dict:
         noise = ({"noise_std_rgb": [round(s * params.noise_scale, 6) for s in params.noise_std_rgb]}
                  if params.noise_model == "white" else
                  {"noise_model": noise_model(params).scaled(params.noise_scale).key()})
-        key.update(lookup_reference=params.lookup_reference, **noise,
+        key.update(lookup_reference=params.lookup_reference, lookup_position=params.lookup_position, **noise,
                    blur_sigma_mm=params.blur_sigma_mm, marker_pitch_mm=params.marker_pitch_mm,
                    marker_radius_mm=params.marker_radius_mm, n_presses=N_PRESSES, seed=_SEED,
                    centre_span=CENTRE_SPAN[params.sensor_model],
