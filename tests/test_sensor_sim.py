@@ -98,10 +98,9 @@ def test_params_come_from_line_config_and_bad_values_are_refused():
 
 def _plane_colour_change(params: SimParams, slope: float) -> np.ndarray:
     """|colour change| (H, W) of the gel pressed into a plane rising along +x by ``slope``."""
-    from tacpat.sensor.sim import _optics, shading_rgb
+    from tacpat.sensor.sim import optics_for, shading_rgb
 
-    optics = _optics(params.shape_hw, params.mm_per_px, params.lookup_reference, params.marker_pitch_mm,
-                     params.marker_radius_mm, params.sensor_model, params.lookup_position)
+    optics = optics_for(params)
     u = np.arange(params.width_px, dtype=np.float32)[None, :].repeat(params.height_px, 0)
     return np.linalg.norm(shading_rgb(slope * u * np.float32(params.mm_per_px), params.mm_per_px, optics), axis=2)
 

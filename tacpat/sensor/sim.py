@@ -106,9 +106,10 @@ class SimParams:
         near the gel's centre (the Mini's 24 at two spots 15 px apart, their contacts covering
         about a fifth of the image's width), so across most of the view this extrapolates the
         fit; it makes the colour response weak at the view's right and bottom edges (a slope of
-        0.2 along x: 3.5-6 levels at the right edge against 17-20 at the centre). "presses": the table as at the presses' mean position, at every pixel (the same
-        response everywhere; no extrapolation). Neither is measured on a real sensor: a
-        sensitivity of the simulator, docs/sensor_sim.md.
+        0.2 along x: 3.5-6 levels at the right edge against 17-20 at the centre). "presses": the
+        table as at the presses' mean position, at every pixel (the same response everywhere; no
+        extrapolation). Neither is measured on a real sensor: a sensitivity of the simulator,
+        docs/sensor_sim.md.
     sensor_id : str
         Written into each frame ("" = "sim:gelsight_mini" or "sim:gelsight" by ``sensor_model``).
     depth_mode : "reconstructed" or "exact"
@@ -602,6 +603,12 @@ def _optics(shape_hw: tuple[int, int], mm_per_px: float, lookup_reference: str,
                    marker_gain=marker_gain, n_bins=n, zero_tilt_is_zero=lookup_reference == "flat")
 
 
+def optics_for(params: SimParams) -> _Optics:
+    """The optics (background, lookup) ``params`` render with (cached per distinct optics)."""
+    return _optics(params.shape_hw, params.mm_per_px, params.lookup_reference, params.marker_pitch_mm,
+                   params.marker_radius_mm, params.sensor_model, params.lookup_position)
+
+
 def shading_rgb(indentation_mm: np.ndarray, mm_per_px: float, optics: _Optics,
                 margin_px: int = 0, all_pixels: bool = False) -> np.ndarray:
     """Colour change (H, W, 3) float32, 0..255 units, of the gel's slopes via the lookup table.
@@ -733,9 +740,7 @@ def render_colour(surface_z_mm: np.ndarray, *, params: SimParams,
     indentation = gel_indentation_mm(z, params.mm_per_px, cal, exact_blur=reference_impl,
                                      recess_fraction=recess_fraction, recess_depth_mm=recess_depth_mm,
                                      recess_fill=params.recess_fill)
-    optics = _optics(params.shape_hw, params.mm_per_px, params.lookup_reference,
-                     params.marker_pitch_mm, params.marker_radius_mm, params.sensor_model,
-                     params.lookup_position)
+    optics = optics_for(params)
     seen = indentation
     if params.blur_sigma_mm > 0:
         # measurement blur: what the camera sees of the gel is softened, the gel itself is not
