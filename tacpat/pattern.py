@@ -68,4 +68,4 @@ def rasterize_mask(triangles_mm: np.ndarray, mm_per_px: float, shape_hw: tuple[i
     fixed = np.round(pts_px * (1 << _FILL_SHIFT_BITS)).astype(np.int32)
     img = np.zeros(shape_hw, dtype=np.uint8)
     cv2.fillPoly(img, list(fixed), 1, lineType=cv2.LINE_8, shift=_FILL_SHIFT_BITS)
-    return img.astype(bool)
+    return img.view(bool)  # 0/1 values: the buffer is the mask (no copy)

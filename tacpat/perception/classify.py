@@ -241,6 +241,13 @@ def unpack_cells(packed: np.ndarray, shape_hw: tuple[int, int]) -> np.ndarray:
     return out.ravel()[:h * w].reshape(h, w)
 
 
+# Cell code c (bit 0 sure, bit 1 possible) -> (c & 1) + (c >> 1) << 32: summed over a pose's pixels,
+# the low 32 bits count its sure pixels and the high ones its possible pixels.
+_COUNT_HIGH_SHIFT = 32
+_COUNT_LOW_MASK = (1 << _COUNT_HIGH_SHIFT) - 1
+_CODE_COUNT_WEIGHTS = np.array([0, 1, 1 << _COUNT_HIGH_SHIFT, (1 << _COUNT_HIGH_SHIFT) + 1], np.int64)
+
+
 def _cell_indices(uv_mm: np.ndarray, step_mm: float, geometry: tuple, x_mm: np.ndarray, y_mm: np.ndarray,
                   theta_deg: np.ndarray) -> np.ndarray:
     """Flat cell indices (B, N) int32 of sensor points ``uv_mm`` (2, N) float32 for B placed tables.
@@ -265,13 +272,15 @@ def _cell_indices(uv_mm: np.ndarray, step_mm: float, geometry: tuple, x_mm: np.n
     hi[0::2, 0], hi[1::2, 0] = np.subtract(w, 1), np.subtract(h, 1)
     # broadcast products, not a matrix product: BLAS threads waking for a (2B x 2) product cost more
     # than the product on a busy machine (measured)
-    ji = a[:, :1] * uv_mm[0]
-    ji += a[:, 1:] * uv_mm[1]
+    ji = np.multiply(a[:, :1], uv_mm[0])
+    ji += np.multiply(a[:, 1:], uv_mm[1], out=np.empty_like(ji))
     ji += off
-    np.maximum(ji, 0, out=ji)
-    np.minimum(ji, hi, out=ji)
+    np.clip(ji, 0, hi, out=ji)
     ji = ji.astype(np.int32)
-    return ji[1::2] * (np.asarray(w, np.int32).reshape(-1, 1)) + ji[0::2]
+    flat = ji[1::2]
+    flat *= np.asarray(w, np.int32).reshape(-1, 1)
+    flat += ji[0::2]
+    return flat
 
 
 def structuring_element(radius_px: int) -> np.ndarray | None:
@@ -314,8 +323,10 @@ def _raw_descriptor(profile: np.ndarray) -> np.ndarray:
 def mask_centroid_uv(mask: np.ndarray) -> np.ndarray:
     """(u, v) centroid of a mask (bool or 0/1) or of a weight image (float), px."""
     if mask.dtype == bool:
-        mask = mask.view(np.uint8)
-    m = cv2.moments(mask, binaryImage=mask.dtype == np.uint8)
+        # 0/1 values: the plain moments are the binary ones, and 2-3x faster (measured, 157 x 157)
+        m = cv2.moments(mask.view(np.uint8), binaryImage=False)
+    else:
+        m = cv2.moments(mask, binaryImage=mask.dtype == np.uint8)
     if m["m00"] == 0:
         raise TacpatError("empty mask has no centroid")
     return np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
@@ -756,14 +767,11 @@ class Scorer:
                 k = idx + start
                 return pool.take(k >> 2) >> ((k & 3) << 1).astype(np.uint8) & 3
         vals = codes_at(_cell_indices(imprint_uv, step, geometry, x, y, t))
-        # counts of the cell codes 0-3 (bit 0 sure, bit 1 possible) per pose
-        if b == 1:
-            codes = np.bincount(vals[0], minlength=4)[None, :]
-        else:
-            codes = np.bincount((vals + (4 * np.arange(b, dtype=np.int32))[:, None]).ravel(),
-                                minlength=4 * b).reshape(b, 4)
-        hit = (codes[:, 1] + codes[:, 3]) * weight
-        in_possible = (codes[:, 2] + codes[:, 3]) * weight
+        # per pose, the pixels in sure (code bit 0) and in possible (bit 1): both counts in one sum
+        # of a weight per code (faster than a bincount of the codes)
+        both = _CODE_COUNT_WEIGHTS.take(vals).sum(axis=1)
+        hit = (both & _COUNT_LOW_MASK) * weight
+        in_possible = (both >> _COUNT_HIGH_SHIFT) * weight
         if exact:  # |sure| as drawn at each pose (the expected count moves by a few % on grid-aligned edges)
             n_sure = self._sure_counts(lut, x, y, t)
         elif rows is not None:
