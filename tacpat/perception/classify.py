@@ -272,15 +272,13 @@ def _cell_indices(uv_mm: np.ndarray, step_mm: float, geometry: tuple, x_mm: np.n
     hi[0::2, 0], hi[1::2, 0] = np.subtract(w, 1), np.subtract(h, 1)
     # broadcast products, not a matrix product: BLAS threads waking for a (2B x 2) product cost more
     # than the product on a busy machine (measured)
-    ji = np.multiply(a[:, :1], uv_mm[0])
-    ji += np.multiply(a[:, 1:], uv_mm[1], out=np.empty_like(ji))
+    ji = a[:, :1] * uv_mm[0]
+    ji += a[:, 1:] * uv_mm[1]
     ji += off
-    np.clip(ji, 0, hi, out=ji)
+    np.maximum(ji, 0, out=ji)
+    np.minimum(ji, hi, out=ji)
     ji = ji.astype(np.int32)
-    flat = ji[1::2]
-    flat *= np.asarray(w, np.int32).reshape(-1, 1)
-    flat += ji[0::2]
-    return flat
+    return ji[1::2] * (np.asarray(w, np.int32).reshape(-1, 1)) + ji[0::2]
 
 
 def structuring_element(radius_px: int) -> np.ndarray | None:
