@@ -173,3 +173,35 @@ def test_an_index_built_by_several_processes_is_the_one_built_by_one(index, monk
     assert done == [(7, 40), (14, 40), (21, 40), (28, 40), (35, 40), (40, 40)]
     for name in ("pattern_ids", "area_px", "centroid_mm", "descriptors", "harmonics", "lut_pool", "lut_offset"):
         assert np.array_equal(getattr(two, name), getattr(index, name)), name
+
+
+def test_the_compiled_count_reads_the_cells_the_numpy_indices_give(index):
+    """The scorer counts codes with a compiled loop (no (poses x pixels) arrays); it must read the
+    very cells of the NumPy formula, to the bit, so that every loss and decision stays the same:
+    the same float32 arithmetic in the same order, the same clip and truncation."""
+    from tacpat.perception.classify import _cell_indices, _cell_maps, _code_counts
+
+    rng = np.random.default_rng(6)
+    # points over and far beyond a pattern (clipped to the table's empty border), and exactly on
+    # the pixel grid the scorer uses
+    grid = (np.arange(-60, 61) * np.float32(MM_PER_PX)).astype(np.float32)
+    uv = np.stack(np.meshgrid(grid, grid)).reshape(2, -1)
+    uv = np.ascontiguousarray(np.concatenate([uv, rng.uniform(-9, 9, (2, 500)).astype(np.float32)], axis=1))
+    for row in (0, 11, 39):
+        lut = index.imprint_lut(row)
+        x, y, t = rng.uniform(-1, 1, 9), rng.uniform(-1, 1, 9), rng.uniform(-8, 8, 9)
+        codes = lut.cells.ravel()[_cell_indices(uv, lut.step_mm, lut.geometry, x, y, t)]
+        sure, possible = _code_counts(uv[0], uv[1], *_cell_maps(lut.step_mm, lut.geometry, x, y, t),
+                                      lut.cells.ravel(), np.zeros(9, np.int64), False)
+        assert np.array_equal(sure, (codes & 1).sum(axis=1)) and np.array_equal(possible, (codes >> 1).sum(axis=1))
+    index.pool_luts()
+    rows = rng.integers(0, len(index), 25)
+    x, y, t = rng.uniform(-1, 1, 25), rng.uniform(-1, 1, 25), rng.uniform(-8, 8, 25)
+    geometry = tuple(g[rows] for g in index._lut_geometry[:4])
+    start = index.lut_offset[rows].astype(np.int64)
+    sure, possible = _code_counts(uv[0], uv[1], *_cell_maps(index._lut_step_mm, geometry, x, y, t), index.lut_pool,
+                                  start, True)
+    for k, r in enumerate(rows):
+        lut = index.imprint_lut(int(r))
+        codes = lut.cells.ravel()[_cell_indices(uv, lut.step_mm, lut.geometry, x[k:k + 1], y[k:k + 1], t[k:k + 1])[0]]
+        assert sure[k] == (codes & 1).sum() and possible[k] == (codes >> 1).sum(), k

@@ -29,6 +29,7 @@ from functools import cached_property, lru_cache
 from pathlib import Path
 
 import cv2
+import numba
 import numpy as np
 
 from tacpat.atomic import atomic_save_npz
@@ -241,22 +242,18 @@ def unpack_cells(packed: np.ndarray, shape_hw: tuple[int, int]) -> np.ndarray:
     return out.ravel()[:h * w].reshape(h, w)
 
 
-# Cell code c (bit 0 sure, bit 1 possible) -> (c & 1) + (c >> 1) << 32: summed over a pose's pixels,
-# the low 32 bits count its sure pixels and the high ones its possible pixels.
-_COUNT_HIGH_SHIFT = 32
-_COUNT_LOW_MASK = (1 << _COUNT_HIGH_SHIFT) - 1
-_CODE_COUNT_WEIGHTS = np.array([0, 1, 1 << _COUNT_HIGH_SHIFT, (1 << _COUNT_HIGH_SHIFT) + 1], np.int64)
+def _cell_maps(step_mm: float, geometry: tuple, x_mm: np.ndarray, y_mm: np.ndarray,
+               theta_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """How B placed tables map sensor points to cells: ``(a, off, hi, widths)``.
 
-
-def _cell_indices(uv_mm: np.ndarray, step_mm: float, geometry: tuple, x_mm: np.ndarray, y_mm: np.ndarray,
-                  theta_deg: np.ndarray) -> np.ndarray:
-    """Flat cell indices (B, N) int32 of sensor points ``uv_mm`` (2, N) float32 for B placed tables.
-
-    ``geometry``: the tables' (origin x mm, origin y mm, rows, columns) (:attr:`ImprintLut.geometry`),
-    scalars for one table placed at all B poses, or (B,) arrays for B tables, one pose each; the
-    cell pitch ``step_mm`` is the same for every table of an index. Sensor point s is pattern
-    point R(-theta) (s - (x, y)); the nearest cell, clipped to the table's empty border. One pass
-    for all poses (the scorer's hot loop).
+    Row 2k of ``a`` (2B, 2) float32 and ``off`` (2B,) float32 give pose k's cell column of a point
+    (u, v) mm, ``a[2k, 0] u + a[2k, 1] v + off[2k]`` (row 2k + 1: its cell row), +0.5 so that
+    truncation gives the nearest cell; ``hi`` (2B,) float32 the last column / row, to which the
+    argument is clipped (the table's empty border); ``widths`` (B,) int32 the tables' columns.
+    ``geometry``: (origin x mm, origin y mm, rows, columns) (:attr:`ImprintLut.geometry`), scalars
+    for one table placed at all B poses, or (B,) arrays for B tables, one pose each; the cell pitch
+    ``step_mm`` is the same for every table of an index. Sensor point s is pattern point
+    R(-theta) (s - (x, y)).
     """
     t = np.deg2rad(theta_deg)
     c, s_ = np.cos(t) / step_mm, np.sin(t) / step_mm
@@ -264,21 +261,73 @@ def _cell_indices(uv_mm: np.ndarray, step_mm: float, geometry: tuple, x_mm: np.n
     b = t.size
     a = np.empty((2 * b, 2), np.float32)  # rows: column j of pose k, then row i of pose k
     a[0::2, 0], a[0::2, 1], a[1::2, 0], a[1::2, 1] = c, s_, -s_, c
-    off = np.empty((2 * b, 1), np.float32)
-    # +0.5 then truncation: the nearest cell (the clip keeps the argument >= 0)
-    off[0::2, 0] = -(c * x_mm + s_ * y_mm) - np.divide(ox, step_mm) + 0.5
-    off[1::2, 0] = s_ * x_mm - c * y_mm - np.divide(oy, step_mm) + 0.5
-    hi = np.empty((2 * b, 1), np.float32)
-    hi[0::2, 0], hi[1::2, 0] = np.subtract(w, 1), np.subtract(h, 1)
-    # broadcast products, not a matrix product: BLAS threads waking for a (2B x 2) product cost more
-    # than the product on a busy machine (measured)
+    off = np.empty(2 * b, np.float32)
+    off[0::2] = -(c * x_mm + s_ * y_mm) - np.divide(ox, step_mm) + 0.5
+    off[1::2] = s_ * x_mm - c * y_mm - np.divide(oy, step_mm) + 0.5
+    hi = np.empty(2 * b, np.float32)
+    hi[0::2], hi[1::2] = np.subtract(w, 1), np.subtract(h, 1)
+    widths = np.empty(b, np.int32)
+    widths[:] = w
+    return a, off, hi, widths
+
+
+def _cell_indices(uv_mm: np.ndarray, step_mm: float, geometry: tuple, x_mm: np.ndarray, y_mm: np.ndarray,
+                  theta_deg: np.ndarray) -> np.ndarray:
+    """Flat cell indices (B, N) int32 of sensor points ``uv_mm`` (2, N) float32 for B placed tables
+    (:func:`_cell_maps`): the nearest cell, clipped to the table's empty border. The scorer's hot
+    loop counts the same cells without the (B, N) arrays (:func:`_code_counts`)."""
+    a, off, hi, widths = _cell_maps(step_mm, geometry, x_mm, y_mm, theta_deg)
     ji = a[:, :1] * uv_mm[0]
     ji += a[:, 1:] * uv_mm[1]
-    ji += off
+    ji += off[:, None]
     np.maximum(ji, 0, out=ji)
-    np.minimum(ji, hi, out=ji)
+    np.minimum(ji, hi[:, None], out=ji)
     ji = ji.astype(np.int32)
-    return ji[1::2] * (np.asarray(w, np.int32).reshape(-1, 1)) + ji[0::2]
+    return ji[1::2] * widths[:, None] + ji[0::2]
+
+
+@numba.njit(cache=True, nogil=True)
+def _code_counts(u: np.ndarray, v: np.ndarray, a: np.ndarray, off: np.ndarray, hi: np.ndarray,
+                 widths: np.ndarray, table: np.ndarray, start: np.ndarray,
+                 packed: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per pose, how many of the sensor points (u, v) (N,) float32 mm fall in a sure cell (code
+    bit 0) and in a possible one (bit 1): two (B,) int64 counts.
+
+    The cells are those of :func:`_cell_indices`, to the bit: the same float32 products and sums in
+    the same order, the same clip and truncation (tested). ``table``: one table's codes (flat
+    uint8, ``start`` zeros), or with ``packed`` the index's pool, four 2-bit codes a byte, pose k's
+    table from code ``start[k]``. Compiled (Numba): fused, the count makes no (B, N) arrays, which
+    made the NumPy version ten passes over memory per pose (docs/perception.md, "Speed").
+    """
+    n_poses = widths.size
+    sure = np.zeros(n_poses, np.int64)
+    possible = np.zeros(n_poses, np.int64)
+    zero = np.float32(0.0)
+    for k in range(n_poses):
+        a_ju, a_jv, off_j, hi_j = a[2 * k, 0], a[2 * k, 1], off[2 * k], hi[2 * k]
+        a_iu, a_iv, off_i, hi_i = a[2 * k + 1, 0], a[2 * k + 1, 1], off[2 * k + 1], hi[2 * k + 1]
+        n_sure = 0
+        n_possible = 0
+        for p in range(u.size):
+            j = a_ju * u[p]
+            j = j + a_jv * v[p]
+            j = j + off_j
+            j = min(max(j, zero), hi_j)
+            i = a_iu * u[p]
+            i = i + a_iv * v[p]
+            i = i + off_i
+            i = min(max(i, zero), hi_i)
+            cell = np.int64(np.int32(i)) * widths[k] + np.int64(np.int32(j))
+            if packed:
+                q = cell + start[k]
+                code = (table[q >> 2] >> ((q & 3) << 1)) & 3
+            else:
+                code = table[cell]
+            n_sure += code & 1
+            n_possible += code >> 1
+        sure[k] = n_sure
+        possible[k] = n_possible
+    return sure, possible
 
 
 def structuring_element(radius_px: int) -> np.ndarray | None:
@@ -750,26 +799,17 @@ class Scorer:
         b = x.size
         index = self.index
         if rows is None:
-            step, geometry, cells = lut.step_mm, lut.geometry, lut.cells.ravel()
-
-            def codes_at(idx):
-                return cells.take(idx)
+            maps = _cell_maps(lut.step_mm, lut.geometry, x, y, t)
+            table, start, packed = lut.cells.ravel(), np.zeros(b, np.int64), False
         else:
             if exact:
                 raise ValueError("pooled losses count the expected |sure| only (exact=False)")
-            step, geometry = index._lut_step_mm, tuple(g[rows] for g in index._lut_geometry[:4])
-            pool = index.lut_pool
-            start = index.lut_offset[rows].astype(np.int32 if pool.size < 2**29 else np.int64)[:, None]
-
-            def codes_at(idx):
-                k = idx + start
-                return pool.take(k >> 2) >> ((k & 3) << 1).astype(np.uint8) & 3
-        vals = codes_at(_cell_indices(imprint_uv, step, geometry, x, y, t))
-        # per pose, the pixels in sure (code bit 0) and in possible (bit 1): both counts in one sum
-        # of a weight per code (faster than a bincount of the codes)
-        both = _CODE_COUNT_WEIGHTS.take(vals).sum(axis=1)
-        hit = (both & _COUNT_LOW_MASK) * weight
-        in_possible = (both >> _COUNT_HIGH_SHIFT) * weight
+            maps = _cell_maps(index._lut_step_mm, tuple(g[rows] for g in index._lut_geometry[:4]), x, y, t)
+            table, start, packed = index.lut_pool, index.lut_offset[rows].astype(np.int64), True
+        # per pose, the imprint's pixels in sure (code bit 0) and in possible (bit 1)
+        sure, possible = _code_counts(imprint_uv[0], imprint_uv[1], *maps, table, start, packed)
+        hit = sure * weight
+        in_possible = possible * weight
         if exact:  # |sure| as drawn at each pose (the expected count moves by a few % on grid-aligned edges)
             n_sure = self._sure_counts(lut, x, y, t)
         elif rows is not None:
@@ -777,8 +817,8 @@ class Scorer:
         else:
             n_sure = np.full(b, lut.sure_px)
         if not exact and unseen_uv.shape[1]:  # what the sensor could not see does not count
-            unseen = codes_at(_cell_indices(unseen_uv, step, geometry, x, y, t))
-            n_sure = n_sure - unseen_weight * np.count_nonzero(unseen & 1, axis=1)
+            unseen_sure, _ = _code_counts(unseen_uv[0], unseen_uv[1], *maps, table, start, packed)
+            n_sure = n_sure - unseen_weight * unseen_sure
         denom = n_sure + (self._n_crop - in_possible + self.n_outside)
         # hit can exceed the expected sure count by a pixel or two (its raster at this pose): loss 0
         loss = 1.0 - hit / np.maximum(denom, 1e-9)
@@ -801,10 +841,12 @@ class Scorer:
         uv = np.empty((2, v1 - v0 + 1, u1 - u0 + 1), np.float32)
         uv[0] = g[None, u0:u1 + 1]
         uv[1] = g[v0:v1 + 1, None]
-        sure = lut.cells.ravel().take(_cell_indices(uv.reshape(2, -1), lut.step_mm, lut.geometry, x, y, t)) & 1
+        uv = uv.reshape(2, -1)
         if not self.all_window:  # what the sensor could not see does not count
-            sure &= self._win_u8[v0:v1 + 1, u0:u1 + 1].reshape(1, -1)
-        return np.count_nonzero(sure, axis=1)
+            uv = np.ascontiguousarray(uv[:, self._win_u8[v0:v1 + 1, u0:u1 + 1].ravel().view(bool)])
+        sure, _ = _code_counts(uv[0], uv[1], *_cell_maps(lut.step_mm, lut.geometry, x, y, t), lut.cells.ravel(),
+                               np.zeros(len(x), np.int64), False)
+        return sure
 
     def search_loss(self, row: int, x_mm: float, y_mm: float, theta_deg: float) -> float:
         """:meth:`loss` for ranking and search (the imprint model's expected ``|sure|``, see
