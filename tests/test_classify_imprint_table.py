@@ -178,8 +178,9 @@ def test_an_index_built_by_several_processes_is_the_one_built_by_one(index, monk
 def test_the_compiled_count_reads_the_cells_the_numpy_indices_give(index):
     """The scorer counts codes with a compiled loop (no (poses x pixels) arrays); it must read the
     very cells of the NumPy formula, to the bit, so that every loss and decision stays the same:
-    the same float32 arithmetic in the same order, the same clip and truncation."""
-    from tacpat.perception.classify import _cell_indices, _cell_maps, _code_counts
+    the same coefficients, the same float32 arithmetic in the same order, the same clip and
+    truncation."""
+    from tacpat.perception.classify import _cell_indices, _code_counts
 
     rng = np.random.default_rng(6)
     # points over and far beyond a pattern (clipped to the table's empty border), and exactly on
@@ -187,20 +188,23 @@ def test_the_compiled_count_reads_the_cells_the_numpy_indices_give(index):
     grid = (np.arange(-60, 61) * np.float32(MM_PER_PX)).astype(np.float32)
     uv = np.stack(np.meshgrid(grid, grid)).reshape(2, -1)
     uv = np.ascontiguousarray(np.concatenate([uv, rng.uniform(-9, 9, (2, 500)).astype(np.float32)], axis=1))
+
+    def placed(n):
+        x, y, t = rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(-8, 8, n)
+        return x, y, t, np.cos(np.deg2rad(t)), np.sin(np.deg2rad(t))
+
     for row in (0, 11, 39):
         lut = index.imprint_lut(row)
-        x, y, t = rng.uniform(-1, 1, 9), rng.uniform(-1, 1, 9), rng.uniform(-8, 8, 9)
+        x, y, t, c, s = placed(9)
         codes = lut.cells.ravel()[_cell_indices(uv, lut.step_mm, lut.geometry, x, y, t)]
-        sure, possible = _code_counts(uv[0], uv[1], *_cell_maps(lut.step_mm, lut.geometry, x, y, t),
+        sure, possible = _code_counts(uv[0], uv[1], lut.step_mm, c, s, x, y, np.array([lut.geometry], float),
                                       lut.cells.ravel(), np.zeros(9, np.int64), False)
         assert np.array_equal(sure, (codes & 1).sum(axis=1)) and np.array_equal(possible, (codes >> 1).sum(axis=1))
     index.pool_luts()
     rows = rng.integers(0, len(index), 25)
-    x, y, t = rng.uniform(-1, 1, 25), rng.uniform(-1, 1, 25), rng.uniform(-8, 8, 25)
-    geometry = tuple(g[rows] for g in index._lut_geometry[:4])
-    start = index.lut_offset[rows].astype(np.int64)
-    sure, possible = _code_counts(uv[0], uv[1], *_cell_maps(index._lut_step_mm, geometry, x, y, t), index.lut_pool,
-                                  start, True)
+    x, y, t, c, s = placed(25)
+    sure, possible = _code_counts(uv[0], uv[1], index._lut_step_mm, c, s, x, y, index.lut_geometry_rows(rows),
+                                  index.lut_pool, index.lut_offset[rows].astype(np.int64), True)
     for k, r in enumerate(rows):
         lut = index.imprint_lut(int(r))
         codes = lut.cells.ravel()[_cell_indices(uv, lut.step_mm, lut.geometry, x[k:k + 1], y[k:k + 1], t[k:k + 1])[0]]

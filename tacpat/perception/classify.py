@@ -287,25 +287,36 @@ def _cell_indices(uv_mm: np.ndarray, step_mm: float, geometry: tuple, x_mm: np.n
 
 
 @numba.njit(cache=True, nogil=True)
-def _code_counts(u: np.ndarray, v: np.ndarray, a: np.ndarray, off: np.ndarray, hi: np.ndarray,
-                 widths: np.ndarray, table: np.ndarray, start: np.ndarray,
-                 packed: bool) -> tuple[np.ndarray, np.ndarray]:
+def _code_counts(u: np.ndarray, v: np.ndarray, step_mm: float, cos_t: np.ndarray, sin_t: np.ndarray,
+                 x_mm: np.ndarray, y_mm: np.ndarray, geometry: np.ndarray, table: np.ndarray,
+                 start: np.ndarray, packed: bool) -> tuple[np.ndarray, np.ndarray]:
     """Per pose, how many of the sensor points (u, v) (N,) float32 mm fall in a sure cell (code
     bit 0) and in a possible one (bit 1): two (B,) int64 counts.
 
-    The cells are those of :func:`_cell_indices`, to the bit: the same float32 products and sums in
-    the same order, the same clip and truncation (tested). ``table``: one table's codes (flat
-    uint8, ``start`` zeros), or with ``packed`` the index's pool, four 2-bit codes a byte, pose k's
-    table from code ``start[k]``. Compiled (Numba): fused, the count makes no (B, N) arrays, which
-    made the NumPy version ten passes over memory per pose (docs/perception.md, "Speed").
+    Pose k: the table turned by theta_k (``cos_t``, ``sin_t``: its cosine and sine) and moved to
+    (``x_mm``, ``y_mm``); ``geometry`` (1 or B, 4) float64: the table's (origin x mm, origin y mm,
+    rows, columns), one for every pose or one per pose. ``table``: one table's codes (flat uint8,
+    ``start`` zeros), or with ``packed`` the index's pool, four 2-bit codes a byte, pose k's table
+    from code ``start[k]``. The cells are those of :func:`_cell_indices`, to the bit: the same
+    float64 coefficients rounded to float32, the same float32 products and sums in the same
+    order, the same clip and truncation (tested). Compiled (Numba) and fused: the NumPy version made
+    about ten passes over (2 B, N) float32 arrays per call, and memory, not calls, was its cost.
     """
-    n_poses = widths.size
+    n_poses = x_mm.size
     sure = np.zeros(n_poses, np.int64)
     possible = np.zeros(n_poses, np.int64)
     zero = np.float32(0.0)
     for k in range(n_poses):
-        a_ju, a_jv, off_j, hi_j = a[2 * k, 0], a[2 * k, 1], off[2 * k], hi[2 * k]
-        a_iu, a_iv, off_i, hi_i = a[2 * k + 1, 0], a[2 * k + 1, 1], off[2 * k + 1], hi[2 * k + 1]
+        g = k if geometry.shape[0] > 1 else 0
+        ox, oy, rows, cols = geometry[g, 0], geometry[g, 1], geometry[g, 2], geometry[g, 3]
+        c, s_ = cos_t[k] / step_mm, sin_t[k] / step_mm
+        # as in _cell_maps: +0.5, so that truncation gives the nearest cell
+        a_ju, a_jv = np.float32(c), np.float32(s_)
+        a_iu, a_iv = np.float32(-s_), np.float32(c)
+        off_j = np.float32(-(c * x_mm[k] + s_ * y_mm[k]) - ox / step_mm + 0.5)
+        off_i = np.float32(s_ * x_mm[k] - c * y_mm[k] - oy / step_mm + 0.5)
+        hi_j, hi_i = np.float32(cols - 1), np.float32(rows - 1)
+        width = np.int64(cols)
         n_sure = 0
         n_possible = 0
         for p in range(u.size):
@@ -317,7 +328,7 @@ def _code_counts(u: np.ndarray, v: np.ndarray, a: np.ndarray, off: np.ndarray, h
             i = i + a_iv * v[p]
             i = i + off_i
             i = min(max(i, zero), hi_i)
-            cell = np.int64(np.int32(i)) * widths[k] + np.int64(np.int32(j))
+            cell = np.int64(np.int32(i)) * width + np.int64(np.int32(j))
             if packed:
                 q = cell + start[k]
                 code = (table[q >> 2] >> ((q & 3) << 1)) & 3
@@ -495,6 +506,11 @@ class LibraryIndex:
         self.lut_pool, self.lut_offset = packed, offset[:-1]
         self._lut_step_mm = float(step_mm)
         self._lut_geometry = (origins[:, 0], origins[:, 1], shapes[:, 0], shapes[:, 1], np.asarray(sure_px, float))
+        self._lut_geometry_array = np.column_stack([origins, shapes]).astype(float)
+
+    def lut_geometry_rows(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), 4) float64: the tables' (origin x mm, origin y mm, rows, columns) (:func:`_code_counts`)."""
+        return self._lut_geometry_array[rows]
 
     def sure_mask(self, row: int, shape_hw: tuple[int, int], x_mm: float, y_mm: float,
                   theta_deg: float) -> np.ndarray:
@@ -798,16 +814,17 @@ class Scorer:
         y = y - self.centre_mm[1]
         b = x.size
         index = self.index
+        r = np.deg2rad(t)
         if rows is None:
-            maps = _cell_maps(lut.step_mm, lut.geometry, x, y, t)
+            placed = (lut.step_mm, np.cos(r), np.sin(r), x, y, np.array([lut.geometry], float))
             table, start, packed = lut.cells.ravel(), np.zeros(b, np.int64), False
         else:
             if exact:
                 raise ValueError("pooled losses count the expected |sure| only (exact=False)")
-            maps = _cell_maps(index._lut_step_mm, tuple(g[rows] for g in index._lut_geometry[:4]), x, y, t)
+            placed = (index._lut_step_mm, np.cos(r), np.sin(r), x, y, index.lut_geometry_rows(rows))
             table, start, packed = index.lut_pool, index.lut_offset[rows].astype(np.int64), True
         # per pose, the imprint's pixels in sure (code bit 0) and in possible (bit 1)
-        sure, possible = _code_counts(imprint_uv[0], imprint_uv[1], *maps, table, start, packed)
+        sure, possible = _code_counts(imprint_uv[0], imprint_uv[1], *placed, table, start, packed)
         hit = sure * weight
         in_possible = possible * weight
         if exact:  # |sure| as drawn at each pose (the expected count moves by a few % on grid-aligned edges)
@@ -817,7 +834,7 @@ class Scorer:
         else:
             n_sure = np.full(b, lut.sure_px)
         if not exact and unseen_uv.shape[1]:  # what the sensor could not see does not count
-            unseen_sure, _ = _code_counts(unseen_uv[0], unseen_uv[1], *maps, table, start, packed)
+            unseen_sure, _ = _code_counts(unseen_uv[0], unseen_uv[1], *placed, table, start, packed)
             n_sure = n_sure - unseen_weight * unseen_sure
         denom = n_sure + (self._n_crop - in_possible + self.n_outside)
         # hit can exceed the expected sure count by a pixel or two (its raster at this pose): loss 0
@@ -844,8 +861,9 @@ class Scorer:
         uv = uv.reshape(2, -1)
         if not self.all_window:  # what the sensor could not see does not count
             uv = np.ascontiguousarray(uv[:, self._win_u8[v0:v1 + 1, u0:u1 + 1].ravel().view(bool)])
-        sure, _ = _code_counts(uv[0], uv[1], *_cell_maps(lut.step_mm, lut.geometry, x, y, t), lut.cells.ravel(),
-                               np.zeros(len(x), np.int64), False)
+        r = np.deg2rad(t)
+        sure, _ = _code_counts(uv[0], uv[1], lut.step_mm, np.cos(r), np.sin(r), x, y, np.array([lut.geometry], float),
+                               lut.cells.ravel(), np.zeros(len(x), np.int64), False)
         return sure
 
     def search_loss(self, row: int, x_mm: float, y_mm: float, theta_deg: float) -> float:
