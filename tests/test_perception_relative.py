@@ -143,6 +143,38 @@ def test_face_follows_a_domed_gel_and_keeps_the_recess_relative_to_it():
     assert np.median(rel[recess]) == pytest.approx(-0.25, abs=0.03)   # measured -0.241
 
 
+def test_the_ball_closing_is_the_two_parabola_passes_to_the_bit():
+    """The face's ball closing runs compiled; it must give what its definition gives in NumPy (a
+    dilation then an erosion by the paraboloid, each a pass along the rows then the columns, the
+    image's border adding nothing), to the bit, on any size and scale."""
+    from tacpat.perception.segment import _ball_closing
+
+    def reference(height, cell_mm, radius_mm, reach_mm):
+        a = height.astype(np.float32)
+        for dilate in (True, False):
+            for axis in (0, 1):
+                n = a.shape[axis]
+                k_axis = min(max(1, round(reach_mm / cell_mm)), n - 1)
+                fill = -np.inf if dilate else np.inf
+                padded = np.pad(a, [(k_axis, k_axis) if ax == axis else (0, 0) for ax in (0, 1)],
+                                constant_values=fill)
+                out = a.copy()
+                for k in range(1, k_axis + 1):
+                    drop = np.float32((k * cell_mm) ** 2 / (2.0 * radius_mm))
+                    for shift in (-k, k):
+                        part = np.take(padded, np.arange(n) + k_axis + shift, axis=axis)
+                        out = np.maximum(out, part - drop) if dilate else np.minimum(out, part + drop)
+                a = out
+        return a
+
+    rng = np.random.default_rng(7)
+    for _ in range(40):
+        shape = tuple(int(n) for n in rng.integers(2, 70, 2))
+        height = (rng.normal(size=shape) * rng.uniform(0.001, 0.3)).astype(np.float32)
+        args = (rng.uniform(0.1, 0.5), rng.uniform(5.0, 200.0), rng.uniform(0.2, 12.0))
+        assert np.array_equal(_ball_closing(height, *args), reference(height, *args)), (shape, args)
+
+
 @pytest.mark.parametrize("pose", [(0.4, -0.3, 1.5), (1.5, 1.0, -2.0)])
 def test_second_gelsight_frame_segments_against_the_truth(pattern, pose):
     # taxim's other GelSight: domed gel, its own colours and noise. Before: "no pattern in the

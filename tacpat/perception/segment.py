@@ -51,6 +51,7 @@ from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import cv2
+import numba
 import numpy as np
 
 from tacpat.errors import TacpatError
@@ -549,28 +550,39 @@ def _ball_closing(height: np.ndarray, cell_mm: float, radius_mm: float, reach_mm
     each, over offsets up to ``reach_mm``; the image border neither adds nor removes height.
     """
     k_max = max(1, round(reach_mm / cell_mm))
-
-    def morph(a: np.ndarray, dilate: bool) -> np.ndarray:
+    a = height.astype(np.float32)
+    for dilate in (True, False):
         for axis in (0, 1):
-            n = a.shape[axis]
-            k_axis = min(k_max, n - 1)
-            pad = [(0, 0), (0, 0)]
-            pad[axis] = (k_axis, k_axis)
-            padded = np.pad(a, pad, constant_values=-np.inf if dilate else np.inf)
-            out = a.copy()
-            for k in range(1, k_axis + 1):
-                drop = np.float32((k * cell_mm) ** 2 / (2.0 * radius_mm))
-                for sign in (-k, k):
-                    idx = [slice(None), slice(None)]
-                    idx[axis] = slice(k_axis + sign, k_axis + sign + n)
-                    if dilate:
-                        np.maximum(out, padded[tuple(idx)] - drop, out=out)
-                    else:
-                        np.minimum(out, padded[tuple(idx)] + drop, out=out)
-            a = out
-        return a
+            k_axis = min(k_max, a.shape[axis] - 1)
+            drops = np.array([(k * cell_mm) ** 2 / (2.0 * radius_mm) for k in range(k_axis + 1)], np.float32)
+            if axis == 0:
+                a = _parabola_pass_rows(a, drops, dilate)
+            else:  # the same pass on the transpose: the inner loop runs along memory
+                a = np.ascontiguousarray(_parabola_pass_rows(np.ascontiguousarray(a.T), drops, dilate).T)
+    return a
 
-    return morph(morph(height.astype(np.float32), True), False)
+
+# No NaN or infinity reaches here (a face height in mm), so max / min may be the CPU's own.
+@numba.njit(cache=True, nogil=True, fastmath={"nnan", "ninf", "nsz"})
+def _parabola_pass_rows(a: np.ndarray, drops: np.ndarray, dilate: bool) -> np.ndarray:
+    """One 1-D pass along axis 0: ``out[i] = max_k a[i + k] - drops[|k|]`` over the rows inside the
+    image (dilation), or ``min_k a[i + k] + drops[|k|]`` (erosion). float32 throughout, so the
+    result is the one of the same sums in NumPy to the bit (a max or min is exact)."""
+    h, w = a.shape
+    out = a.copy()
+    for i in range(h):
+        for k in range(1, drops.size):
+            d = drops[k]
+            for src in (i - k, i + k):
+                if src < 0 or src >= h:
+                    continue
+                if dilate:
+                    for j in range(w):
+                        out[i, j] = max(out[i, j], a[src, j] - d)
+                else:
+                    for j in range(w):
+                        out[i, j] = min(out[i, j], a[src, j] + d)
+    return out
 
 
 def _absent(low: np.ndarray, mm_per_px: float, pattern_diameter_mm: float) -> np.ndarray:
