@@ -209,3 +209,15 @@ def test_the_compiled_count_reads_the_cells_the_numpy_indices_give(index):
         lut = index.imprint_lut(int(r))
         codes = lut.cells.ravel()[_cell_indices(uv, lut.step_mm, lut.geometry, x[k:k + 1], y[k:k + 1], t[k:k + 1])[0]]
         assert sure[k] == (codes & 1).sum() and possible[k] == (codes >> 1).sum(), k
+
+
+def test_the_rotation_correlation_is_einsums_to_the_bit():
+    """The rotation estimate's (C, K) x (K, G) complex product runs compiled; its real part must be
+    what einsum gives, to the bit, so that every estimated rotation stays the same."""
+    from tacpat.perception.classify import _real_product, _rotation_basis
+
+    rng = np.random.default_rng(8)
+    _, basis = _rotation_basis(10.0, 16)
+    for n_c in (1, 7, 200):
+        cross = (rng.normal(size=(n_c, 16)) + 1j * rng.normal(size=(n_c, 16))) * rng.uniform(0.01, 100)
+        assert np.array_equal(_real_product(cross, basis), np.einsum("ck,kg->cg", cross, basis).real)

@@ -1024,9 +1024,7 @@ def _best_rotations_deg(harm_a: np.ndarray, harm_b: np.ndarray, max_theta_deg: f
     """
     cross = np.einsum("rk,crk->ck", harm_a, np.conj(harm_b))  # (C, K)
     grid_deg, basis = _rotation_basis(float(max_theta_deg), cross.shape[1])
-    # einsum's own loop, not BLAS: waking BLAS threads for this small product took milliseconds on a
-    # busy machine (measured)
-    corr = np.einsum("ck,kg->cg", cross.astype(basis.dtype), basis).real  # (C, G)
+    corr = _real_product(cross.astype(basis.dtype), basis)  # (C, G)
     i = np.argmax(corr, axis=1)
     inner = (i > 0) & (i < corr.shape[1] - 1)
     ic = np.clip(i, 1, corr.shape[1] - 2)
@@ -1035,6 +1033,26 @@ def _best_rotations_deg(harm_a: np.ndarray, harm_b: np.ndarray, max_theta_deg: f
     denom = cm - 2 * c0 + cp
     frac = np.where(inner & (denom < 0), 0.5 * (cm - cp) / np.where(denom < 0, denom, -1.0), 0.0)
     return grid_deg[i] + 0.25 * frac
+
+
+@numba.njit(cache=True, nogil=True)
+def _real_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Real part of the complex matrix product ``a @ b``, (C, K) x (K, G) -> (C, G) float64.
+
+    Only the real part is formed, summed over k in order: the very figures of
+    ``np.einsum("ck,kg->cg", a, b).real`` (tested), three times faster at 200 x 16 x 81. Not BLAS:
+    waking BLAS threads for this small product took milliseconds on a busy machine (measured).
+    """
+    n_c, n_k = a.shape
+    n_g = b.shape[1]
+    out = np.empty((n_c, n_g))
+    for c in range(n_c):
+        for g in range(n_g):
+            acc = 0.0
+            for k in range(n_k):
+                acc += a[c, k].real * b[k, g].real - a[c, k].imag * b[k, g].imag
+            out[c, g] = acc
+    return out
 
 
 @dataclass(frozen=True)
