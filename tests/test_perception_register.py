@@ -94,3 +94,29 @@ def test_simulated_frame_registers_within_0_05_mm_and_0_3_deg_of_the_truth(sim):
 def test_contour_registration_needs_the_outline_with_normals(pattern):
     with pytest.raises(TacpatError, match="pattern_outline"):
         register_contour(pattern_outline_mm(pattern.triangles_mm), np.zeros((10, 2)), (0.0, 0.0, 0.0))
+
+
+def test_the_nearest_grid_answers_as_cKDTree_does():
+    """The contour ICP's nearest neighbours come from a compiled grid; distances and neighbours must
+    be cKDTree's (strict bound on the squared distance), on contours with repeated points too."""
+    from scipy.spatial import cKDTree
+
+    from tacpat.perception.register import NearestGrid
+
+    rng = np.random.default_rng(9)
+    for trial in range(60):
+        n = int(rng.integers(1, 600))
+        if trial % 2:
+            t = np.sort(rng.uniform(0, 2 * np.pi, n))
+            target = np.c_[2 * np.cos(t), 1.5 * np.sin(t)]
+            target[::7] = target[0]
+        else:
+            target = rng.uniform(-3, 3, (n, 2))
+        query = np.r_[rng.uniform(-4, 4, (400, 2)), target[:50] + rng.normal(0, 0.05, (min(n, 50), 2))]
+        for bound in (0.05, 0.1, 0.3, 1.7):
+            d0, j0 = cKDTree(target).query(query, distance_upper_bound=bound)
+            d1, j1 = NearestGrid(target, 0.3).query(query, bound)
+            assert np.array_equal(d0, d1)
+            found = np.isfinite(d0)
+            assert np.array_equal(j1[~found], j0[~found])   # n where there is none
+            assert np.array_equal(target[j0[found]], target[j1[found]])   # the same point (repeats aside)

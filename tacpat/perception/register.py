@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -82,7 +83,7 @@ def fit_quality(source_sensor_mm: np.ndarray, target_mm: np.ndarray, inlier_mm: 
     """(fitness, rmse_mm): share of source points within ``inlier_mm`` of the target, and their RMS."""
     if len(source_sensor_mm) == 0 or len(target_mm) == 0:
         return 0.0, float("nan")
-    d, _ = cKDTree(target_mm[:, :2]).query(source_sensor_mm[:, :2], distance_upper_bound=inlier_mm)
+    d, _ = NearestGrid(target_mm, inlier_mm).query(source_sensor_mm[:, :2], inlier_mm)
     ok = np.isfinite(d)
     if not ok.any():
         return 0.0, float("nan")
@@ -223,6 +224,68 @@ def pattern_outline_mm(triangles_mm: np.ndarray, step_mm: float = 0.04) -> np.nd
     return pattern_outline(triangles_mm, step_mm).points_mm
 
 
+class NearestGrid:
+    """Nearest of a fixed 2-D point set within a distance bound: :meth:`scipy.spatial.cKDTree.query`
+    with ``distance_upper_bound``, for the contour ICP's many small queries.
+
+    The points are binned on a square grid of ``cell_mm``; a query looks at the cells its bound
+    reaches and compares squared distances with the squared bound, strictly, as cKDTree does, so
+    distances and neighbours are cKDTree's (ties between distinct points at equal distance, which
+    sub-pixel contours do not have, go to the lower index; tested). Compiled (Numba): a cKDTree
+    query cost ~70 us a call plus ~0.6 us a point here, most of a registration step.
+    """
+
+    def __init__(self, points_mm: np.ndarray, cell_mm: float):
+        pts = np.asarray(points_mm, float)[:, :2]
+        if len(pts) == 0 or not cell_mm > 0:
+            raise TacpatError("NearestGrid needs at least one point and a cell size > 0")
+        self.n = len(pts)
+        self.cell_mm = float(cell_mm)
+        self.origin = tuple(float(c) for c in pts.min(axis=0))
+        ij = np.floor((pts - self.origin) / self.cell_mm).astype(np.int64)
+        self.shape = (int(ij[:, 1].max()) + 1, int(ij[:, 0].max()) + 1)  # (rows, columns)
+        cell = ij[:, 1] * self.shape[1] + ij[:, 0]
+        self.order = np.argsort(cell, kind="stable")
+        self.sorted_x = np.ascontiguousarray(pts[self.order, 0])
+        self.sorted_y = np.ascontiguousarray(pts[self.order, 1])
+        self.cell_start = np.searchsorted(cell[self.order], np.arange(self.shape[0] * self.shape[1] + 1))
+
+    def query(self, points_mm: np.ndarray, distance_upper_bound: float) -> tuple[np.ndarray, np.ndarray]:
+        """(distances, indices) of the nearest point to each query point closer than the bound;
+        ``inf`` and ``n`` where there is none (cKDTree's convention)."""
+        q = np.asarray(points_mm, float)
+        # |dx| < bound <= m cells: the cell columns differ by at most m
+        rings = max(1, int(np.ceil(distance_upper_bound / self.cell_mm)))
+        return _grid_nearest(np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1]), self.sorted_x,
+                             self.sorted_y, self.order, self.cell_start, self.origin[0], self.origin[1],
+                             self.cell_mm, self.shape[0], self.shape[1], rings,
+                             float(distance_upper_bound) ** 2)
+
+
+@numba.njit(cache=True, nogil=True)
+def _grid_nearest(qx, qy, tx, ty, order, cell_start, x0, y0, cell_mm, n_rows, n_cols, rings, bound_sq):
+    n = qx.size
+    dist = np.full(n, np.inf)
+    index = np.full(n, order.size, np.int64)
+    for p in range(n):
+        ci = int(np.floor((qx[p] - x0) / cell_mm))
+        cj = int(np.floor((qy[p] - y0) / cell_mm))
+        best, best_j = bound_sq, -1
+        for row in range(max(cj - rings, 0), min(cj + rings, n_rows - 1) + 1):
+            for col in range(max(ci - rings, 0), min(ci + rings, n_cols - 1) + 1):
+                c = row * n_cols + col
+                for t in range(cell_start[c], cell_start[c + 1]):
+                    dx = qx[p] - tx[t]
+                    dy = qy[p] - ty[t]
+                    d2 = dx * dx + dy * dy
+                    if d2 < best or (d2 == best and best_j >= 0 and order[t] < best_j):
+                        best, best_j = d2, order[t]
+        if best_j >= 0:
+            dist[p] = np.sqrt(best)
+            index[p] = best_j
+    return dist, index
+
+
 def register_contour(outline: PatternOutline, contour_sensor_mm: np.ndarray, init_pose: tuple[float, float, float],
                      visible=None, max_iterations: int = 40, max_distance_mm: float = 0.3,
                      final_distance_mm: float = 0.1, corner_trim_mm: float = 0.15,
@@ -261,7 +324,7 @@ def register_contour(outline: PatternOutline, contour_sensor_mm: np.ndarray, ini
     src, src_n = outline.points_mm[use], outline.normals[use]
     if len(src) < 6 or len(tgt) < 3:
         raise TacpatError("contour registration needs at least 6 outline and 3 imprint outline points")
-    tree = cKDTree(tgt)
+    tree = NearestGrid(tgt, max_distance_mm)
     x, y, theta = (float(v) for v in init_pose)
     offset = 0.0
 
