@@ -50,6 +50,43 @@ def test_depth_comes_from_the_real_sensor_code_path():
     assert np.array_equal(f.depth_mm, cal.depth_mm(f.rgb, f.background_rgb))
 
 
+def _numpy_gradients(cal: ColourCalibration, rgb, background_rgb):
+    """The lookup as NumPy arrays, step by step (the formula the compiled lookup must give)."""
+    from tacpat.sensor.calibration import colour_difference
+
+    diff = colour_difference(rgb, background_rgb, cal.blur_sigma_px, flat_field=cal.flat_field)
+    tx, ty, cell_max, strides = cal._flat_tables
+    q = diff - cal.diff_lo
+    q *= np.float32(1.0 / cal.bin_size)
+    np.clip(q, 0.0, cell_max, out=q)
+    qi = q.astype(np.int32)
+    cell = qi[..., 0] * strides[0] + qi[..., 1] * strides[1] + qi[..., 2]
+    cell[np.einsum("hwc,hwc->hw", diff, diff) < np.float32((3.0 * cal.noise_diff) ** 2)] = cal.table_gxy[..., 0].size
+    if cal.anchor_tables is None:
+        return np.take(tx, cell), np.take(ty, cell)
+    gx, gy = np.zeros(cell.shape, np.float32), np.zeros(cell.shape, np.float32)
+    for offset, weight in cal._anchor_blend:
+        gx += np.take(tx, cell + offset) * weight
+        gy += np.take(ty, cell + offset) * weight
+    return gx, gy
+
+
+@pytest.mark.parametrize("one_table", [False, True])
+def test_the_compiled_lookup_gives_the_numpy_formulas_gradients_to_the_bit(one_table):
+    """Colour -> gradient runs as one compiled pass over the pixels; it must read the same cells and
+    blend the same tables as the NumPy formula, to the bit (flat field, still pixels, anchors)."""
+    cal = sensor_calibration(PARAMS)
+    assert cal.anchor_tables is not None and cal.flat_field
+    if one_table:
+        cal = replace(cal, anchor_tables=None, flat_field=False)
+    for seed, pose in ((1, (0.3, -0.2, 2.0)), (4, (2.5, 1.5, -30.0))):
+        f = render_pattern_press(L, *pose, params=PARAMS, seed=seed)
+        gx, gy = cal.gradients(f.rgb, f.background_rgb)
+        ref_x, ref_y = _numpy_gradients(cal, f.rgb, f.background_rgb)
+        assert np.array_equal(gx, ref_x) and np.array_equal(gy, ref_y)
+        assert (gx != 0).mean() > 0.01   # the pattern shows (measured 0.038): not all still pixels
+
+
 def test_exact_mode_is_the_truth_for_diagnosis():
     f = render_pattern_press(L, params=SimParams(depth_mode="exact"), seed=2)
     assert f.depth_kind == "exact" and np.array_equal(f.depth_mm, f.true_depth_mm)

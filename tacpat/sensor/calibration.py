@@ -46,6 +46,7 @@ from functools import cached_property
 from pathlib import Path
 
 import cv2
+import numba
 import numpy as np
 from scipy import ndimage
 
@@ -347,21 +348,31 @@ def colour_difference(
     (:func:`flat_field_gain`): the LEDs light the gel unevenly, and a slope's colour change scales
     with the light that falls there.
     """
+    diff, background_key = _kept_colour_difference(rgb, background_rgb, blur_sigma_px, correct_lighting)
+    diff = diff.copy()
+    if flat_field:
+        diff *= _KEPT_FLAT_FIELD_GAIN.get(background_key, lambda: _flat_field_gain(background_rgb))
+    return diff
+
+
+def _kept_colour_difference(rgb: np.ndarray, background_rgb: np.ndarray, blur_sigma_px: float,
+                            correct_lighting: bool) -> tuple[np.ndarray, tuple]:
+    """:func:`colour_difference` without the flat field, read-only, and the background's key.
+
+    A frame's change is asked for twice, by the depth reconstruction and by the segmenter's colour
+    contact: the last one is kept (by content, 0.3 ms to hash against ~5 ms for the lighting fit
+    and the blur at 320 x 240).
+    """
     if rgb.shape != background_rgb.shape or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise TacpatError(
             f"frame {rgb.shape} and background {background_rgb.shape} must both be "
             f"(H, W, 3) of the same size"
         )
-    # A frame's change is asked for twice, by the depth reconstruction and by the segmenter's colour
-    # contact: the last one is kept (by content, 0.3 ms to hash against ~5 ms for the lighting fit
-    # and the blur at 320 x 240) and handed out as a copy.
     background_key = _content_key(background_rgb)
     key = (_content_key(rgb), background_key, float(blur_sigma_px), bool(correct_lighting))
     diff = _KEPT_COLOUR_CHANGE.get(
-        key, lambda: _colour_change(rgb, background_rgb, blur_sigma_px, correct_lighting)).copy()
-    if flat_field:
-        diff *= _KEPT_FLAT_FIELD_GAIN.get(background_key, lambda: _flat_field_gain(background_rgb))
-    return diff
+        key, lambda: _colour_change(rgb, background_rgb, blur_sigma_px, correct_lighting))
+    return diff, background_key
 
 
 def _colour_change(rgb: np.ndarray, background_rgb: np.ndarray, blur_sigma_px: float,
@@ -487,31 +498,28 @@ class ColourCalibration:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel gradient (gx, gy) of the indentation depth, dimensionless, from colour."""
         self._check_shape(rgb.shape[:2])
-        diff = colour_difference(rgb, background_rgb, self.blur_sigma_px, flat_field=self.flat_field)
+        # the kept change itself (read-only, no copy); the flat field is applied in the lookup
+        diff, background_key = _kept_colour_difference(rgb, background_rgb, self.blur_sigma_px, True)
+        gain = (_KEPT_FLAT_FIELD_GAIN.get(background_key, lambda: _flat_field_gain(background_rgb))
+                if self.flat_field else np.ones((1, 1, 1), np.float32))
         tx, ty, cell_max, strides = self._flat_tables
-        # cell index per channel; truncation equals floor here because negatives clip to cell 0
-        q = diff - self.diff_lo
-        q *= np.float32(1.0 / self.bin_size)
-        np.clip(q, 0.0, cell_max, out=q)
-        qi = q.astype(np.int32)
-        cell = qi[..., 0] * strides[0]
-        cell += qi[..., 1] * strides[1]
-        cell += qi[..., 2]
         # Pixels whose colour did not change beyond the noise are flat gel: no gradient, so that
         # noise and slow lighting drift do not integrate into phantom depth. They look up the
         # extra all-zero cell at the end of the tables.
-        still = np.einsum("hwc,hwc->hw", diff, diff) < np.float32((3.0 * self.noise_diff) ** 2)
-        n_cells = self.table_gxy[..., 0].size + 1
-        cell[still] = n_cells - 1
+        still_below = np.float32((3.0 * self.noise_diff) ** 2)
         if self.anchor_tables is None:
-            return np.take(tx, cell), np.take(ty, cell)
-        gx = np.zeros(cell.shape, np.float32)
-        gy = np.zeros(cell.shape, np.float32)
-        for offset, weight in self._anchor_blend:
-            at = cell + offset
-            gx += np.take(tx, at) * weight
-            gy += np.take(ty, at) * weight
-        return gx, gy
+            offsets, weights = np.zeros((1, 1, 1), np.int64), np.ones((1, 1, 1), np.float32)
+        else:
+            offsets, weights = self._anchor_blend_arrays
+        return _lookup_gradients(diff, gain, self.flat_field, self.diff_lo, np.float32(1.0 / self.bin_size), cell_max,
+                                 strides[0], strides[1], still_below, self.table_gxy[..., 0].size, tx, ty, offsets,
+                                 weights, self.anchor_tables is not None)
+
+    @cached_property
+    def _anchor_blend_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """:attr:`_anchor_blend` as (4, H, W) int64 table offsets and (4, H, W) float32 weights."""
+        return (np.stack([off for off, _ in self._anchor_blend]).astype(np.int64),
+                np.stack([w for _, w in self._anchor_blend]))
 
     @cached_property
     def _flat_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]:
@@ -576,6 +584,47 @@ def ball_gradients(
     gx = np.where(inside, -du / root, 0.0)
     gy = np.where(inside, -dv / root, 0.0)
     return gx, gy, inside
+
+
+@numba.njit(cache=True, nogil=True)
+def _lookup_gradients(diff, gain, flat_field, diff_lo, inv_bin, cell_max, stride_r, stride_g, still_below,
+                      n_cells, tx, ty, offsets, weights, blended):
+    """(gx, gy) (H, W) float32 of :meth:`ColourCalibration.gradients`, one pass over the pixels.
+
+    Per pixel, as the NumPy formula did it to the bit (tested): with ``flat_field`` the change
+    times ``gain`` (H, W, 3) (:func:`flat_field_gain`), then each channel's cell
+    ``trunc(clip((diff - diff_lo) * inv_bin, 0, cell_max))``, the cell ``r * stride_r + g * stride_g
+    + b``; a pixel whose squared change (summed over the channels in order) is below
+    ``still_below`` reads the zero cell ``n_cells``; with ``blended`` the four anchors' tables
+    (``offsets``, ``weights``, (4, H, W)) are summed in order, else the one table.
+    """
+    h, w = diff.shape[0], diff.shape[1]
+    gx = np.empty((h, w), np.float32)
+    gy = np.empty((h, w), np.float32)
+    for i in range(h):
+        for j in range(w):
+            d0, d1, d2 = diff[i, j, 0], diff[i, j, 1], diff[i, j, 2]
+            if flat_field:
+                d0, d1, d2 = d0 * gain[i, j, 0], d1 * gain[i, j, 1], d2 * gain[i, j, 2]
+            q0 = min(max((d0 - diff_lo[0]) * inv_bin, 0.0), cell_max[0])
+            q1 = min(max((d1 - diff_lo[1]) * inv_bin, 0.0), cell_max[1])
+            q2 = min(max((d2 - diff_lo[2]) * inv_bin, 0.0), cell_max[2])
+            cell = np.int64(np.int32(q0)) * stride_r + np.int64(np.int32(q1)) * stride_g + np.int64(np.int32(q2))
+            if d0 * d0 + d1 * d1 + d2 * d2 < still_below:
+                cell = n_cells
+            if blended:
+                sx = np.float32(0.0)
+                sy = np.float32(0.0)
+                for a in range(offsets.shape[0]):
+                    at = cell + offsets[a, i, j]
+                    sx += tx[at] * weights[a, i, j]
+                    sy += ty[at] * weights[a, i, j]
+                gx[i, j] = sx
+                gy[i, j] = sy
+            else:
+                gx[i, j] = tx[cell]
+                gy[i, j] = ty[cell]
+    return gx, gy
 
 
 @dataclass(frozen=True)
