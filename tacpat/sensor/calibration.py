@@ -360,7 +360,7 @@ def _kept_colour_difference(rgb: np.ndarray, background_rgb: np.ndarray, blur_si
     """:func:`colour_difference` without the flat field, read-only, and the background's key.
 
     A frame's change is asked for twice, by the depth reconstruction and by the segmenter's colour
-    contact: the last one is kept (by content, 0.3 ms to hash against ~5 ms for the lighting fit
+    contact: the last one is kept (by content, 0.2 ms to hash against ~5 ms for the lighting fit
     and the blur at 320 x 240).
     """
     if rgb.shape != background_rgb.shape or rgb.ndim != 3 or rgb.shape[2] != 3:
@@ -411,9 +411,14 @@ _KEPT_FLAT_FIELD_GAIN = _KeptLast()
 
 
 def _content_key(a: np.ndarray) -> tuple:
-    """An array's shape, type and a 128-bit hash of its bytes (what a memo compares)."""
+    """An array's shape, type and a SHA-256 of its bytes (what a memo compares).
+
+    SHA-256, not BLAKE2b: 2.8x faster on this machine (202 against 568 us for a 320 x 240 colour
+    frame; CPUs with SHA instructions), and a frame is hashed four times on its way through
+    perception.
+    """
     a = np.ascontiguousarray(a)
-    return a.shape, a.dtype.str, hashlib.blake2b(memoryview(a).cast("B"), digest_size=16).digest()
+    return a.shape, a.dtype.str, hashlib.sha256(memoryview(a).cast("B")).digest()
 
 
 def flat_field_gain(background_rgb: np.ndarray) -> np.ndarray:
@@ -421,7 +426,7 @@ def flat_field_gain(background_rgb: np.ndarray) -> np.ndarray:
 
     Local = a Gaussian over 1/64 of the image's larger side (5 px at 320 x 240): the lighting's
     slow change across the gel, not the background's own noise or texture. Every frame of a sensor
-    shares its background, so the gain is kept for the last background seen (by content: a 0.3 ms
+    shares its background, so the gain is kept for the last background seen (by content: a 0.2 ms
     hash against the 4.4 ms blur at 320 x 240). Read-only.
     """
     return _KEPT_FLAT_FIELD_GAIN.get(_content_key(background_rgb), lambda: _flat_field_gain(background_rgb))
