@@ -143,6 +143,17 @@ def test_face_follows_a_domed_gel_and_keeps_the_recess_relative_to_it():
     assert np.median(rel[recess]) == pytest.approx(-0.25, abs=0.03)   # measured -0.241
 
 
+def test_the_colour_change_magnitude_is_numpys_to_the_bit():
+    """The colour change's magnitude (less its trend) runs compiled; it must be NumPy's figure."""
+    from tacpat.perception.segment import _change_magnitude
+
+    rng = np.random.default_rng(10)
+    diff = (rng.normal(size=(60, 80, 3)) * 12).astype(np.float32)
+    trend = (rng.normal(size=(60, 80, 3)) * 3).astype(np.float32)
+    assert np.array_equal(_change_magnitude(diff, trend, True), np.sqrt(((diff - trend) ** 2).sum(axis=2)))
+    assert np.array_equal(_change_magnitude(diff, trend[:1, :1], False), np.sqrt((diff * diff).sum(axis=2)))
+
+
 def test_the_ball_closing_is_the_two_parabola_passes_to_the_bit():
     """The face's ball closing runs compiled; it must give what its definition gives in NumPy (a
     dilation then an erosion by the paraboloid, each a pass along the rows then the columns, the

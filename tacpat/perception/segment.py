@@ -56,7 +56,7 @@ import numpy as np
 
 from tacpat.errors import TacpatError
 from tacpat.frame import TactileFrame
-from tacpat.sensor.calibration import colour_difference
+from tacpat.sensor.calibration import kept_colour_difference
 
 
 @dataclass(frozen=True)
@@ -468,12 +468,28 @@ def colour_change(rgb: np.ndarray, background_rgb: np.ndarray, blur_sigma_px: fl
     The noise scale is the median change magnitude after that, so the
     rule holds for any sensor's colours.
     """
-    diff = colour_difference(rgb, background_rgb, blur_sigma_px)
-    if trend_px > 0:
-        diff -= _robust_trend(diff, trend_px)
-    mag = np.sqrt((diff * diff).sum(axis=2))
+    diff, _ = kept_colour_difference(rgb, background_rgb, blur_sigma_px, True)  # read-only
+    trend = _robust_trend(diff, trend_px) if trend_px > 0 else np.zeros((1, 1, 3), np.float32)
+    mag = _change_magnitude(diff, trend, trend_px > 0)
     # A change below half a grey level is no change, however clean the image (quantisation).
     return mag, max(float(np.median(mag)), 0.5)
+
+
+@numba.njit(cache=True, nogil=True)
+def _change_magnitude(diff: np.ndarray, trend: np.ndarray, detrend: bool) -> np.ndarray:
+    """(H, W) float32 |diff - trend| over the channels (``detrend``), else |diff|: one pass.
+
+    The same float32 differences, squares and sum order as NumPy's ``sqrt(((d - t) ** 2).sum(2))``
+    ((c0 + c1) + c2), so the figures are NumPy's to the bit (tested)."""
+    h, w = diff.shape[0], diff.shape[1]
+    out = np.empty((h, w), np.float32)
+    for i in range(h):
+        for j in range(w):
+            e0, e1, e2 = diff[i, j, 0], diff[i, j, 1], diff[i, j, 2]
+            if detrend:
+                e0, e1, e2 = e0 - trend[i, j, 0], e1 - trend[i, j, 1], e2 - trend[i, j, 2]
+            out[i, j] = np.sqrt((e0 * e0 + e1 * e1) + e2 * e2)
+    return out
 
 
 def _robust_trend(a: np.ndarray, scale_px: float) -> np.ndarray:

@@ -348,14 +348,14 @@ def colour_difference(
     (:func:`flat_field_gain`): the LEDs light the gel unevenly, and a slope's colour change scales
     with the light that falls there.
     """
-    diff, background_key = _kept_colour_difference(rgb, background_rgb, blur_sigma_px, correct_lighting)
+    diff, background_key = kept_colour_difference(rgb, background_rgb, blur_sigma_px, correct_lighting)
     diff = diff.copy()
     if flat_field:
         diff *= _KEPT_FLAT_FIELD_GAIN.get(background_key, lambda: _flat_field_gain(background_rgb))
     return diff
 
 
-def _kept_colour_difference(rgb: np.ndarray, background_rgb: np.ndarray, blur_sigma_px: float,
+def kept_colour_difference(rgb: np.ndarray, background_rgb: np.ndarray, blur_sigma_px: float,
                             correct_lighting: bool) -> tuple[np.ndarray, tuple]:
     """:func:`colour_difference` without the flat field, read-only, and the background's key.
 
@@ -504,7 +504,7 @@ class ColourCalibration:
         """Per-pixel gradient (gx, gy) of the indentation depth, dimensionless, from colour."""
         self._check_shape(rgb.shape[:2])
         # the kept change itself (read-only, no copy); the flat field is applied in the lookup
-        diff, background_key = _kept_colour_difference(rgb, background_rgb, self.blur_sigma_px, True)
+        diff, background_key = kept_colour_difference(rgb, background_rgb, self.blur_sigma_px, True)
         gain = (_KEPT_FLAT_FIELD_GAIN.get(background_key, lambda: _flat_field_gain(background_rgb))
                 if self.flat_field else np.ones((1, 1, 1), np.float32))
         tx, ty, cell_max, strides = self._flat_tables
