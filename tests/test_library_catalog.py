@@ -62,6 +62,16 @@ def test_catalog_is_readable_without_tacpat(lib, saved):
     assert str(df["created_at"].dt.tz) == "UTC"
 
 
+def test_a_pattern_looked_up_by_id_is_the_librarys_own(saved):
+    """by_id builds a pattern from its row once (perception asks for one per frame)."""
+    lookup, whole = load_library(saved), load_library(saved)
+    first = lookup.by_id(9)
+    assert lookup.by_id(9) is first and "patterns" not in lookup.__dict__
+    ref = whole.patterns[int(np.flatnonzero(whole.ids == 9)[0])]
+    assert first.pattern_id == ref.pattern_id and np.array_equal(first.triangles_mm, ref.triangles_mm)
+    assert first.meta.keys() == ref.meta.keys() and first.meta["status"] == ref.meta["status"]
+
+
 def test_unknown_id_names_the_id(lib):
     with pytest.raises(TacpatError, match="pattern id 4000"):
         lib.by_id(4000)

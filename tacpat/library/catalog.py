@@ -79,6 +79,10 @@ SCHEMA = pa.schema([
 ])
 
 
+#: Patterns looked up by id and kept (the oldest dropped first): the lines' jobs hold a few hundred.
+_MADE_PATTERNS_KEPT = 4096
+
+
 class PatternLibrary:
     """An immutable pattern library: the catalog rows plus its generation parameters.
 
@@ -181,7 +185,17 @@ class PatternLibrary:
                               f"({len(self)} patterns, ids {lo}..{hi}); check the id or the catalog")
         if "patterns" in self.__dict__:
             return self.patterns[row]
-        return self._pattern_at(row)
+        # a pandas row costs ~1.5 ms, as much as a third of an identification: made once
+        made = self._made.get(row)
+        if made is None:
+            made = self._made[row] = self._pattern_at(row)
+            if len(self._made) > _MADE_PATTERNS_KEPT:
+                self._made.pop(next(iter(self._made)), None)
+        return made
+
+    @cached_property
+    def _made(self) -> dict[int, Pattern]:
+        return {}
 
     def _pattern_at(self, row: int) -> Pattern:
         r = self.table.iloc[row]
