@@ -377,12 +377,14 @@ def _colour_only_pieces(contact: np.ndarray, candidate: np.ndarray, mm_per_px: f
 def _touching(region: np.ndarray, seed: np.ndarray, avoid: np.ndarray | None = None,
               connectivity: int = 4) -> np.ndarray:
     """The pieces of ``region`` that touch ``seed`` and, if given, not ``avoid`` (each dilated by a pixel)."""
-    _, labels = cv2.connectedComponents(region.view(np.uint8), connectivity=connectivity)
+    n, labels = cv2.connectedComponents(region.view(np.uint8), connectivity=connectivity)
     k3 = np.ones((3, 3), np.uint8)
-    hit = np.unique(labels[cv2.dilate(seed.view(np.uint8), k3).view(bool) & region])
+    keep = np.zeros(n, bool)  # per label (a table lookup: np.isin sorted the whole image)
+    keep[labels[cv2.dilate(seed.view(np.uint8), k3).view(bool) & region]] = True
     if avoid is not None:
-        hit = np.setdiff1d(hit, labels[cv2.dilate(avoid.view(np.uint8), k3).view(bool) & region])
-    return np.isin(labels, hit[hit > 0])
+        keep[labels[cv2.dilate(avoid.view(np.uint8), k3).view(bool) & region]] = False
+    keep[0] = False
+    return keep[labels]
 
 
 def _filled_hull(mask: np.ndarray) -> np.ndarray:
@@ -694,7 +696,8 @@ def _local_range(rel: np.ndarray, low: np.ndarray, radius_px: int) -> tuple[np.n
 
 def _plane_image(plane: tuple, shape_hw: tuple[int, int], v0: int = 0, u0: int = 0) -> np.ndarray:
     """Height of the plane on rows v0.. and columns u0.. of a (H, W) window."""
-    v, u = np.mgrid[v0:v0 + shape_hw[0], u0:u0 + shape_hw[1]]
+    v = np.arange(v0, v0 + shape_hw[0])[:, None]  # broadcast: the same sums as on a full grid
+    u = np.arange(u0, u0 + shape_hw[1])[None, :]
     return (plane[0] * u + plane[1] * v + plane[2]).astype(np.float32)
 
 
