@@ -120,3 +120,73 @@ def test_the_nearest_grid_answers_as_cKDTree_does():
             found = np.isfinite(d0)
             assert np.array_equal(j1[~found], j0[~found])   # n where there is none
             assert np.array_equal(target[j0[found]], target[j1[found]])   # the same point (repeats aside)
+
+
+def _numpy_contour_steps(outline, contour, init_pose, visible=None, max_iterations=40, max_distance_mm=0.3,
+                         final_distance_mm=0.1, corner_trim_mm=0.15, fit_offset=True):
+    """register_contour's steps as NumPy calls (how they ran before they were compiled): (x, y, theta, offset)."""
+    from scipy.spatial import cKDTree
+
+    use = outline.corner_distance_mm > corner_trim_mm
+    if use.sum() < 6:
+        use = np.ones(len(outline.points_mm), bool)
+    src, src_n = outline.points_mm[use], outline.normals[use]
+    tgt = np.asarray(contour, float)
+    tree = cKDTree(tgt)
+    x, y, theta = (float(v) for v in init_pose)
+    offset = 0.0
+    for it in range(max_iterations):
+        rot = rotation_2d(theta)
+        posed, n = src @ rot.T + (x, y), src_n @ rot.T
+        keep = np.ones(len(src), bool) if visible is None else visible(posed)
+        reach = max_distance_mm if it < 5 else final_distance_mm
+        d, j = tree.query(posed + offset * n, distance_upper_bound=reach)
+        ok = keep & np.isfinite(d)
+        if ok.sum() < 6:
+            break
+        p, q, nk = posed[ok], tgt[j[ok]], n[ok]
+        rel = p - (x, y)
+        cols = [nk[:, 0], nk[:, 1], nk[:, 1] * rel[:, 0] - nk[:, 0] * rel[:, 1]]
+        if fit_offset:
+            cols.append(np.ones(len(p)))
+        a = np.column_stack(cols)
+        b = -(np.einsum("ij,ij->i", nk, p - q) + offset)
+        sol = np.linalg.solve(a.T @ a + 1e-12 * np.eye(a.shape[1]), a.T @ b)
+        dx, dy, dth = float(sol[0]), float(sol[1]), float(sol[2])
+        if fit_offset:
+            offset += float(sol[3])
+        x, y, theta = x + dx, y + dy, theta + float(np.degrees(dth))
+        if it >= 5 and abs(dth) < 1e-5 and np.hypot(dx, dy) < 1e-4:
+            break
+    return x, y, theta, offset
+
+
+@pytest.mark.parametrize("outside", [False, True], ids=["in view", "cut by the view's edge"])
+def test_the_compiled_contour_steps_give_the_numpy_steps_pose(outside):
+    """The ICP's steps run compiled; as NumPy calls (the transcription above) they give the same
+    pose and offset, to rounding (the compiled sums run in another order), in view and with part
+    of the pattern outside the sensing window."""
+    from tacpat.perception.register import SensingWindow
+
+    lib = load_library()
+    for k in range(6):
+        pat = lib.patterns[k * 7]
+        x, y, theta = (9.6, -0.3, 1.5) if outside else (0.5 * k - 1.0, 0.3, 2.0 - 0.5 * k)
+        frame = render_pattern_press(pat, x, y, theta, params=SimParams(), seed=k)
+        seg = ClassicalSegmenter().segment(frame)
+        assert seg.reason is None and seg.incomplete == outside
+        contour = imprint_contour_mm(frame, seg)
+        outline = pattern_outline(pat.triangles_mm)
+        window = SensingWindow(seg.window, frame.mm_per_px) if outside else None
+        for init in ((x + 0.04, y - 0.03, theta + 2.0), (x - 0.05, y + 0.02, theta - 1.0)):
+            reg = register_contour(outline, contour, init, visible=window)
+            ref = _numpy_contour_steps(outline, contour, init, visible=window)
+            got = (reg.x_mm, reg.y_mm, reg.theta_deg, reg.outline_offset_mm)
+            assert np.allclose(got, ref, rtol=0, atol=1e-9), (k, init, got, ref)
+
+
+def test_register_contour_wants_a_sensing_window_not_a_callable(pattern):
+    outline = pattern_outline(pattern.triangles_mm)
+    with pytest.raises(TacpatError, match="SensingWindow"):
+        register_contour(outline, _grown(outline, 0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                         visible=lambda xy: xy[:, 0] > 0)

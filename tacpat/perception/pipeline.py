@@ -25,7 +25,6 @@ import numpy as np
 
 from tacpat.atomic import exclusive_lock
 from tacpat.config import LineConfig, PerceptionConfig, load_line_config
-from tacpat.coordinates import px_from_mm
 from tacpat.errors import TacpatError
 from tacpat.frame import TactileFrame
 from tacpat.perception.classify import (
@@ -40,7 +39,13 @@ from tacpat.perception.classify import (
     rank_candidates,
     save_index,
 )
-from tacpat.perception.register import Registration, pattern_outline, register, register_contour
+from tacpat.perception.register import (
+    Registration,
+    SensingWindow,
+    pattern_outline,
+    register,
+    register_contour,
+)
 from tacpat.perception.segment import (
     ClassicalSegmenter,
     Segmentation,
@@ -394,17 +399,7 @@ def _visible_separation(index: LibraryIndex, frame: TactileFrame, seg: Segmentat
 
 def _register(frame: TactileFrame, seg: Segmentation, pattern, version, init_pose, method: str, voxel_mm: float,
               cache_dir: Path | None) -> Registration:
-    h, w = frame.shape_hw
-    window = seg.window
-
-    def visible(xy_mm: np.ndarray) -> np.ndarray:
-        uv = np.round(px_from_mm(xy_mm, (h, w), frame.mm_per_px)).astype(int)
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        out = np.zeros(len(xy_mm), bool)
-        out[inside] = window[uv[inside, 1], uv[inside, 0]]
-        return out
-
-    vis = None if not seg.incomplete else visible
+    vis = SensingWindow(seg.window, frame.mm_per_px) if seg.incomplete else None
     if method == "contour":
         contour = imprint_contour_mm(frame, seg)
         return register_contour(_outline(pattern, str(version)), contour, init_pose, visible=vis)

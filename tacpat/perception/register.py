@@ -30,7 +30,7 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from tacpat.coordinates import T_from_pose_2d
+from tacpat.coordinates import T_from_pose_2d, px_from_mm, rotation_2d
 from tacpat.errors import TacpatError
 
 METHODS = ("filterreg", "icp_point", "icp_generalized", "contour")
@@ -286,8 +286,29 @@ def _grid_nearest(qx, qy, tx, ty, order, cell_start, x0, y0, cell_mm, n_rows, n_
     return dist, index
 
 
+@dataclass(frozen=True)
+class SensingWindow:
+    """Where the sensor sees: the (H, W) bool sensing window of a frame and its pixel pitch.
+
+    Called on (N, 2) sensor-frame points (mm) it says which fall on a seen pixel (the nearest pixel
+    centre, :mod:`tacpat.coordinates`' convention); :func:`register_contour` reads its fields in
+    its compiled loop.
+    """
+
+    window: np.ndarray
+    mm_per_px: float
+
+    def __call__(self, xy_mm: np.ndarray) -> np.ndarray:
+        h, w = self.window.shape
+        uv = np.round(px_from_mm(xy_mm, (h, w), self.mm_per_px)).astype(int)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        out = np.zeros(len(xy_mm), bool)
+        out[inside] = self.window[uv[inside, 1], uv[inside, 0]]
+        return out
+
+
 def register_contour(outline: PatternOutline, contour_sensor_mm: np.ndarray, init_pose: tuple[float, float, float],
-                     visible=None, max_iterations: int = 40, max_distance_mm: float = 0.3,
+                     visible: SensingWindow | None = None, max_iterations: int = 40, max_distance_mm: float = 0.3,
                      final_distance_mm: float = 0.1, corner_trim_mm: float = 0.15,
                      fit_offset: bool = True) -> Registration:
     """2D ICP of the pattern outline onto the imprint's sub-pixel outline (see the module docstring).
@@ -305,18 +326,24 @@ def register_contour(outline: PatternOutline, contour_sensor_mm: np.ndarray, ini
     (measured: the imprint lies 0.02-0.03 mm inside the corner's two edges there, twice as
     scattered).
 
+    The steps run compiled (:func:`_contour_icp`; a NumPy transcription in
+    tests/test_perception_register.py gives the same poses): as NumPy calls they cost ~1.5 ms a
+    frame, mostly per-call overhead on a few hundred points.
+
     Parameters
     ----------
     outline : the pattern's outline (:func:`pattern_outline`), pattern frame
     contour_sensor_mm : (K, 2) imprint outline points, sensor frame, mm
     init_pose : (x_mm, y_mm, theta_deg) initial pose
-    visible : optional callable (N, 2) sensor mm -> (N,) bool; outline points the sensor cannot see
-        are left out
+    visible : optional :class:`SensingWindow`; outline points the sensor cannot see are left out
     fit_offset : fit the outline's offset (False: the imprint outline is taken as the pattern's)
     """
     if not isinstance(outline, PatternOutline):
         raise TacpatError("register_contour needs the pattern's outline with normals; build it with "
                           "tacpat.perception.register.pattern_outline(triangles_mm)")
+    if visible is not None and not isinstance(visible, SensingWindow):
+        raise TacpatError("register_contour's visible must be a SensingWindow(window, mm_per_px), "
+                          f"not {type(visible).__name__}")
     tgt = np.asarray(contour_sensor_mm, float)
     use = outline.corner_distance_mm > corner_trim_mm
     if use.sum() < 6:  # a pattern all corners: keep every point rather than none
@@ -325,42 +352,88 @@ def register_contour(outline: PatternOutline, contour_sensor_mm: np.ndarray, ini
     if len(src) < 6 or len(tgt) < 3:
         raise TacpatError("contour registration needs at least 6 outline and 3 imprint outline points")
     tree = NearestGrid(tgt, max_distance_mm)
-    x, y, theta = (float(v) for v in init_pose)
-    offset = 0.0
-
-    def posed_at(x, y, theta):
-        rot = np.array([[np.cos(np.radians(theta)), -np.sin(np.radians(theta))],
-                        [np.sin(np.radians(theta)), np.cos(np.radians(theta))]])
-        return src @ rot.T + (x, y), src_n @ rot.T
-
-    for it in range(max_iterations):
-        posed, n = posed_at(x, y, theta)
-        keep = np.ones(len(src), bool) if visible is None else visible(posed)
-        # After the first steps only close correspondences: an outline piece the gel barely shows
-        # (a small, shallow imprint) sits inside its true place and would pull the pose.
-        reach = max_distance_mm if it < 5 else final_distance_mm
-        d, j = tree.query(posed + offset * n, distance_upper_bound=reach)
-        ok = keep & np.isfinite(d)
-        if ok.sum() < 6:
-            break
-        p, q, nk = posed[ok], tgt[j[ok]], n[ok]
-        rel = p - (x, y)
-        # residual n.(p + offset n - q); d/dtheta of p = J rel with J = [[0, -1], [1, 0]] (per radian)
-        cols = [nk[:, 0], nk[:, 1], nk[:, 1] * rel[:, 0] - nk[:, 0] * rel[:, 1]]
-        if fit_offset:
-            cols.append(np.ones(len(p)))
-        a = np.column_stack(cols)
-        b = -(np.einsum("ij,ij->i", nk, p - q) + offset)
-        sol = np.linalg.solve(a.T @ a + 1e-12 * np.eye(a.shape[1]), a.T @ b)  # normal equations
-        dx, dy, dth = float(sol[0]), float(sol[1]), float(sol[2])
-        if fit_offset:
-            offset += float(sol[3])
-        x, y, theta = x + dx, y + dy, theta + float(np.degrees(dth))
-        if it >= 5 and abs(dth) < 1e-5 and np.hypot(dx, dy) < 1e-4:  # 0.0006 deg, 0.1 um: converged
-            break
-    posed, n = posed_at(x, y, theta)
+    window = np.zeros((0, 0), np.bool_) if visible is None else np.ascontiguousarray(visible.window, np.bool_)
+    mm_per_px = 1.0 if visible is None else float(visible.mm_per_px)
+    x, y, theta, offset = _contour_icp(
+        np.ascontiguousarray(src[:, 0]), np.ascontiguousarray(src[:, 1]), np.ascontiguousarray(src_n[:, 0]),
+        np.ascontiguousarray(src_n[:, 1]), np.ascontiguousarray(tgt[:, 0]), np.ascontiguousarray(tgt[:, 1]),
+        tree.sorted_x, tree.sorted_y, tree.order, tree.cell_start,
+        tree.origin[0], tree.origin[1], tree.cell_mm, tree.shape[0], tree.shape[1],
+        float(init_pose[0]), float(init_pose[1]), float(init_pose[2]), int(max_iterations),
+        float(max_distance_mm), float(final_distance_mm), bool(fit_offset), window, mm_per_px)
+    rot = rotation_2d(theta)
+    posed, n = src @ rot.T + (x, y), src_n @ rot.T
     grown = posed + offset * n
     if visible is not None:
         grown = grown[visible(posed)]
     fitness, rmse = fit_quality(grown, tgt, 0.1)
     return Registration(T_from_pose_2d(x, y, theta), x, y, theta, fitness, rmse, "contour", offset)
+
+
+@numba.njit(cache=True, nogil=True)
+def _contour_icp(sx, sy, snx, sny, qx, qy, tx, ty, order, cell_start, x0, y0, cell_mm, n_rows, n_cols,
+                 x, y, theta, max_iterations, max_distance_mm, final_distance_mm, fit_offset, window,
+                 mm_per_px):
+    """The steps of :func:`register_contour`: (x, y, theta, offset) after them.
+
+    ``qx, qy``: the imprint's outline points; ``tx ... n_cols``: their :class:`NearestGrid`, which
+    gives the nearest of them to each grown outline point within the step's reach. ``window``
+    (H, W) bool, or (0, 0) when every point is visible.
+    """
+    n = sx.size
+    k = 4 if fit_offset else 3
+    h, w = window.shape
+    cu, cv = (w - 1) / 2.0, (h - 1) / 2.0
+    offset = 0.0
+    px, py = np.empty(n), np.empty(n)
+    nx, ny = np.empty(n), np.empty(n)
+    gx, gy = np.empty(n), np.empty(n)
+    keep = np.ones(n, np.bool_)
+    for it in range(max_iterations):
+        t = np.radians(theta)
+        c, s = np.cos(t), np.sin(t)
+        for i in range(n):
+            px[i] = sx[i] * c - sy[i] * s + x
+            py[i] = sx[i] * s + sy[i] * c + y
+            nx[i] = snx[i] * c - sny[i] * s
+            ny[i] = snx[i] * s + sny[i] * c
+            gx[i] = px[i] + offset * nx[i]
+            gy[i] = py[i] + offset * ny[i]
+            if h > 0:
+                u = np.rint(px[i] / mm_per_px + cu)
+                v = np.rint(py[i] / mm_per_px + cv)
+                keep[i] = 0 <= u < w and 0 <= v < h and window[int(v), int(u)]
+        # After the first steps only close correspondences: an outline piece the gel barely shows
+        # (a small, shallow imprint) sits inside its true place and would pull the pose.
+        reach = max_distance_mm if it < 5 else final_distance_mm
+        rings = max(1, int(np.ceil(reach / cell_mm)))
+        d, j = _grid_nearest(gx, gy, tx, ty, order, cell_start, x0, y0, cell_mm, n_rows, n_cols, rings,
+                             reach * reach)
+        ata = np.zeros((k, k))
+        atb = np.zeros(k)
+        a = np.ones(k)
+        used = 0
+        for i in range(n):
+            if not keep[i] or not np.isfinite(d[i]):
+                continue
+            used += 1
+            # residual n.(p + offset n - q); d/dtheta of p = J rel with J = [[0, -1], [1, 0]] (per radian)
+            relx, rely = px[i] - x, py[i] - y
+            a[0], a[1], a[2] = nx[i], ny[i], ny[i] * relx - nx[i] * rely
+            b = -(nx[i] * (px[i] - qx[j[i]]) + ny[i] * (py[i] - qy[j[i]]) + offset)
+            for r in range(k):
+                atb[r] += a[r] * b
+                for q in range(k):
+                    ata[r, q] += a[r] * a[q]
+        if used < 6:
+            break
+        for r in range(k):
+            ata[r, r] += 1e-12
+        sol = np.linalg.solve(ata, atb)  # normal equations
+        dx, dy, dth = sol[0], sol[1], sol[2]
+        if fit_offset:
+            offset += sol[3]
+        x, y, theta = x + dx, y + dy, theta + np.degrees(dth)
+        if it >= 5 and abs(dth) < 1e-5 and np.hypot(dx, dy) < 1e-4:  # 0.0006 deg, 0.1 um: converged
+            break
+    return x, y, theta, offset
