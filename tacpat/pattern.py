@@ -58,8 +58,12 @@ def rasterize_mask(triangles_mm: np.ndarray, mm_per_px: float, shape_hw: tuple[i
                    x_mm: float = 0.0, y_mm: float = 0.0, theta_deg: float = 0.0) -> np.ndarray:
     """Boolean mask (H, W) of the pattern at a pose in the sensor frame.
 
-    A pixel is set when its centre lies inside a triangle (OpenCV's fill rule with 1/256 px vertex
-    precision); the mask follows the sensor-frame convention of :mod:`tacpat.coordinates`.
+    OpenCV's ``fillPoly`` with 1/256 px vertex precision: the pixels whose centres lie inside a
+    triangle, plus each triangle's outline drawn as 8-connected lines between its vertices rounded
+    to whole pixels, so the mask reaches up to about a pixel beyond the outer edges (measured on 40
+    library patterns at 0.0634 mm/px: 5.8 % more pixels than the centres inside). The library's
+    index, descriptors and separability are built from the same raster, so it is the model, not an
+    error; the mask follows the sensor-frame convention of :mod:`tacpat.coordinates`.
     """
     if mm_per_px <= 0:
         raise ValueError(f"mm_per_px must be > 0, got {mm_per_px}")

@@ -885,7 +885,7 @@ class Scorer:
             p = library_mask(self.index.triangles_mm[row], self.mm_per_px, self.shape, x_mm - self.centre_mm[0],
                              y_mm - self.centre_mm[1], theta_deg, self.index.kernel).view(np.uint8)
         else:
-            # The hot loop: the same raster as tacpat.pattern.rasterize_mask (pixel centres,
+            # The hot loop: the same raster as tacpat.pattern.rasterize_mask (fillPoly,
             # 1/256 px vertices), drawn into a reused buffer, counted by OpenCV.
             t = np.deg2rad(theta_deg)
             c, s_ = np.cos(t), np.sin(t)
