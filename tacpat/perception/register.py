@@ -429,7 +429,7 @@ def _contour_icp(sx, sy, snx, sny, qx, qy, tx, ty, order, cell_start, x0, y0, ce
             break
         for r in range(k):
             ata[r, r] += 1e-12
-        sol = np.linalg.solve(ata, atb)  # normal equations
+        sol = _solve_small(ata, atb)  # normal equations
         dx, dy, dth = sol[0], sol[1], sol[2]
         if fit_offset:
             offset += sol[3]
@@ -437,3 +437,34 @@ def _contour_icp(sx, sy, snx, sny, qx, qy, tx, ty, order, cell_start, x0, y0, ce
         if it >= 5 and abs(dth) < 1e-5 and np.hypot(dx, dy) < 1e-4:  # 0.0006 deg, 0.1 um: converged
             break
     return x, y, theta, offset
+
+
+@numba.njit(cache=True, nogil=True)
+def _solve_small(a, b):
+    """x with a x = b for a small square ``a`` (Gaussian elimination, partial pivoting; in place).
+
+    Written out rather than ``np.linalg.solve``: Numba's LAPACK binding took ~6 s to compile on
+    first use and 0.5 s to load from its cache, for a 4 x 4 system.
+    """
+    n = b.size
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(a[r, c]) > abs(a[p, c]):
+                p = r
+        if p != c:
+            for q in range(n):
+                a[c, q], a[p, q] = a[p, q], a[c, q]
+            b[c], b[p] = b[p], b[c]
+        for r in range(c + 1, n):
+            f = a[r, c] / a[c, c]
+            for q in range(c, n):
+                a[r, q] -= f * a[c, q]
+            b[r] -= f * b[c]
+    x = np.empty(n)
+    for r in range(n - 1, -1, -1):
+        acc = b[r]
+        for q in range(r + 1, n):
+            acc -= a[r, q] * x[q]
+        x[r] = acc / a[r, r]
+    return x
