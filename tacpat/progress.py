@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from typing import TypeVar
@@ -21,11 +22,23 @@ T = TypeVar("T")
 _console = Console(stderr=True)
 
 
+#: On a stderr that is not a terminal (a log file, CI, cron), work that has run this long says how
+#: far it is about every tenth of the way, in plain lines; shorter work stays silent there.
+LOG_AFTER_S = 5.0
+
+
 @contextmanager
 def progress_bar(description: str, total: int | None, enabled: bool = True):
-    """Context manager yielding ``advance(n=1)``; silent when disabled or stderr is not a TTY."""
-    if not enabled or not sys.stderr.isatty():
+    """Context manager yielding ``advance(n=1)``: a bar on a terminal; on any other stderr a line
+    such as ``evaluate default: 3000/10000 (30 %), 126 s, ~294 s left`` about every tenth of the
+    work once it has run :data:`LOG_AFTER_S` (a 7-minute evaluation into a log said nothing until
+    it ended); silent when disabled."""
+    if not enabled:
         yield lambda n=1: None
+        return
+    if not sys.stderr.isatty():
+        with _progress_lines(description, total) as advance:
+            yield advance
         return
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), TimeRemainingColumn(), console=_console,
@@ -43,3 +56,33 @@ def track(items: Iterable[T], description: str, total: int | None = None,
         for item in items:
             yield item
             advance()
+
+
+@contextmanager
+def _progress_lines(description: str, total: int | None):
+    t0 = time.monotonic()
+    done, said, next_tenth = 0, False, 1
+
+    def line(prefix: str) -> str:
+        elapsed = time.monotonic() - t0
+        if not total:
+            return f"{description}: {prefix}{done}, {elapsed:.0f} s"
+        left = elapsed * (total - done) / done if done else float("nan")
+        tail = f", ~{left:.0f} s left" if done < total else ""
+        return f"{description}: {prefix}{done}/{total} ({100 * done / total:.0f} %), {elapsed:.0f} s{tail}"
+
+    def advance(n: int = 1) -> None:
+        nonlocal done, said, next_tenth
+        done += n
+        reached = done * 10 >= next_tenth * total if total else done >= next_tenth * 100
+        if not reached:
+            return
+        while (total and done * 10 >= next_tenth * total) or (not total and done >= next_tenth * 100):
+            next_tenth += 1
+        if time.monotonic() - t0 >= LOG_AFTER_S and (not total or done < total):
+            print(line(""), file=sys.stderr, flush=True)
+            said = True
+
+    yield advance
+    if said:
+        print(line("done "), file=sys.stderr, flush=True)
