@@ -165,12 +165,13 @@ def run(out_dir: Path) -> dict:
         # (its registration outline, its unpacked table) helps the timed frames.
         _OUTLINES.clear()
         index._luts.clear()
-        ours_t, ours_ok = [], 0
+        ours_t, ours_ok, ours_wrong = [], 0, 0
         for f, s, cands in zip(size_frames, size_segs, cand_sets):
             t0 = time.perf_counter()
             r = identify_segmented(f, s, lib, cands, cfg, index)
             ours_t.append(time.perf_counter() - t0)
             ours_ok += int(r.identified and r.pattern_id == f.truth.pattern_id)
+            ours_wrong += int(r.identified and r.pattern_id != f.truth.pattern_id)  # the rest refused
         nb = min(N_BASELINE_FRAMES[size], len(frames))
         base_t, base_ok = [], 0
         pats_all = lib.patterns
@@ -181,20 +182,20 @@ def run(out_dir: Path) -> dict:
             base_t.append(time.perf_counter() - t0)
             base_ok += int(pid == f.truth.pattern_id)
         o, b = _stat_ms(ours_t), _stat_ms(base_t)
-        entry = {"ours": o, "ours_correct": ours_ok, "baseline": b, "baseline_correct": base_ok,
+        entry = {"ours": o, "ours_correct": ours_ok, "ours_wrong": ours_wrong, "baseline": b, "baseline_correct": base_ok,
                  "speedup_median": b["median_ms"] / o["median_ms"], "index_build_or_load_s": build_s,
                  "library_size": len(lib)}
         figures["sizes"][str(size)] = entry
-        rows.append((size, o, b, entry["speedup_median"], ours_ok, len(frames), base_ok, nb, build_s))
+        rows.append((size, o, b, entry["speedup_median"], ours_ok, ours_wrong, len(frames), base_ok, nb, build_s))
     print(f"segmentation: median {figures['segmentation']['median_ms']:.1f} ms, "
           f"p95 {figures['segmentation']['p95_ms']:.1f} ms ({N_FRAMES} frames)")
     wf = figures["whole_frame"]
     print(f"whole frame (reconstruction + segmentation + identification among {len(base)} + registration): "
           f"median {wf['total']['median_ms']:.1f} ms, p95 {wf['total']['p95_ms']:.1f} ms "
           f"(reconstruction alone median {wf['reconstruction']['median_ms']:.1f} ms)")
-    print(f"{'candidates':>10} | {'ours med':>8} {'p95':>7} {'correct':>7} | {'baseline med':>12} {'p95':>8} "
-          f"{'correct':>7} | {'speed-up':>8} | index s")
-    for size, o, b, sp, ok, n, bok, nb, bs in rows:
-        print(f"{size:>10} | {o['median_ms']:>8.1f} {o['p95_ms']:>7.1f} {ok:>3}/{n:<3} | {b['median_ms']:>12.1f} "
-              f"{b['p95_ms']:>8.1f} {bok:>3}/{nb:<3} | {sp:>7.1f}x | {bs:.1f}")
+    print(f"{'candidates':>10} | {'ours med':>8} {'p95':>7} {'correct':>7} {'wrong':>5} | {'baseline med':>12} "
+          f"{'p95':>8} {'correct':>7} | {'speed-up':>8} | index s   (ours: correct + wrong + refused = frames)")
+    for size, o, b, sp, ok, bad, n, bok, nb, bs in rows:
+        print(f"{size:>10} | {o['median_ms']:>8.1f} {o['p95_ms']:>7.1f} {ok:>3}/{n:<3} {bad:>5} | "
+              f"{b['median_ms']:>12.1f} {b['p95_ms']:>8.1f} {bok:>3}/{nb:<3} | {sp:>7.1f}x | {bs:.1f}")
     return figures
