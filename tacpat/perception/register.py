@@ -79,11 +79,16 @@ def pose_from_T(T: np.ndarray) -> tuple[float, float, float]:
     return float(T[0, 3]), float(T[1, 3]), float(np.degrees(np.arctan2(T[1, 0], T[0, 0])))
 
 
-def fit_quality(source_sensor_mm: np.ndarray, target_mm: np.ndarray, inlier_mm: float) -> tuple[float, float]:
-    """(fitness, rmse_mm): share of source points within ``inlier_mm`` of the target, and their RMS."""
+def fit_quality(source_sensor_mm: np.ndarray, target_mm: np.ndarray, inlier_mm: float,
+                grid: NearestGrid | None = None) -> tuple[float, float]:
+    """(fitness, rmse_mm): share of source points within ``inlier_mm`` of the target, and their RMS.
+
+    ``grid``: the target's :class:`NearestGrid` if the caller has one (any cell size answers the same).
+    """
     if len(source_sensor_mm) == 0 or len(target_mm) == 0:
         return 0.0, float("nan")
-    d, _ = NearestGrid(target_mm, inlier_mm).query(source_sensor_mm[:, :2], inlier_mm)
+    grid = grid if grid is not None else NearestGrid(target_mm, inlier_mm)
+    d, _ = grid.query(source_sensor_mm[:, :2], inlier_mm)
     ok = np.isfinite(d)
     if not ok.any():
         return 0.0, float("nan")
@@ -366,7 +371,7 @@ def register_contour(outline: PatternOutline, contour_sensor_mm: np.ndarray, ini
     grown = posed + offset * n
     if visible is not None:
         grown = grown[visible(posed)]
-    fitness, rmse = fit_quality(grown, tgt, 0.1)
+    fitness, rmse = fit_quality(grown, tgt, 0.1, grid=tree)  # the steps' grid, not a second one
     return Registration(T_from_pose_2d(x, y, theta), x, y, theta, fitness, rmse, "contour", offset)
 
 
