@@ -67,17 +67,18 @@ def _progress_lines(description: str, total: int | None):
         elapsed = time.monotonic() - t0
         if not total:
             return f"{description}: {prefix}{done}, {elapsed:.0f} s"
-        left = elapsed * (total - done) / done if done else float("nan")
-        tail = f", ~{left:.0f} s left" if done < total else ""
+        tail = f", ~{elapsed * (total - done) / done:.0f} s left" if done < total else ""  # done > 0 here
         return f"{description}: {prefix}{done}/{total} ({100 * done / total:.0f} %), {elapsed:.0f} s{tail}"
+
+    def step_reached() -> bool:  # the next tenth of a known total, or the next hundred items
+        return done * 10 >= next_tenth * total if total else done >= next_tenth * 100
 
     def advance(n: int = 1) -> None:
         nonlocal done, said, next_tenth
         done += n
-        reached = done * 10 >= next_tenth * total if total else done >= next_tenth * 100
-        if not reached:
+        if not step_reached():
             return
-        while (total and done * 10 >= next_tenth * total) or (not total and done >= next_tenth * 100):
+        while step_reached():
             next_tenth += 1
         if time.monotonic() - t0 >= LOG_AFTER_S and (not total or done < total):
             print(line(""), file=sys.stderr, flush=True)
