@@ -352,7 +352,7 @@ def colour_difference(
     diff, background_key = kept_colour_difference(rgb, background_rgb, blur_sigma_px, correct_lighting)
     diff = diff.copy()
     if flat_field:
-        diff *= _KEPT_FLAT_FIELD_GAIN.get(background_key, lambda: _flat_field_gain(background_rgb))
+        diff *= _kept_flat_field_gain(background_key, background_rgb)
     return diff
 
 
@@ -430,7 +430,12 @@ def flat_field_gain(background_rgb: np.ndarray) -> np.ndarray:
     shares its background, so the gain is kept for the last background seen (by content: a 0.2 ms
     hash against the 4.4 ms blur at 320 x 240). Read-only.
     """
-    return _KEPT_FLAT_FIELD_GAIN.get(_content_key(background_rgb), lambda: _flat_field_gain(background_rgb))
+    return _kept_flat_field_gain(_content_key(background_rgb), background_rgb)
+
+
+def _kept_flat_field_gain(background_key: tuple, background_rgb: np.ndarray) -> np.ndarray:
+    """:func:`flat_field_gain` for a background whose content key the caller has already."""
+    return _KEPT_FLAT_FIELD_GAIN.get(background_key, lambda: _flat_field_gain(background_rgb))
 
 
 def _flat_field_gain(background_rgb: np.ndarray) -> np.ndarray:
@@ -506,7 +511,7 @@ class ColourCalibration:
         self._check_shape(rgb.shape[:2])
         # the kept change itself (read-only, no copy); the flat field is applied in the lookup
         diff, background_key = kept_colour_difference(rgb, background_rgb, self.blur_sigma_px, True)
-        gain = (_KEPT_FLAT_FIELD_GAIN.get(background_key, lambda: _flat_field_gain(background_rgb))
+        gain = (_kept_flat_field_gain(background_key, background_rgb)
                 if self.flat_field else np.ones((1, 1, 1), np.float32))
         tx, ty, cell_max, strides = self._flat_tables
         # Pixels whose colour did not change beyond the noise are flat gel: no gradient, so that
