@@ -23,6 +23,8 @@ def is_inside(path: str | Path, root: str | Path) -> bool:
 def resolve_inside(path: str | Path, roots: Iterable[str | Path], what: str, fix: str) -> Path:
     """``path`` resolved, if it lies in one of ``roots``; TacpatError naming it otherwise."""
     roots = [Path(r) for r in roots]
+    if "\x00" in str(path):  # no file name holds one; the OS call would raise a bare ValueError
+        raise TacpatError(f"{what} {str(path)!r} contains a NUL byte, which no file name can; {fix}")
     real = Path(path).resolve()
     if any(is_inside(real, r) for r in roots):
         return real

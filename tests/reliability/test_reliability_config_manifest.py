@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel
 
@@ -127,6 +127,7 @@ def _manifest(tmp_path: Path, entries, job="FUZZ-1") -> Path:
 
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(field=st.sampled_from(FIELDS), value=_ANY)
+@example(field="stl", value="\x00")  # found by the fuzzer: a bare ValueError from the OS call
 def test_fuzzed_manifest_field_fails_only_its_entry_and_names_the_field(tmp_path, field, value):
     bad = {**GOOD_ENTRY, "id": "bad", field: value}
     job = load_manifest(_manifest(tmp_path, [bad, GOOD_ENTRY]))
