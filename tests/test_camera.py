@@ -139,9 +139,9 @@ def test_flying_pixels_lie_between_part_and_table(models):
 
 def test_detection_recovers_the_poses(models):
     # Measured with `tacpat camera evaluate --trials 60 --seed 0` (docs/camera.md), 180 parts:
-    # xy error p95 1.41 / 1.54 / 1.92 mm (cube / cylinder / stairs), max 2.34 mm; |z| max 2.8 mm
-    # (the depth scale error moves the table); yaw p95 11.1 deg (cube, modulo 90; p50 1.4) and
-    # 3.9 deg (stairs), max 12.8 / 5.9 deg. The bounds below leave a margin over those maxima.
+    # xy error p95 1.46 / 1.51 / 1.99 mm (cube / cylinder / stairs), max 2.34 mm; |z| p95 2.7 mm
+    # (the depth scale error moves the table); yaw p95 10.9 deg (cube, modulo 90; p50 1.2) and
+    # 3.6 deg (stairs), max 12.4 / 5.9 deg. The bounds below leave a margin over those maxima.
     result = evaluate_camera(load_line_config().cell.camera, models, trials=3, seed=5)
     rows = {r["part"]: r for r in result["rows"]}
     assert result["false_detections"] == 0
@@ -159,9 +159,13 @@ def test_detection_names_each_part_and_pose(models):
     poses = {"s": T_from_xyz_rpy((330.0, 90.0, 0.0), (0, 0, 125.0)),
              "c": T_from_xyz_rpy((480.0, -80.0, 0.0), (0, 0, -20.0))}
     cam.set_scene([("s", models["stairs"], poses["s"]), ("c", models["cube"], poses["c"])])
-    dets = detect_parts(cam.capture(), models, load_line_config().cell.camera)
+    image = cam.capture()
+    dets = detect_parts(image, models, load_line_config().cell.camera)
     by_truth = {d.truth_name: d for d in dets}
     assert set(by_truth) == {"s", "c"}
+    # the same image, the same poses (a seeded experiment must repeat itself)
+    again = {d.truth_name: d for d in detect_parts(image, models, load_line_config().cell.camera)}
+    assert all(np.array_equal(again[k].T_base_part, d.T_base_part) for k, d in by_truth.items())
     assert by_truth["s"].model == "stairs" and by_truth["c"].model == "cube"
     assert by_truth["c"].yaw_symmetry_deg == 90.0 and by_truth["s"].yaw_symmetry_deg == 360.0
     for k, d in by_truth.items():
@@ -170,6 +174,24 @@ def test_detection_names_each_part_and_pose(models):
         assert d.fitness > 0.8 and d.n_points > 500
     err = yaw_error_deg(yaw_deg_of(by_truth["s"].T_base_part), 125.0, 360.0)
     assert abs(err) < 8.0
+
+
+def test_the_table_plane_is_found_among_parts_and_repeats_itself():
+    from tacpat.cell.camera_detect import _ransac_plane
+
+    rng = np.random.default_rng(3)
+    table = np.c_[rng.uniform(-200, 200, (4000, 2)), rng.normal(0.0, 1.0, 4000)]
+    tilt = np.array([[1, 0, 0], [0, np.cos(0.05), -np.sin(0.05)], [0, np.sin(0.05), np.cos(0.05)]])
+    table = table @ tilt.T + [0.0, 0.0, 600.0]
+    parts = rng.uniform([-50, -50, 610], [50, 50, 640], (1500, 3))     # 10-40 mm above it
+    pts = np.vstack([table, parts])
+    plane, count = _ransac_plane(pts, 6.0)
+    normal = tilt[:, 2]
+    assert abs(abs(plane[:3] @ normal) - 1.0) < 1e-3
+    assert abs(abs(plane[3]) - 600.0 * normal[2]) < 3.0
+    assert 3900 <= count <= 4000 + 50
+    again = _ransac_plane(pts, 6.0)
+    assert np.array_equal(again[0], plane) and again[1] == count
 
 
 def test_empty_table_detects_nothing(models):

@@ -1,7 +1,8 @@
 """Parts on the table from one depth image: plane removal, clustering, registration (Open3D).
 
 1. Back-project the depth image to points in the robot base (the image's calibrated pose).
-2. Table: the dominant plane by RANSAC (``segment_plane``), refined by least squares on its
+2. Table: the dominant plane by RANSAC (:func:`_ransac_plane`, seeded: the same image gives the
+   same plane; Open3D's multithreaded ``segment_plane`` did not), refined by least squares on its
    inliers; points higher than ``min_height_mm`` above it are part points.
 3. Parts: part pixels not in a ``speckle_open_px`` square of part pixels are speckle (table
    noise above the threshold; a morphological opening of the image mask); DBSCAN clusters the
@@ -39,6 +40,7 @@ _COARSE_VOXEL_MM = 2.0       # cluster thinned to this for the coarse search ove
 _REFINED = 2                 # coarse results refined on the full cluster
 _RECT_STEP_DEG = 1.0        # side directions tried for the footprint's rectangle
 _PLANE_SUBSAMPLE = 4         # RANSAC on every n-th point; inliers then from all points
+_PLANE_ITERATIONS = 300      # RANSAC planes tried (3 points each)
 
 
 @dataclass(frozen=True)
@@ -144,6 +146,32 @@ def model_info(mesh, n_points: int = 6000) -> _Model:
     info = _model_cached(key, int(n_points))
     _MESHES.pop(key, None)
     return info
+
+
+def _ransac_plane(points: np.ndarray, distance_mm: float, iterations: int = _PLANE_ITERATIONS,
+                  seed: int = 0) -> tuple[np.ndarray, int]:
+    """The plane (unit normal n, offset d: n . p + d = 0) through 3 of ``points`` that has the most
+    points within ``distance_mm``, and that count; the draws come from ``seed`` alone.
+
+    (Open3D 0.20's ``segment_plane`` with ``o3d.utility.random.seed(0)`` returned a different
+    plane for the same points in about one call of five: its worker threads share the sampler.
+    The table plane then moved the part poses by up to 0.014 mm and, through the grasps, made a
+    ``tacpat experiment pack`` run differ from the same run before it.)
+    """
+    rng = np.random.default_rng(seed)
+    best_count, best = -1, (np.array([0.0, 0.0, 1.0]), 0.0)
+    picks = rng.integers(0, len(points), size=(iterations, 3))
+    for i, j, k in picks:
+        n = np.cross(points[j] - points[i], points[k] - points[i])
+        norm = float(np.linalg.norm(n))
+        if norm < 1e-9:
+            continue                      # collinear (or repeated) points: no plane
+        n /= norm
+        d = -float(n @ points[i])
+        count = int(np.count_nonzero(np.abs(points @ n + d) < distance_mm))
+        if count > best_count:
+            best_count, best = count, (n, d)
+    return np.append(*best), max(best_count, 0)
 
 
 def _plane_frame(points: np.ndarray, camera_pos: np.ndarray) -> np.ndarray:
@@ -296,11 +324,9 @@ def detect_parts(image: DepthImage, models: dict[str, object], cfg) -> list[Dete
     T_bc = np.asarray(image.T_base_camera, dtype=float)
     pts = pts_cam @ T_bc[:3, :3].T + T_bc[:3, 3]
 
-    o3d.utility.random.seed(0)
-    sub = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[::_PLANE_SUBSAMPLE]))
-    plane, sub_inliers = sub.segment_plane(distance_threshold=dc.plane_distance_mm, ransac_n=3,
-                                           num_iterations=300)
-    if len(sub_inliers) < 0.2 * len(sub.points):
+    sub = pts[::_PLANE_SUBSAMPLE]
+    plane, sub_inliers = _ransac_plane(sub, dc.plane_distance_mm)
+    if sub_inliers < 0.2 * len(sub):
         return []  # no table in view
     normal = np.asarray(plane[:3])
     on_plane = np.abs(pts @ normal + plane[3]) < dc.plane_distance_mm * np.linalg.norm(normal)
