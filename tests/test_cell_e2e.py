@@ -221,3 +221,14 @@ def test_default_sensor_path_never_puts_a_part_in_a_wrong_box(tmp_path):
                 assert r.identified_pattern == r.expected_pattern
         for p in cell.world.parts:
             assert p.location in (p.destination, "REJECT", "table"), (p.name, p.location)
+
+
+@pytest.mark.parametrize(("part", "round_"), [("cube", False), ("stairs", False), ("vane", False),
+                                              ("cylinder", True)])
+def test_only_a_round_footprint_loses_the_cameras_yaw(part, round_):
+    """A square's corners are all as far from its centre as a circle's outline: the cube and the
+    stairs were taken for round, and their grasps ignored the camera's yaw (the layout's instead)."""
+    import tacpat.sample_parts as sample_parts
+    from tacpat.cell.pack import _round_footprint
+
+    assert _round_footprint(np.asarray(getattr(sample_parts, part)().vertices, float)) is round_

@@ -142,8 +142,11 @@ def _round_footprint(vertices_mm: np.ndarray) -> bool:
     xy = vertices_mm[:, :2]
     hull = xy[ConvexHull(xy).vertices]
     c = 0.5 * (hull.min(axis=0) + hull.max(axis=0))
-    r = np.hypot(*(hull - c).T)
-    # the hull's vertices lie on the outline; the radius between them dips only by the sagitta
+    # the outline's radius at its vertices and at the middle of each edge between them: a
+    # polygonal circle's dips there only by the sagitta, a square's (whose corners are all
+    # equally far out) by 29 %
+    mids = 0.5 * (hull + np.roll(hull, -1, axis=0))
+    r = np.hypot(*(np.vstack([hull, mids]) - c).T)
     return bool(r.max() - r.min() < ROUND_TOL_MM)
 
 
