@@ -175,6 +175,9 @@ cell:                         # the robot cell, docs/cell.md (all poses in the r
   max_correction_mm: 6.0      # a tactile correction larger than this is implausible: reject bin
   max_correction_deg: 8.0
   correction: full            # full: x, y, theta and height from the imprint | paper_y: the paper's Y only (docs/experiments.md)
+  regrasp:                    # an imprint the view cuts (refused): put the part back, grasp it again centred
+    max_regrasps: 1           # on the imprint's best guess (docs/cell.md "Re-grasp"); 0: straight to the reject bin
+    max_shift_mm: 12.0        # a larger shift from the first grasp is not trusted: reject bin
   grasp_sim:                  # simulated grasp physics, docs/cell.md "grasp model"
     squaring_pivot: contact_corner  # contact_corner (part turns about the first finger contact) | centre
     residual_rotation_deg: 0.2      # +- rotation in the pad plane after lifting, unknown to the robot (docs/cell.md)

@@ -251,6 +251,13 @@ class GraspSimConfig(_Section):
     max_yaw_deg: float = Field(20.0, gt=0, le=45)       # larger yaw at closing: the grasp fails
 
 
+class RegraspConfig(_Section):
+    """A second grasp centred on an imprint the view cut, instead of the reject bin (docs/cell.md)."""
+
+    max_regrasps: int = Field(1, ge=0, le=3)     # per part; 0: a cut imprint goes to the reject bin
+    max_shift_mm: float = Field(12.0, gt=0)      # a larger shift to the imprint's centre is not trusted
+
+
 class DetectorConfig(_Section):
     """Where the simulated cell's initial part poses come from (docs/cell.md, "detection")."""
 
@@ -385,6 +392,7 @@ class CellConfig(_Section):
     max_correction_mm: float = Field(6.0, gt=0)  # larger tactile correction: implausible, reject
     max_correction_deg: float = Field(8.0, gt=0)
     correction: Literal["full", "paper_y"] = "full"  # full: x, y, theta, height from the imprint; paper_y: Y only
+    regrasp: RegraspConfig = RegraspConfig()
     grasp_sim: GraspSimConfig = GraspSimConfig()
     detector: DetectorConfig = DetectorConfig()
     ur_rtde: URConfig = URConfig()

@@ -35,6 +35,8 @@ class FakeResult:
     poses: dict = field(default_factory=lambda: {"T_base_part_camera": np.eye(4),
                                                  "T_gripper_part_estimated": np.eye(4)})
     refinement_mm_deg: tuple = (0.1, -1.2, 0.5)
+    regrasps: int = 0
+    regrasp_reason: str | None = None
 
 
 T0 = datetime(2026, 12, 15, 10, 0, tzinfo=UTC)

@@ -150,7 +150,9 @@ def test_a_place_outside_the_workspace_goes_to_the_reject_bin(setup, tmp_path):
 
 def test_an_implausible_correction_is_refused(setup):
     cfg, _lib, job_dir, job, perception = setup
-    cfg = _with_cell(cfg, max_correction_mm=0.05)
+    # one grasp: the limit itself (a second grasp centred on the imprint: tests/test_cell_regrasp.py)
+    cfg = _with_cell(cfg, max_correction_mm=0.05,
+                     regrasp=cfg.cell.regrasp.model_copy(update={"max_regrasps": 0}))
     with open_cell(cfg, seed=5) as cell:
         cell.load_job(job_dir)
         results = [pack_part(cell, d, job, perception) for d in cell.detect()]
@@ -228,7 +230,7 @@ def test_default_sensor_path_never_puts_a_part_in_a_wrong_box(tmp_path):
 def test_only_a_round_footprint_loses_the_cameras_yaw(part, round_):
     """A square's corners are all as far from its centre as a circle's outline: the cube and the
     stairs were taken for round, and their grasps ignored the camera's yaw (the layout's instead)."""
-    import tacpat.sample_parts as sample_parts
+    from tacpat import sample_parts
     from tacpat.cell.pack import _round_footprint
 
     assert _round_footprint(np.asarray(getattr(sample_parts, part)().vertices, float)) is round_

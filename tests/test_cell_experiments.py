@@ -56,3 +56,14 @@ def test_bad_grasp_override_is_one_error_line(tmp_path):
     proc = subprocess.run([str(Path(sys.executable).parent / "tacpat"), "experiment", "table2", "--grasp",
                            "squaring_pivot=edge", "--out", str(tmp_path)], check=False, capture_output=True, text=True)
     assert proc.returncode == 2 and "squaring_pivot" in proc.stderr
+
+
+def test_bad_detector_or_regrasp_override_is_one_error_line(tmp_path):
+    tacpat = str(Path(sys.executable).parent / "tacpat")
+    for args, named in ((["--regrasp", "max_regrasps=9"], "cell.regrasp"),
+                        (["--detector", "sigma=4"], "xy_sigma_mm")):
+        proc = subprocess.run([tacpat, "experiment", "pack", *args, "--out", str(tmp_path)], check=False,
+                              capture_output=True, text=True)
+        assert proc.returncode == 2 and proc.stderr.strip().startswith(f"error: {args[0]}"), proc.stderr
+        assert named in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "pack.json").exists()

@@ -89,6 +89,24 @@ def test_a_newer_schema_version_is_refused(tmp_path):
         read_outcomes(tmp_path)
 
 
+def test_a_regrasp_is_logged_and_a_version_1_file_still_reads(tmp_path):
+    """Version 2 added the re-grasp columns; a file written before them reads with them null."""
+    import json
+
+    log = OutcomeLog(tmp_path, "run1", "JOB-1", T0)
+    log.write(row(FakeResult("cube-1", "inserted", regrasps=1,
+                             regrasp_reason="not identified: pattern incomplete"), attempt=1))
+    old = log.write(row(FakeResult("cube-2", "inserted"), attempt=2))
+    t = pq.read_table(old).drop_columns(["regrasps", "regrasp_reason"])
+    t = t.replace_schema_metadata({b"tacpat.outcomes": json.dumps({"schema_version": 1})})
+    pq.write_table(t, old)
+    rows = {r["part"]: r for r in read_outcomes(tmp_path)}
+    assert rows["cube-1"]["regrasps"] == 1 and "incomplete" in rows["cube-1"]["regrasp_reason"]
+    assert rows["cube-2"]["regrasps"] is None and rows["cube-2"]["regrasp_reason"] is None
+    log.compact()   # the merged file has both, in the current schema
+    assert [r["regrasps"] for r in read_outcomes(tmp_path)] == [1, None]
+
+
 def test_a_killed_writer_loses_at_most_the_part_in_hand(tmp_path):
     """SIGKILL in the middle of the third row: the first two rows are on disk and readable."""
     script = textwrap.dedent(f"""

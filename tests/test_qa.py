@@ -44,6 +44,24 @@ def test_rates_by_job_day_and_part_type(logs):
     assert rep["distributions"]["refine_y_mm"]["max_abs"] == 2.0
 
 
+def test_regrasps_are_counted_and_logs_from_before_them_still_read(tmp_path):
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "outcomes"
+    old = OutcomeLog(root, "r1", "JOB-A", T0)
+    p = old.write(row(FakeResult("cube-1", "inserted"), run_id="r1", job="JOB-A"))
+    t = pq.read_table(p).drop_columns(["regrasps", "regrasp_reason"])   # a schema version 1 file
+    pq.write_table(t.replace_schema_metadata({b"tacpat.outcomes": json.dumps({"schema_version": 1})}), p)
+    assert qa_report(open_logs(root))["by_job"][0]["regrasped"] == 0      # only old files: the column null
+    new = OutcomeLog(root, "r2", "JOB-A", T0)
+    new.write(row(FakeResult("cube-2", "inserted", regrasps=1, regrasp_reason="not identified: pattern "
+                             "incomplete"), run_id="r2", job="JOB-A"))
+    rep = qa_report(open_logs(root))
+    assert rep["by_job"][0]["attempts"] == 2 and rep["by_job"][0]["regrasped"] == 1
+    _cols, rows = run_sql(open_logs(root), "SELECT part, regrasps FROM outcomes ORDER BY part")
+    assert rows == [("cube-1", None), ("cube-2", 1)]
+
+
 def test_plots_are_pngs(logs, tmp_path):
     paths = write_plots(open_logs(logs), tmp_path / "plots")
     assert {p.name for p in paths} == {"rates_by_job.png", "rates_by_day.png", "rates_by_part_type.png",

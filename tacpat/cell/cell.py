@@ -322,6 +322,28 @@ class Cell:
         self.robot.move_to(above, what=f"leave {box.id}")
         return InsertionResult(True, "insertion move completed (real cell: no geometric check)", float("nan"))
 
+    def put_back(self, T_base_tool: np.ndarray) -> None:
+        """Lower the held part back to the table at the grasp ``T_base_tool``, open, lift.
+
+        For a second grasp of the same part (:func:`tacpat.cell.pack.pack_part`, ``cell.regrasp``).
+        Simulator: released, the part settles where the tool left it, standing on its base again:
+        its yaw and position in the table plane are kept, the in-pad rotation the lift gave it
+        (``grasp_sim.residual_rotation_deg``) and any height are not (it drops back flat on the
+        table; an assumption: no sliding or bounce on release).
+        """
+        self.robot.move_to(self.hover(T_base_tool), what="above the table (put back)")
+        self.robot.move_to(T_base_tool, slow=True, what="put back")
+        if self.simulated and self.held is not None:
+            T_part = self.robot.read_pose() @ self.T_tool_part_true
+            part = self.world.part(self.held)
+            yaw_deg = float(np.degrees(np.arctan2(T_part[1, 0], T_part[0, 0])))
+            settled = translation(T_part[0, 3], T_part[1, 3], self.cfg.table.height_mm
+                                  - self.geometry(part.stl).z_min_mm) @ rot_z(yaw_deg)
+            self.world.move(self.held, "table", settled)
+        self.release()
+        self.held, self.T_tool_part_true = None, None
+        self.robot.move_to(self.hover(T_base_tool), slow=True, what="lift (put back)")
+
     def to_reject_bin(self) -> None:
         T = tool_down(*self.cfg.reject_bin.position_mm)
         self.robot.move_to(T, what="reject bin")

@@ -211,10 +211,12 @@ def run_pack(config, seed: int, out_dir: Path, runs: int = 1, echo=print) -> dic
                              "refinement_x_mm": None if r.refinement_mm_deg is None else r.refinement_mm_deg[0],
                              "refinement_y_mm": None if r.refinement_mm_deg is None else r.refinement_mm_deg[1],
                              "refinement_theta_deg": None if r.refinement_mm_deg is None else r.refinement_mm_deg[2],
-                             "insertion": r.insertion_reason})
+                             "insertion": r.insertion_reason, "regrasps": r.regrasps,
+                             "regrasp_reason": r.regrasp_reason})
                 if echo:
+                    again = f" [re-grasped after: {r.regrasp_reason}]" if r.regrasps else ""
                     echo(f"  pack run {run}: {r.detected_model}: {r.status} -> {r.box} "
-                         f"({r.reason or r.insertion_reason})")
+                         f"({r.reason or r.insertion_reason}){again}")
             finals += [{"run": run, "part": p.name, "destination": p.destination, "location": p.location}
                        for p in cell.world.parts]
     packed = sum(f["location"] == f["destination"] for f in finals)
@@ -222,7 +224,9 @@ def run_pack(config, seed: int, out_dir: Path, runs: int = 1, echo=print) -> dic
     result = {"parts": len(finals), "packed": packed, "wrong_box": wrong,
               "rejected": sum(f["location"] == "REJECT" for f in finals),
               "left_on_table": sum(f["location"] == "table" for f in finals),
-              "attempts": len(rows), "runs": runs, "rows": rows, "seed": seed, "depth_kind": _depth_kind(config)}
+              "attempts": len(rows), "regrasps": sum(r["regrasps"] for r in rows),
+              "regrasped_then_packed": sum(bool(r["regrasps"]) and r["status"] == "inserted" for r in rows),
+              "max_regrasps": config.cell.regrasp.max_regrasps, "runs": runs, "rows": rows, "seed": seed, "depth_kind": _depth_kind(config)}
     _write(out_dir, "pack", rows, result, _pack_md(result, config))
     return result
 
@@ -301,6 +305,8 @@ def _pack_md(res, config) -> str:
              (f"Parts {res['parts']} ({res['runs']} runs of 3), packed {res['packed']}, wrong box {res['wrong_box']}, "
               f"rejected {res['rejected']}, left on the table {res['left_on_table']}, attempts {res['attempts']} "
               "(paper: 3 of 3 packed, one run)."), "",
+             (f"Re-grasps {res['regrasps']} (`cell.regrasp.max_regrasps` {res['max_regrasps']} per attempt), "
+              f"after which {res['regrasped_then_packed']} were packed."), "",
              "| run | detected | part | pattern (true / identified) | status | box | Y_ref mm | correction x / y mm, theta deg | reason |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:

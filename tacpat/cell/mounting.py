@@ -51,6 +51,16 @@ def T_tool_sensor(mount, width_mm: float, press_mm: float | None = None) -> np.n
     return T
 
 
+def tool_offset_of_image_point_mm(mount, x_mm: float, y_mm: float) -> np.ndarray:
+    """Tool-frame vector (mm) from the gel's centre to the point (x, y) of the image plane.
+
+    Moving the tool by it (in its own frame) brings that point of the held part's face to the
+    gel's centre: along the pads (tool y) for image columns, along the approach (tool z) for rows.
+    """
+    axes = _SENSOR_AXES[mount.finger]
+    return float(x_mm) * axes[0] + float(y_mm) * axes[1]
+
+
 def T_sensor_pattern_from_pose(x_mm: float, y_mm: float, theta_deg: float, press_mm: float) -> np.ndarray:
     """The pattern frame in the sensor frame for an imprint at (x, y, theta): face at z = -press."""
     return translation(0.0, 0.0, -press_mm) @ T_from_pose_2d(x_mm, y_mm, theta_deg)

@@ -14,6 +14,10 @@ the pads), the height along the approach, and the rotation in the pad plane; alo
 axis the part is centred by the fingers. ``refinement_mm_deg`` = (x, y, theta) of that correction
 in the tool frame: x along the closing axis, y the paper's Y (= ``y_ref_mm``), theta about the
 closing axis. The paper's own correction (Y only) is ``y_ref_mm``.
+
+Re-grasp (``cell.regrasp``, docs/cell.md): a part whose imprint the view cut, or read further off
+than ``max_correction_mm`` / ``_deg``, is put back and grasped again centred on the imprint, then
+read again; two reads that name different patterns send it to the reject bin.
 """
 
 from __future__ import annotations
@@ -21,13 +25,20 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from tacpat.cell.cell import Cell, T_base_box
-from tacpat.cell.mounting import T_tool_part_from_imprint, closing_width_mm, paper_y_ref_mm
+from tacpat.cell.mounting import (
+    T_tool_part_from_imprint,
+    closing_width_mm,
+    paper_y_ref_mm,
+    tool_offset_of_image_point_mm,
+)
 from tacpat.cell.robot import CellStopped, DeviceFault, WorkspaceViolation
 from tacpat.cell.transforms import angle_about_deg, inv, rot_z, translation
+from tacpat.coordinates import mm_from_px
 from tacpat.errors import TacpatError
 
 REJECT = "REJECT"
@@ -134,6 +145,8 @@ class PartResult:
     frame: object | None = field(default=None, repr=False, compare=False)
     poses: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
     refinement_mm_deg: tuple[float, float, float] | None = None
+    regrasps: int = 0                    # second grasps made (cell.regrasp), before this result
+    regrasp_reason: str | None = None    # why: the refused read of the first grasp
 
 
 def _round_footprint(vertices_mm: np.ndarray) -> bool:
@@ -190,6 +203,37 @@ def resolve_symmetry(T_base_part: np.ndarray, symmetry_deg: float, layout_yaw_de
 def correction(T_tool_part_nominal: np.ndarray, T_tool_part: np.ndarray) -> np.ndarray:
     """The tool's correction, in its own frame: T_place_refined = T_place_nominal @ correction."""
     return T_tool_part_nominal @ inv(T_tool_part)
+
+
+class _Read(NamedTuple):
+    """One feel of the part in the gripper, as :func:`pack_part` decides on it."""
+
+    idk: dict                                 # what the result reports of the read
+    problem: str | None = None                # why the part would go to the reject bin (None: go on)
+    aim: tuple[float, float] | None = None    # image point (mm) a second grasp would centre on the gel
+    row: dict | None = None                   # the job's catalog row of the identified part
+    T_tool_part_est: np.ndarray | None = None
+    y_ref: float | None = None
+
+
+def regrasp_aim_mm(ident, frame) -> tuple[float, float] | None:
+    """Where a second grasp should centre the gel (x, y in the image, mm), for a refused read.
+
+    Only a read refused with its imprint at the edge of the view (``ident.incomplete``) is worth
+    a second grasp: the rest of the pattern is on the part, just not under the gel. Aimed at the
+    best candidate's aligned pose (laid over the visible part: close even when the candidate is
+    not the part's), or without one at the centroid of the visible imprint (its direction at least).
+    """
+    if ident.identified or not ident.incomplete:
+        return None
+    if ident.iou_pose is not None:
+        return float(ident.iou_pose[0]), float(ident.iou_pose[1])
+    seg = ident.segmentation
+    if seg is None or seg.mask is None or not seg.mask.any():
+        return None
+    rows, cols = np.nonzero(seg.mask)
+    x_mm, y_mm = mm_from_px(np.array([cols.mean(), rows.mean()]), frame.shape_hw, frame.mm_per_px)
+    return float(x_mm), float(y_mm)
 
 
 def pack_part(cell: Cell, detection, job: JobContext, perception: PerceptionContext, events=None,
@@ -251,35 +295,74 @@ def pack_part(cell: Cell, detection, job: JobContext, perception: PerceptionCont
             grip = cell.pick(T_base_tool_grasp)
         if cell.simulated and cell.T_tool_part_true is not None:
             poses["T_gripper_part_true"] = cell.T_tool_part_true.copy()
-        with timed("tactile"):
-            frame = cell.capture_tactile()
-        with timed("identify"):
-            ident = identify_frame(frame, perception.library, candidates=job.candidates,
-                                   config=perception.config, index=perception.index)
-        idk = {"frame": frame, "iou_loss": ident.iou_loss, "margin": ident.margin, "fitness": ident.fitness,
-                   "identified_pattern": ident.pattern_id}
-        if not ident.identified:
-            return reject(f"not identified: {ident.reason}", **idk)
-        row = job.row_for_pattern(ident.pattern_id)
-        if row is None:  # identify_frame only answers among the candidates; a guard all the same
-            return reject(f"pattern {ident.pattern_id} is not leased to job {job.job_id}", **idk)
-        idk.update(part=row["part"], x_mm=ident.x_mm, y_mm=ident.y_mm, theta_deg=ident.theta_deg)
-        if row["line"] != detection.model:
-            return reject(f"the imprint says {row['part']} ({row['line']}) but the camera saw a "
-                          f"{detection.model}", **idk)
-        T_part_pattern = np.asarray(row["T_part_pattern"], float).reshape(4, 4)
-        T_tool_part_est = T_tool_part_from_imprint(mount, T_part_pattern, grip.width_mm, ident.x_mm,
-                                                   ident.y_mm, ident.theta_deg)
-        poses["T_gripper_part_estimated"] = T_tool_part_est
-        corr = correction(T_tool_part_nominal, T_tool_part_est)
-        y_ref = paper_y_ref_mm(T_tool_part_nominal, T_tool_part_est, T_part_pattern)
-        refinement = (float(corr[0, 3]), float(corr[1, 3]), angle_about_deg(corr, 0))
-        idk.update(y_ref_mm=y_ref, refinement_mm_deg=refinement)
-        shift = float(np.linalg.norm(corr[:3, 3]))
-        turn = float(np.degrees(np.arccos(np.clip((np.trace(corr[:3, :3]) - 1) / 2, -1, 1))))
-        if shift > cc.max_correction_mm or turn > cc.max_correction_deg:
-            return reject(f"implausible correction {shift:.2f} mm / {turn:.2f} deg (limits "
-                          f"{cc.max_correction_mm} mm / {cc.max_correction_deg} deg)", **idk)
+        def read() -> _Read:
+            """Feel and identify the part in the gripper (see :class:`_Read`)."""
+            poses.pop("T_gripper_part_estimated", None)
+            with timed("tactile"):
+                frame = cell.capture_tactile()
+            with timed("identify"):
+                ident = identify_frame(frame, perception.library, candidates=job.candidates,
+                                       config=perception.config, index=perception.index)
+            idk = {"frame": frame, "iou_loss": ident.iou_loss, "margin": ident.margin,
+                   "fitness": ident.fitness, "identified_pattern": ident.pattern_id}
+            if not ident.identified:
+                return _Read(idk, f"not identified: {ident.reason}", regrasp_aim_mm(ident, frame))
+            row = job.row_for_pattern(ident.pattern_id)
+            if row is None:  # identify_frame only answers among the candidates; a guard all the same
+                return _Read(idk, f"pattern {ident.pattern_id} is not leased to job {job.job_id}")
+            idk.update(part=row["part"], x_mm=ident.x_mm, y_mm=ident.y_mm, theta_deg=ident.theta_deg)
+            if row["line"] != detection.model:
+                return _Read(idk, f"the imprint says {row['part']} ({row['line']}) but the camera saw a "
+                                  f"{detection.model}")
+            T_part_pattern = np.asarray(row["T_part_pattern"], float).reshape(4, 4)
+            T_tool_part_est = T_tool_part_from_imprint(mount, T_part_pattern, grip.width_mm, ident.x_mm,
+                                                       ident.y_mm, ident.theta_deg)
+            poses["T_gripper_part_estimated"] = T_tool_part_est
+            corr = correction(T_tool_part_nominal, T_tool_part_est)
+            y_ref = paper_y_ref_mm(T_tool_part_nominal, T_tool_part_est, T_part_pattern)
+            idk.update(y_ref_mm=y_ref, refinement_mm_deg=(float(corr[0, 3]), float(corr[1, 3]),
+                                                          angle_about_deg(corr, 0)))
+            shift = float(np.linalg.norm(corr[:3, 3]))
+            turn = float(np.degrees(np.arccos(np.clip((np.trace(corr[:3, :3]) - 1) / 2, -1, 1))))
+            if shift > cc.max_correction_mm or turn > cc.max_correction_deg:
+                # A part this far off is not trusted to be placed from one read; centred on the
+                # gel by a second grasp it is read again where the sensor reads best.
+                return _Read(idk, f"implausible correction {shift:.2f} mm / {turn:.2f} deg (limits "
+                                  f"{cc.max_correction_mm} mm / {cc.max_correction_deg} deg)",
+                             (ident.x_mm, ident.y_mm))
+            return _Read(idk, None, None, row, T_tool_part_est, y_ref)
+
+        idk, problem, aim, row, T_tool_part_est, y_ref = read()
+        read_patterns = [idk["identified_pattern"]]
+        regrasp_reasons: list[str] = []
+        while problem and aim is not None and len(regrasp_reasons) < cc.regrasp.max_regrasps:
+            shift_mm = tool_offset_of_image_point_mm(mount, *aim)
+            if float(np.linalg.norm(shift_mm)) > cc.regrasp.max_shift_mm:
+                problem += (f" (no re-grasp: it would shift {np.linalg.norm(shift_mm):.1f} mm, more than "
+                            f"cell.regrasp.max_shift_mm {cc.regrasp.max_shift_mm})")
+                break
+            T_base_tool_again = T_base_tool_grasp @ translation(*shift_mm)
+            refused = cell.check_moves(cell.hover(T_base_tool_grasp), T_base_tool_grasp,
+                                       cell.hover(T_base_tool_again), T_base_tool_again)
+            if refused:
+                problem += f" (no re-grasp: refused before moving: {refused})"
+                break
+            emit("regrasp", {"reason": problem, "shift_mm": [round(float(v), 3) for v in shift_mm]})
+            regrasp_reasons.append(problem)
+            base.update(regrasps=len(regrasp_reasons), regrasp_reason="; ".join(regrasp_reasons))
+            with timed("pick"):
+                cell.put_back(T_base_tool_grasp)
+                T_base_tool_grasp = T_base_tool_again
+                grip = cell.pick(T_base_tool_grasp)
+            if cell.simulated and cell.T_tool_part_true is not None:
+                poses["T_gripper_part_true"] = cell.T_tool_part_true.copy()
+            idk, problem, aim, row, T_tool_part_est, y_ref = read()
+            read_patterns.append(idk["identified_pattern"])
+        if problem:
+            return reject(problem, **idk)
+        patterns_read = sorted({p for p in read_patterns if p is not None})
+        if len(patterns_read) > 1:  # two grasps, two different patterns: neither read is trusted
+            return reject(f"the grasps read different patterns {patterns_read}", **idk)
         box = cc.box(row["destination"])
         if box is None:
             return reject(f"no shadow box {row['destination']!r} in cell.boxes", **idk)

@@ -69,9 +69,12 @@ def run(job_dir: Annotated[Path, typer.Argument(help="augmented job folder (with
                 typer.echo(json.dumps({"part": r.part, "detected_model": r.detected_model, "box": r.box,
                                        "status": r.status, "reason": r.reason, "y_ref_mm": r.y_ref_mm,
                                        "refinement_mm_deg": r.refinement_mm_deg,
-                                       "insertion_reason": r.insertion_reason}))
+                                       "insertion_reason": r.insertion_reason, "regrasps": r.regrasps,
+                                       "regrasp_reason": r.regrasp_reason}))
             else:
                 ref = "" if r.refinement_mm_deg is None else (
                     "Y_ref {:+.3f} mm (paper) | full: x {:+.2f} y {:+.2f} mm theta {:+.2f} deg".format(
                         r.y_ref_mm, *r.refinement_mm_deg))
-                typer.echo(f"{r.detected_model:<10} -> {r.box:<14} {r.status:<9} {ref} {r.reason or r.insertion_reason}")
+                again = f" [re-grasped after: {r.regrasp_reason}]" if r.regrasps else ""
+                typer.echo(f"{r.detected_model:<10} -> {r.box:<14} {r.status:<9} {ref} "
+                           f"{r.reason or r.insertion_reason}{again}")

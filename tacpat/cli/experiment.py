@@ -21,12 +21,16 @@ DepthOpt = Annotated[str | None, typer.Option("--depth-mode", help="simulated ta
                                                                    "(default, as a real sensor) | exact (diagnosis)")]
 GraspOpt = Annotated[list[str] | None, typer.Option("--grasp", help="override a cell.grasp_sim key, KEY=VALUE "
                                                                     "(repeatable), to vary the simulator's assumptions")]
+DetectorOpt = Annotated[list[str] | None, typer.Option("--detector", help="override a cell.detector key, KEY=VALUE "
+                                                                          "(repeatable), e.g. source=truth "
+                                                                          "xy_sigma_mm=4.0")]
+RegraspOpt = Annotated[list[str] | None, typer.Option("--regrasp", help="override a cell.regrasp key, KEY=VALUE "
+                                                                        "(repeatable), e.g. max_regrasps=0")]
 
 
-def _config(path: str | None, grasp: list[str] | None, depth_mode: str | None = None):
-    from pydantic import ValidationError
-
-    from tacpat.config import GraspSimConfig, load_line_config
+def _config(path: str | None, grasp: list[str] | None, depth_mode: str | None = None,
+            detector: list[str] | None = None, regrasp: list[str] | None = None):
+    from tacpat.config import load_line_config
 
     cfg = load_line_config(path)
     if depth_mode is not None:
@@ -34,20 +38,30 @@ def _config(path: str | None, grasp: list[str] | None, depth_mode: str | None = 
             raise TacpatError(f"--depth-mode {depth_mode!r}: use reconstructed or exact")
         sim = cfg.sensor.sim.model_copy(update={"depth_mode": depth_mode})
         cfg = cfg.model_copy(update={"sensor": cfg.sensor.model_copy(update={"sim": sim})})
-    if not grasp:
-        return cfg
-    values = cfg.cell.grasp_sim.model_dump()
-    for item in grasp:
+    cell = cfg.cell
+    for option, section, items in (("--grasp", "grasp_sim", grasp), ("--detector", "detector", detector),
+                                   ("--regrasp", "regrasp", regrasp)):
+        if items:
+            cell = cell.model_copy(update={section: _overridden(getattr(cell, section), items, option,
+                                                                f"cell.{section}")})
+    return cfg.model_copy(update={"cell": cell})
+
+
+def _overridden(section, items: list[str], option: str, name: str):
+    """``section`` (a config model) with KEY=VALUE items applied, validated as the file would be."""
+    from pydantic import ValidationError
+
+    values = section.model_dump()
+    for item in items:
         key, sep, value = item.partition("=")
         if not sep or key not in values:
-            raise TacpatError(f"--grasp {item!r}: give KEY=VALUE with KEY one of {sorted(values)}")
+            raise TacpatError(f"{option} {item!r}: give KEY=VALUE with KEY one of {sorted(values)}")
         values[key] = value
     try:
-        g = GraspSimConfig.model_validate(values)
+        return type(section).model_validate(values)
     except ValidationError as exc:
         bad = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
-        raise TacpatError(f"--grasp: invalid cell.grasp_sim value ({bad})") from None
-    return cfg.model_copy(update={"cell": cfg.cell.model_copy(update={"grasp_sim": g})})
+        raise TacpatError(f"{option}: invalid {name} value ({bad})") from None
 
 
 def _say(as_json: bool):
@@ -90,12 +104,13 @@ def table2(seed: SeedOpt = 0, repeats: Annotated[int, typer.Option("--repeats", 
 def pack(seed: SeedOpt = 0, runs: Annotated[int, typer.Option("--runs", min=1, help="independent packs "
                                                                                      "(seeds seed, seed+1, ...)")] = 1,
          as_json: JsonOpt = False, out: OutOpt = Path("out/experiments"),
-         grasp: GraspOpt = None, depth_mode: DepthOpt = None,
-           config: ConfigOpt = None) -> None:
+         grasp: GraspOpt = None, depth_mode: DepthOpt = None, detector: DetectorOpt = None,
+         regrasp: RegraspOpt = None, config: ConfigOpt = None) -> None:
     """§IV-C: stairs, cylinder and cube at random positions, identified against the whole library, packed."""
     from tacpat.cell.experiments import run_pack
 
-    res = run_pack(_config(config, grasp, depth_mode), seed, out, runs=runs, echo=_say(as_json))
+    res = run_pack(_config(config, grasp, depth_mode, detector, regrasp), seed, out, runs=runs,
+                   echo=_say(as_json))
     if as_json:
         typer.echo(json.dumps(res, default=float))
     else:

@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 from tacpat.atomic import atomic_output, exclusive_lock
 from tacpat.errors import TacpatError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2   # 2: regrasps, regrasp_reason (version 1 files read with them null)
 META_KEY = b"tacpat.outcomes"
 # Stages of one attempt, as the cell reports them in PartResult.durations_ms.
 STAGES = ("detect", "pick", "tactile", "identify", "move", "insert")
@@ -45,7 +45,8 @@ SCHEMA = pa.schema(
      ("status", _str), ("reason", _str), ("iou_loss", _f64), ("margin", _f64),
      ("x_mm", _f64), ("y_mm", _f64), ("theta_deg", _f64), ("y_ref_mm", _f64), ("fitness", _f64),
      ("refine_x_mm", _f64), ("refine_y_mm", _f64), ("refine_theta_deg", _f64),
-     ("inserted", pa.bool_()), ("insertion_reason", _str)]
+     ("inserted", pa.bool_()), ("insertion_reason", _str),
+     ("regrasps", pa.int32()), ("regrasp_reason", _str)]
     + [(f"{s}_ms", _f64) for s in STAGES]
     + [("total_ms", _f64), ("library_version", _str), ("config_hash", _str),
        ("software_version", _str), ("started_at", _TS), ("finished_at", _TS)])
@@ -70,6 +71,8 @@ def outcome_row(result, *, run_id: str, attempt: int, cell: str, job: str,
         "theta_deg": result.theta_deg, "y_ref_mm": result.y_ref_mm, "fitness": result.fitness,
         "refine_x_mm": refine[0], "refine_y_mm": refine[1], "refine_theta_deg": refine[2],
         "inserted": bool(result.inserted), "insertion_reason": result.insertion_reason,
+        "regrasps": int(getattr(result, "regrasps", 0) or 0),
+        "regrasp_reason": getattr(result, "regrasp_reason", None),
         # The part's own stages; detect_ms is the camera pass of its round (shared by its parts).
         "total_ms": float(sum(v for k, v in durations.items() if k != "detect" and v is not None)),
         "library_version": library_version, "config_hash": config_hash,
@@ -205,7 +208,12 @@ def _read_file(path: Path) -> pa.Table:
     if not 1 <= version <= SCHEMA_VERSION:
         raise TacpatError(f"{path}: outcome log schema version {version} is not supported by this "
                           f"tacpat (reads 1..{SCHEMA_VERSION}); upgrade tacpat")
-    return table.cast(SCHEMA) if table.schema.remove_metadata() != SCHEMA else table
+    if table.schema.remove_metadata() == SCHEMA:
+        return table
+    for name in SCHEMA.names:   # columns added since the file's version: unknown, null
+        if name not in table.column_names:
+            table = table.append_column(name, pa.nulls(len(table), SCHEMA.field(name).type))
+    return table.select(SCHEMA.names).cast(SCHEMA)
 
 
 def _dedup(rows: list[dict]) -> list[dict]:

@@ -99,7 +99,8 @@ class PackRun:
         p.rejected += result.status == "rejected"
         p.faults += result.status == "fault"
         p.parts.append({"part": result.part or label, "status": result.status, "box": result.box,
-                        "reason": result.reason, "y_ref_mm": result.y_ref_mm})
+                        "reason": result.reason, "y_ref_mm": result.y_ref_mm,
+                        "regrasps": getattr(result, "regrasps", 0)})
         return row
 
     def close(self) -> dict:

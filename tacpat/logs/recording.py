@@ -163,7 +163,7 @@ class Recording:
         decision = {k: getattr(result, k, None) for k in (
             "part", "detected_model", "box", "status", "reason", "expected_pattern",
             "identified_pattern", "iou_loss", "margin", "x_mm", "y_mm", "theta_deg", "y_ref_mm",
-            "fitness", "inserted", "insertion_reason", "durations_ms")}
+            "fitness", "inserted", "insertion_reason", "regrasps", "regrasp_reason", "durations_ms")}
         level = {"inserted": "info", "rejected": "warning"}.get(result.status, "error")
         self.log(f"{label}: {result.status} -> {result.box} " + json.dumps(decision, default=_num),
                  level, t_ns=t_ns)

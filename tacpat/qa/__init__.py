@@ -35,6 +35,11 @@ def open_logs(root: str | Path) -> duckdb.DuckDBPyConnection:
         listing = ", ".join("'" + str(p).replace("'", "''") + "'" for p in files)
         con.execute(f"CREATE TABLE outcomes AS SELECT * FROM read_parquet([{listing}], "
                     f"union_by_name = true) {_DEDUP}")
+        have = {r[0] for r in con.execute("SELECT column_name FROM information_schema.columns "
+                                          "WHERE table_name = 'outcomes'").fetchall()}
+        for f in SCHEMA:   # columns newer than every file (only older schema versions): null
+            if f.name not in have:
+                con.execute(f'ALTER TABLE outcomes ADD COLUMN "{f.name}" {_duck_type(f.type)}')
     else:  # no runs yet: an empty table with the log's columns
         cols = ", ".join(f'"{f.name}" {_duck_type(f.type)}' for f in SCHEMA)
         con.execute(f"CREATE TABLE outcomes ({cols})")

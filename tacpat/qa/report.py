@@ -31,6 +31,7 @@ def rates(con: duckdb.DuckDBPyConnection, by: str) -> list[dict]:
                count(*) FILTER (WHERE inserted) AS inserted,
                count(*) FILTER (WHERE status = 'rejected') AS rejected,
                count(*) FILTER (WHERE status = 'fault') AS faults,
+               count(*) FILTER (WHERE coalesce(regrasps, 0) > 0) AS regrasped,
                round(count(*) FILTER (WHERE inserted) / count(*), 4) AS success_rate,
                round(count(*) FILTER (WHERE status = 'rejected') / count(*), 4) AS reject_rate
         FROM outcomes GROUP BY ALL ORDER BY 1"""))
@@ -73,10 +74,11 @@ def format_report(rep: dict) -> str:
     for by in ("job", "day", "part_type"):
         lines.append(f"\nby {by}:")
         lines.append(f"  {by:<22}{'attempts':>9}{'inserted':>9}{'rejected':>9}{'faults':>7}"
-                     f"{'success':>9}{'reject':>8}")
+                     f"{'success':>9}{'reject':>8}{'re-grasped':>11}")
         for r in rep[f"by_{by}"]:
             lines.append(f"  {r[by]!s:<22}{r['attempts']:>9}{r['inserted']:>9}{r['rejected']:>9}"
-                         f"{r['faults']:>7}{r['success_rate']:>9.1%}{r['reject_rate']:>8.1%}")
+                         f"{r['faults']:>7}{r['success_rate']:>9.1%}{r['reject_rate']:>8.1%}"
+                         f"{r['regrasped']:>11}")
     lines.append("\nfailures by reason:")
     for r in rep["failures"]["by_reason"] or [{"status": "-", "reason": "(none)", "n": 0}]:
         lines.append(f"  {r['n']:>5}  {r['status']:<9} {r['reason']}")
