@@ -33,10 +33,40 @@ def test_mesh_contact_matches_the_pattern_path_as_the_gel_sees_the_face(carved_b
     assert f.usable and f.true_depth_mm.max() == pytest.approx(PRESS_MM, abs=1e-5)
     # The pattern frame is what the touching sensor sees: the imprint is the pattern, not its mirror.
     as_seen = render_pattern_press(L, params=PARAMS, noise_scale=0.0)
-    assert np.abs(as_seen.true_depth_mm - f.true_depth_mm).mean() < 0.003  # mesh edges hold per pixel
-    assert _iou(_recess(as_seen), _recess(f)) > 0.85
+    assert np.abs(as_seen.true_depth_mm - f.true_depth_mm).mean() < 0.001
+    assert _iou(_recess(as_seen), _recess(f)) > 0.95
     mirrored = Pattern(L.pattern_id, L.triangles_mm * np.array([1.0, -1.0]), L.depth_mm)
     assert _iou(_recess(render_pattern_press(mirrored, params=PARAMS, noise_scale=0.0)), _recess(f)) < 0.5
+
+
+def _recess_moments(depth_mm: np.ndarray) -> tuple[float, float, float]:
+    """Centroid (u, v px) and principal angle (deg) of the recess, weighted by how far it dips."""
+    face = float(np.median(depth_mm[depth_mm > 0]))
+    w = np.clip(face - depth_mm, 0.0, None) * (depth_mm > 0.02)
+    v, u = np.mgrid[:depth_mm.shape[0], :depth_mm.shape[1]]
+    m = w.sum()
+    cu, cv = (w * u).sum() / m, (w * v).sum() / m
+    mu20, mu02 = (w * (u - cu) ** 2).sum() / m, (w * (v - cv) ** 2).sum() / m
+    mu11 = (w * (u - cu) * (v - cv)).sum() / m
+    return cu, cv, 0.5 * np.degrees(np.arctan2(2 * mu11, mu20 - mu02))
+
+
+@pytest.mark.parametrize("pose", [(0.0, 0.0, 0.0), (0.013, 0.021, 0.0), (0.4, -0.3, 1.7)])
+def test_a_mesh_imprint_keeps_its_sub_pixel_position(carved_box, pose):
+    """The gel holds each sub-pixel share of a wall's pixel on its own, as the pattern path does:
+    held per pixel, the walls snapped to the pixel grid, and 0.013 mm (a fifth of a pixel) moved
+    the imprint's principal angle by 3 deg and its centroid by 0.9 px against the pattern path."""
+    from tacpat.sensor.sim import T_sensor_part_face_on_gel
+
+    x, y, th = pose
+    sensor = SimulatedGelSight(PARAMS, seed=0)
+    sensor.set_contact(Contact(pattern=L, x_mm=x, y_mm=y, theta_deg=th, part_mesh=carved_box,
+                               T_sensor_part=T_sensor_part_face_on_gel(np.eye(4), x, y, th),
+                               press_depth_mm=PRESS_MM))
+    mesh = _recess_moments(sensor.capture().true_depth_mm)
+    flat = _recess_moments(render_pattern_press(L, x, y, th, params=PARAMS, noise_scale=0.0).true_depth_mm)
+    assert abs(mesh[0] - flat[0]) < 0.15 and abs(mesh[1] - flat[1]) < 0.15    # px (8 x 8 sub-pixels)
+    assert abs(mesh[2] - flat[2]) < 0.3                                       # deg
 
 
 def test_mesh_pose_alone_sets_the_indentation_without_press_depth(carved_box):

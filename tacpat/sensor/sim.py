@@ -380,9 +380,42 @@ def T_sensor_part_face_on_gel(T_part_pattern: np.ndarray, x_mm: float = 0.0, y_m
     return T_from_pose_2d(x_mm, y_mm, theta_deg) @ np.linalg.inv(np.asarray(T_part_pattern, float))
 
 
+@dataclass(frozen=True)
+class SubPixelZ:
+    """The part surface's sub-pixel samples where it steps within a pixel (engraving walls, edges).
+
+    ``z[i]`` holds the ``supersample``² sub-ray z values (mm) of pixel (``rows[i]``, ``cols[i]``)
+    of a surface map; the map itself holds their mean there. The gel holds each sub-pixel part of
+    such a pixel on its own (:func:`gel_indentation_mm`), as it holds an engraving's covered share
+    of a pixel in a flat face (``recess_fraction``), so a wall keeps its sub-pixel position instead
+    of snapping to the pixel grid.
+    """
+
+    rows: np.ndarray   # (n,) int
+    cols: np.ndarray   # (n,) int
+    z: np.ndarray      # (n, k) float32
+
+    def shifted(self, dz: np.ndarray | float) -> SubPixelZ:
+        """The samples with ``dz`` added (a scalar, or a per-pixel map of the surface's grid)."""
+        d = np.asarray(dz, np.float32)
+        d = d[self.rows, self.cols][:, None] if d.ndim == 2 else d
+        return SubPixelZ(self.rows, self.cols, (self.z + d).astype(np.float32))
+
+
 def surface_z_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[int, int],
                         mm_per_px: float, supersample: int = 1) -> np.ndarray:
     """z (mm, sensor frame) of the part surface seen from the camera, by ray casting the mesh.
+
+    The mean over sub-pixel rays where the surface steps; :func:`surface_from_mesh` also gives
+    the rays themselves, which the gel needs to hold a step at its sub-pixel position.
+    """
+    return surface_from_mesh(part_mesh, T_sensor_part, shape_hw, mm_per_px, supersample)[0]
+
+
+def surface_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[int, int],
+                      mm_per_px: float, supersample: int = 1) -> tuple[np.ndarray, SubPixelZ | None]:
+    """z (mm, sensor frame) of the part surface seen from the camera, by ray casting the mesh,
+    and its sub-pixel samples where it steps (None with ``supersample`` 1).
 
     One ray per (sub-)pixel along +z (from the camera towards the part) through open3d's
     ``RaycastingScene``; where a ray misses the part, z is far (no contact).
@@ -423,6 +456,7 @@ def surface_z_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[in
     xx, yy = np.broadcast_arrays(x, y)
     z = cast(xx, yy)
     s = int(supersample)
+    sub = None
     if s > 1:
         # Sub-pixel rays only where the surface steps within a pixel's neighbourhood (engraving
         # walls, part edges): elsewhere the pixel centre's z is the pixel's mean to < 1 um.
@@ -432,10 +466,11 @@ def surface_z_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[in
         if v_i.size:
             offsets = ((np.arange(s) + 0.5) / s - 0.5) * mm_per_px  # sub-pixel centres
             ox, oy = np.meshgrid(offsets, offsets)
-            sub = cast(xx[v_i, u_i][:, None] + ox.ravel()[None, :],
-                       yy[v_i, u_i][:, None] + oy.ravel()[None, :])
-            z[v_i, u_i] = sub.mean(axis=1)
-    return z
+            rays = cast(xx[v_i, u_i][:, None] + ox.ravel()[None, :],
+                        yy[v_i, u_i][:, None] + oy.ravel()[None, :])
+            z[v_i, u_i] = rays.mean(axis=1)
+            sub = SubPixelZ(v_i, u_i, rays)
+    return z, sub
 
 
 # ---------------------------------------------------------------------------------------------
@@ -473,7 +508,8 @@ def _blur_exact(a: np.ndarray, sigma_px: float) -> np.ndarray:
 def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
                        calibration: GelSightMiniCalibration | None = None,
                        exact_blur: bool = False, recess_fraction: np.ndarray | None = None,
-                       recess_depth_mm: float = 0.0, recess_fill: float | None = None) -> np.ndarray:
+                       recess_depth_mm: float = 0.0, recess_fill: float | None = None,
+                       subpixel_z: SubPixelZ | None = None) -> np.ndarray:
     """Indentation of the gel (mm, >= 0) under a part surface, Taxim's elastic model.
 
     Parameters
@@ -494,6 +530,11 @@ def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
         intrusion): over the recess, where the face is in contact, the gel is held at
         ``(1 - recess_fill)`` x the face's intrusion (never deeper than the recess floor allows).
         None: the elastic model decides (the recess is free gel).
+    subpixel_z : SubPixelZ, optional
+        Sub-pixel samples of ``surface_z_mm`` (the same z convention) where it steps (a mesh's
+        engraving walls and edges; not with ``recess_fraction``): each sample is held, or not, on
+        its own, and a pixel is held in the share of its samples that are (without them a pixel is
+        held whole or not at all, and a wall snaps to the pixel grid).
     """
     blur = _blur_exact if exact_blur else _blur
     cal = calibration or load_taxim_calibration("mini")
@@ -506,6 +547,17 @@ def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
             return np.zeros_like(lower)
         hold = intrusion > cal.contact_scale * press_mm       # ... and is held where pressed firmly
         held, free = None, None
+        if subpixel_z is not None:
+            # the same hold, sample by sample, for the pixels that straddle a step
+            r, c = subpixel_z.rows, subpixel_z.cols
+            intr_k = -np.asarray(subpixel_z.z, np.float32)
+            held_k = intr_k > np.float32(cal.contact_scale * press_mm)
+            lower[r, c] = np.maximum(intr_k, zero).mean(axis=1)
+            held = np.where(hold, lower, zero)
+            free = (~hold).astype(np.float32)
+            held[r, c] = np.where(held_k, intr_k, zero).mean(axis=1)
+            free[r, c] = 1.0 - held_k.mean(axis=1)
+            hold = None
     else:
         f = np.asarray(recess_fraction, np.float32)
         deeper = intrusion - np.float32(recess_depth_mm)
@@ -653,7 +705,7 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
                    lighting_drift: float | None = None, margin_px: int | None = None,
                    timestamp_s: float = 0.0, truth: GroundTruth | None = None,
                    recess_fraction: np.ndarray | None = None, recess_depth_mm: float = 0.0,
-                   reference_impl: bool = False) -> TactileFrame:
+                   reference_impl: bool = False, subpixel_z: SubPixelZ | None = None) -> TactileFrame:
     """Render a frame from a part surface map (sensor frame, padded by ``margin_px`` per side).
 
     The frame is what the sensor gives: colour, and ``depth_mm`` reconstructed from that colour
@@ -667,7 +719,8 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
         z (mm) of the part surface in the sensor frame, on the output grid plus ``margin_px`` (m)
         pixels per side (default: the simulator's margin for ``params``). With ``recess_fraction``:
         z of the face around an engraving ``recess_depth_mm`` deep that covers that share of each
-        pixel (see :func:`gel_indentation_mm`; :func:`surface_from_pattern` gives both).
+        pixel (see :func:`gel_indentation_mm`; :func:`surface_from_pattern` gives both). With
+        ``subpixel_z`` (:func:`surface_from_mesh` gives both): its sub-pixel samples where it steps.
     press_depth_mm : float or None
         If given, the surface is shifted along z so that its deepest point intrudes this far into
         the gel (Taxim's convention); None uses the surface as it is.
@@ -683,7 +736,7 @@ def render_surface(surface_z_mm: np.ndarray, *, params: SimParams, seed: int | n
     colour = render_colour(surface_z_mm, params=params, seed=seed, press_depth_mm=press_depth_mm,
                            noise_scale=noise_scale, lighting_drift=lighting_drift, margin_px=margin_px,
                            recess_fraction=recess_fraction, recess_depth_mm=recess_depth_mm,
-                           reference_impl=reference_impl)
+                           reference_impl=reference_impl, subpixel_z=subpixel_z)
     if params.depth_mode == "exact":  # diagnosis: the simulator's own indentation
         depth = colour.true_depth_mm
         reason = None if depth.max() > 0 else "no contact: nothing touches the gel"
@@ -714,7 +767,8 @@ def render_colour(surface_z_mm: np.ndarray, *, params: SimParams,
                   seed: int | np.random.Generator | None = 0, press_depth_mm: float | None = None,
                   noise_scale: float = 1.0, lighting_drift: float | None = None,
                   margin_px: int | None = None, recess_fraction: np.ndarray | None = None,
-                  recess_depth_mm: float = 0.0, reference_impl: bool = False) -> RenderedColour:
+                  recess_depth_mm: float = 0.0, reference_impl: bool = False,
+                  subpixel_z: SubPixelZ | None = None) -> RenderedColour:
     """The physics and optics of :func:`render_surface` without the reconstruction."""
     grid = render_grid(params)
     if margin_px is not None:
@@ -729,17 +783,20 @@ def render_colour(surface_z_mm: np.ndarray, *, params: SimParams,
     gel_z = _gel_rest_z_mm(grid.padded_hw, params.mm_per_px, params.sensor_model)
     if gel_z is not None:  # a domed gel: the part meets its top first
         z = z - gel_z
+        subpixel_z = None if subpixel_z is None else subpixel_z.shifted(-gel_z)
     if press_depth_mm is not None:
         if press_depth_mm < 0:
             raise TacpatError(f"press_depth_mm must be >= 0, got {press_depth_mm}")
         # the deepest point within the view intrudes press_depth_mm
-        z = z - (grid.crop(z).min() + np.float32(press_depth_mm))
+        shift = -(grid.crop(z).min() + np.float32(press_depth_mm))
+        z = z + shift
+        subpixel_z = None if subpixel_z is None else subpixel_z.shifted(shift)
     if recess_fraction is not None and np.shape(recess_fraction) != z.shape:
         raise TacpatError(f"recess_fraction shape {np.shape(recess_fraction)} does not match the "
                           f"surface map {z.shape}")
     indentation = gel_indentation_mm(z, params.mm_per_px, cal, exact_blur=reference_impl,
                                      recess_fraction=recess_fraction, recess_depth_mm=recess_depth_mm,
-                                     recess_fill=params.recess_fill)
+                                     recess_fill=params.recess_fill, subpixel_z=subpixel_z)
     optics = optics_for(params)
     seen = indentation
     if params.blur_sigma_mm > 0:
@@ -899,10 +956,10 @@ class SimulatedGelSight:
         if c.part_mesh is not None:
             if c.T_sensor_part is None:
                 raise TacpatError("a mesh Contact needs T_sensor_part (pose of the part in the sensor frame)")
-            z = surface_z_from_mesh(c.part_mesh, c.T_sensor_part, render_grid(p).padded_hw, p.mm_per_px,
-                                    p.supersample)
+            z, sub = surface_from_mesh(c.part_mesh, c.T_sensor_part, render_grid(p).padded_hw,
+                                       p.mm_per_px, p.supersample)
             return render_surface(z, params=p, seed=self._rng, press_depth_mm=c.press_depth_mm,
-                                  timestamp_s=t, truth=truth)
+                                  timestamp_s=t, truth=truth, subpixel_z=sub)
         return render_pattern_press(c.pattern, c.x_mm, c.y_mm, c.theta_deg, params=p, seed=self._rng,
                                     tilt_x_deg=c.tilt_x_deg, tilt_y_deg=c.tilt_y_deg,
                                     press_depth_mm=c.press_depth_mm, timestamp_s=t)
