@@ -329,3 +329,21 @@ def test_the_halo_beside_an_imprint_the_view_cuts_is_not_taken_as_pattern(campai
     missed = (truth & ~seg.mask).sum() / truth.sum()
     assert extra < most_extra, extra   # measured 0.102 / 0.060 (0.153 / 0.093 without the rule)
     assert missed < 0.05, missed       # measured 0.016 / 0.029 (0.010 / 0.025 without the rule)
+
+
+@pytest.mark.parametrize("campaign, index", [("edge_stairs", 32), ("edge_stairs", 56), ("edge_cylinder", 2)])
+def test_the_sag_beside_the_parts_edge_is_not_taken_as_pattern(campaign, index):
+    # Beside the cliff of the part's edge the reconstruction sags the face as it does beside the
+    # view's border (carved cube: the exact depth flat at 0.5 mm, the reconstruction 0.05 mm low at
+    # the edge, 0.02 mm low 1.2 mm in), and a pattern engraved near that edge took the sag: these
+    # three were refused ("pattern incomplete" / "no match"; stairs 32 at loss 0.08006 against the
+    # acceptance 0.080, the seventeenth session). The halo rule
+    # now applies wherever the sensing window ends, not only at the view's border.
+    from tacpat.perception.pipeline import _segmenter, identify_frame, identify_segmented
+
+    cfg, lib, g, f = _campaign_grasp(campaign, index)
+    r = identify_frame(f, lib, config=cfg)
+    assert r.identified and r.pattern_id == g.pattern_id, r.reason
+    assert np.hypot(r.x_mm - g.x_mm, r.y_mm - g.y_mm) < 0.03
+    without = replace(_segmenter(cfg.perception), min_wall_slope_fraction=0.0).segment(f)
+    assert not identify_segmented(f, without, lib, config=cfg).identified

@@ -23,10 +23,10 @@ Nothing here compares with an absolute press depth. The segmenter works locally:
    the Poisson solve) leaves such a relative level nearly in place, where a level near the face
    grows the mask by the blur's width. Only relief next to colour contact counts (the
    reconstruction's halo has height but no slope); solid pieces of colour contact the relief
-   missed (small recesses the gel hardly enters) join, filled. Where the view's border cuts the
-   imprint, the reconstruction bends the face down beside it, a halo the level would take: there
-   pixels nearer the face than the floor whose slope is below ``min_wall_slope_fraction`` of the
-   steepest nearby are not pattern;
+   missed (small recesses the gel hardly enters) join, filled. Where the sensing window ends (the
+   view's border cutting the imprint, or the part's edge, step 5), the reconstruction bends the
+   face down beside it, a halo the level would take: there pixels nearer the face than the floor
+   whose slope is below ``min_wall_slope_fraction`` of the steepest nearby are not pattern;
 5. the part's edge: a deep low region, or a piece of relief the outline rule took, that touches the
    image border and is larger than any pattern (``pattern_diameter_mm``) is where the part is
    absent (its edge in view, or the free gel beyond the contact of a tilted face); it, the pieces
@@ -160,7 +160,8 @@ class ClassicalSegmenter:
         The absent region lies below the face by at least this share of the frame's strongest
         steps (99th percentile of the local contrast).
     min_wall_slope_fraction : float
-        In a piece of the outline the view's border cuts, a pixel nearer the local face than the
+        In a piece of the outline where the sensing window ends (the view's border, the part's
+        edge), a pixel nearer the local face than the
         floor whose slope is below this share of the steepest within ``floor_radius_mm`` is the
         reconstruction's halo, not pattern (0: off). 0.3-0.4 fitted the true pattern best on seed
         1's outside-the-view grasps, 0.5 worse (docs/perception.md, twelfth session).
@@ -263,7 +264,7 @@ class ClassicalSegmenter:
             # (a halo 0.05 mm deep 0.1-0.2 mm out, against 0.00 in full view), which the level
             # above takes as pattern: such pixels lie nearer the face than the floor and have
             # little slope, where a wall's pixels are steep.
-            halo = _cut_imprint_halo(candidate, depth, rel, top, contrast, radius_px,
+            halo = _cut_imprint_halo(candidate, window, depth, rel, top, contrast, radius_px,
                                      self.min_wall_slope_fraction)
             candidate &= ~halo
             boundary[halo] = np.float32(thr)  # the outline (registration contour) follows the mask
@@ -305,19 +306,20 @@ class ClassicalSegmenter:
         return Segmentation(mask, window, None, bool(touching.any()), face_level, plane, boundary, recess, contact)
 
 
-def _cut_imprint_halo(candidate: np.ndarray, depth: np.ndarray, rel: np.ndarray, top: np.ndarray,
-                      contrast: np.ndarray, radius_px: int,
+def _cut_imprint_halo(candidate: np.ndarray, window: np.ndarray, depth: np.ndarray, rel: np.ndarray,
+                      top: np.ndarray, contrast: np.ndarray, radius_px: int,
                       min_slope_fraction: float) -> np.ndarray:
-    """The reconstruction's halo in the pieces of ``candidate`` that the view's border cuts.
+    """The reconstruction's halo in the pieces of ``candidate`` that the sensing window cuts.
 
     A halo pixel lies in the upper half of the local range (nearer the face than the floor) and
     its slope is below ``min_slope_fraction`` of the steepest slope within ``radius_px``: the
-    face bent down beside a wall, not the wall. Only pieces within 2 px of the image's border
-    count: in full view the halo is an order of magnitude smaller and the level is left alone.
+    face bent down beside a wall, not the wall. Only pieces within a pixel of where the window
+    ends count: the view's border (its outer ring is never window), or the part's edge, beside
+    whose cliff the reconstruction sags the face the same way (carved cube: the exact depth flat
+    at 0.5 mm, the reconstruction 0.05 mm low at the edge and 0.02 mm low 1.2 mm in). In full view
+    the halo is an order of magnitude smaller and the level is left alone.
     """
-    border = np.zeros(candidate.shape, bool)
-    border[0, :] = border[-1, :] = border[:, 0] = border[:, -1] = True
-    cut = _touching(candidate, border, connectivity=8)  # within a pixel of the border's ring
+    cut = _touching(candidate, ~window, connectivity=8)  # within a pixel of the window's end
     if not cut.any():
         return cut
     sy, sx = np.gradient(cv2.GaussianBlur(depth, (0, 0), 1.0))
