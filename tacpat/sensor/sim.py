@@ -9,7 +9,7 @@ simulation model for GelSight tactile sensors") with the real GelSight Mini cali
    (:mod:`tacpat.coordinates`: z from the camera towards the part, gel surface at rest at z = 0, so the
    part intrudes into the gel where z < 0). It comes either from the pattern geometry (a planar face
    larger than the sensor with the pattern engraved ``pattern.depth_mm`` deep, optionally tilted) or
-   from a part mesh by ray casting (:func:`surface_z_from_mesh`).
+   from a part mesh by ray casting (:func:`surface_from_mesh`).
 2. Gel deformation (Taxim): the gel takes the part's shape where the part presses deeper than
    ``contact_scale`` x the press depth (the contact is *held*); everywhere else the elastic spread of
    the gel is a pyramid of Gaussian blurs (sigmas from Taxim's GelSight Mini ``params.json``, in mm),
@@ -402,16 +402,6 @@ class SubPixelZ:
         return SubPixelZ(self.rows, self.cols, (self.z + d).astype(np.float32))
 
 
-def surface_z_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[int, int],
-                        mm_per_px: float, supersample: int = 1) -> np.ndarray:
-    """z (mm, sensor frame) of the part surface seen from the camera, by ray casting the mesh.
-
-    The mean over sub-pixel rays where the surface steps; :func:`surface_from_mesh` also gives
-    the rays themselves, which the gel needs to hold a step at its sub-pixel position.
-    """
-    return surface_from_mesh(part_mesh, T_sensor_part, shape_hw, mm_per_px, supersample)[0]
-
-
 def surface_from_mesh(part_mesh, T_sensor_part: np.ndarray, shape_hw: tuple[int, int],
                       mm_per_px: float, supersample: int = 1) -> tuple[np.ndarray, SubPixelZ | None]:
     """z (mm, sensor frame) of the part surface seen from the camera, by ray casting the mesh,
@@ -545,13 +535,14 @@ def gel_indentation_mm(surface_z_mm: np.ndarray, mm_per_px: float,
         press_mm = float(lower.max())
         if press_mm <= 0.0:
             return np.zeros_like(lower)
-        hold = intrusion > cal.contact_scale * press_mm       # ... and is held where pressed firmly
+        thr = np.float32(cal.contact_scale * press_mm)
+        hold = intrusion > thr                                # ... and is held where pressed firmly
         held, free = None, None
         if subpixel_z is not None:
             # the same hold, sample by sample, for the pixels that straddle a step
             r, c = subpixel_z.rows, subpixel_z.cols
             intr_k = -np.asarray(subpixel_z.z, np.float32)
-            held_k = intr_k > np.float32(cal.contact_scale * press_mm)
+            held_k = intr_k > thr
             lower[r, c] = np.maximum(intr_k, zero).mean(axis=1)
             held = np.where(hold, lower, zero)
             free = (~hold).astype(np.float32)
