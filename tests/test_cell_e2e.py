@@ -28,13 +28,18 @@ def _exact_depth(cfg):
     return cfg.model_copy(update={"sensor": cfg.sensor.model_copy(update={"sim": sim})})
 
 
-@pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def cell_setup(folder, parts: dict[str, int]):
+    """(config on exact depth, library, job folder, job, perception) for a carved job of ``parts``."""
     cfg = _exact_depth(load_line_config())
     lib = load_library(cfg.resolve(cfg.library.catalog))
-    # three cubes, each with its own pattern: what the cell does must not hang on one pattern
-    job_dir = prepare_job(tmp_path_factory.mktemp("cell"), cfg, lib, {"cube": 3})
+    job_dir = prepare_job(folder, cfg, lib, parts)
     return cfg, lib, job_dir, JobContext.from_job_dir(job_dir, lib), PerceptionContext.create(lib, cfg)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    # three cubes, each with its own pattern: what the cell does must not hang on one pattern
+    return cell_setup(tmp_path_factory.mktemp("cell"), {"cube": 3})
 
 
 def _identified(results):

@@ -9,15 +9,13 @@ import dataclasses
 
 import numpy as np
 import pytest
-from test_cell_e2e import _exact_depth, _with_cell
+from test_cell_e2e import _with_cell, cell_setup
 
-from tacpat.cell import JobContext, PerceptionContext, open_cell, pack_part
-from tacpat.cell.jobs import prepare_job
+from tacpat.cell import open_cell, pack_part
 from tacpat.cell.mounting import tool_offset_of_image_point_mm
 from tacpat.cell.pack import nominal_grasp, regrasp_aim_mm, resolve_symmetry
 from tacpat.cell.transforms import translation
 from tacpat.config import load_line_config
-from tacpat.library import load_library
 from tacpat.perception.pipeline import Identification
 
 OFF_MM = 10.0  # the camera's error along the paper's Y: the imprint runs ~10 mm off the gel's centre
@@ -25,10 +23,7 @@ OFF_MM = 10.0  # the camera's error along the paper's Y: the imprint runs ~10 mm
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    cfg = _exact_depth(load_line_config())
-    lib = load_library(cfg.resolve(cfg.library.catalog))
-    job_dir = prepare_job(tmp_path_factory.mktemp("regrasp"), cfg, lib, {"cube": 2})
-    return cfg, lib, job_dir, JobContext.from_job_dir(job_dir, lib), PerceptionContext.create(lib, cfg)
+    return cell_setup(tmp_path_factory.mktemp("regrasp"), {"cube": 2})
 
 
 def _off(det, job, cfg, mm=OFF_MM):
