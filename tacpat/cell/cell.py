@@ -25,7 +25,7 @@ from tacpat.cell.gripper import Grip, HandEGripper, SimGripper
 from tacpat.cell.insertion import InsertionResult, check_insertion, part_manifold
 from tacpat.cell.mounting import T_tool_sensor, pose_in_sensor
 from tacpat.cell.robot import DeviceFault, GuardedRobot, SimRobot
-from tacpat.cell.transforms import inv, rot_z, tool_down, translation
+from tacpat.cell.transforms import inv, rot_z, tool_down, translation, yaw_deg
 from tacpat.cell.truth_detector import detect_from_truth
 from tacpat.cell.world import World, WorldPart
 from tacpat.config import LineConfig
@@ -336,9 +336,8 @@ class Cell:
         if self.simulated and self.held is not None:
             T_part = self.robot.read_pose() @ self.T_tool_part_true
             part = self.world.part(self.held)
-            yaw_deg = float(np.degrees(np.arctan2(T_part[1, 0], T_part[0, 0])))
             settled = translation(T_part[0, 3], T_part[1, 3], self.cfg.table.height_mm
-                                  - self.geometry(part.stl).z_min_mm) @ rot_z(yaw_deg)
+                                  - self.geometry(part.stl).z_min_mm) @ rot_z(yaw_deg(T_part))
             self.world.move(self.held, "table", settled)
         self.release()
         self.held, self.T_tool_part_true = None, None
